@@ -1,0 +1,54 @@
+"""Sampling conventions: zero-order-hold discretization and Markov parameters.
+
+Impulse convention used throughout (see ``harness.impulse``): a *unit-sample
+pulse* of force, 1 N held for one sample period dt, then 0 (a ZOH input); the
+outputs are sampled at t_k = k dt. For x' = A x + B u, y = C x + D u this gives
+the Markov parameters of the ZOH discretization (A_d, B_d):
+
+    Y_0 = D,    Y_k = C A_d^(k-1) B_d   (k >= 1),
+    A_d = expm(A dt),   B_d = int_0^dt expm(A s) ds B.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from moms.types import StateSpace
+
+
+def discretize_zoh(ss: StateSpace, dt_s: float) -> StateSpace:
+    """Exact ZOH discretization of a continuous model (block-matrix exponential).
+
+    Parameters
+    ----------
+    ss : continuous ``StateSpace`` (``dt_s is None``).
+    dt_s : sample period, s, > 0.
+
+    Returns
+    -------
+    Discrete ``StateSpace`` with the same c, d and ``dt_s`` set.
+    """
+    if ss.dt_s is not None:
+        raise ValueError(f"discretize_zoh needs a continuous model; got dt_s = {ss.dt_s}")
+    if not dt_s > 0:
+        raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
+    n, m = ss.n_states, ss.n_inputs
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = ss.a
+    blk[:n, n:] = ss.b
+    e = scipy.linalg.expm(blk * dt_s)
+    return StateSpace(a=e[:n, :n], b=e[:n, n:], c=ss.c, d=ss.d, dt_s=float(dt_s))
+
+
+def markov_parameters(ss: StateSpace, n_t: int) -> np.ndarray:
+    """Markov parameters of a discrete model: (n_t, n_y, n_u), Y_0 = D, Y_k = C A^(k-1) B."""
+    if ss.dt_s is None:
+        raise ValueError("markov_parameters needs a discrete model (dt_s set); use discretize_zoh first")
+    out = np.empty((n_t, ss.n_outputs, ss.n_inputs))
+    out[0] = ss.d
+    x = ss.b.copy()
+    for k in range(1, n_t):
+        out[k] = ss.c @ x
+        x = ss.a @ x
+    return out
