@@ -105,7 +105,8 @@ class TrussSpec:
                 if node not in names:
                     raise ValueError(f"truss.{key}: node {node!r} does not exist; nodes are b0..b{self.n_bays}, t0..t{self.n_bays}")
                 if node in self.fixed_nodes:
-                    raise ValueError(f"truss.{key}: node {node!r} is fixed (truss.fixed_nodes); a {key[:-1].replace('_', ' ')} must be on a free node")
+                    what = "an actuator" if key == "actuators" else "a sensor"
+                    raise ValueError(f"truss.{key}: node {node!r} is fixed (truss.fixed_nodes); {what} must be on a free node")
                 if direction not in DIRECTIONS:
                     raise ValueError(f"truss.{key}: direction {direction!r} of node {node!r} must be one of {DIRECTIONS}")
                 if (node, direction) in seen:

@@ -1,0 +1,354 @@
+"""Experiment configuration: typed defaults, TOML loading with strict checks, TOML writing.
+
+Every knob has a default here; ``harness run`` writes the fully resolved
+configuration (every default spelled out) to ``config.toml`` in the run
+directory. A user TOML file overrides any subset. Unknown keys, wrong types and
+impossible values are rejected with a ``ConfigError`` naming the key, before any
+work starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from harness import truss as truss_mod
+
+FEEDBACK_SETS = ("collocated", "noncollocated", "hybrid")
+ROM_METHODS = ("MOMS", "MT-MSV", "MT-MSM", "BR")
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type, or impossible."""
+
+
+@dataclass(frozen=True)
+class TrussConfig:
+    """Truss geometry and I/O placement (see ``harness.truss.TrussSpec``); DOF as ``<node>_<x|z>``."""
+
+    n_bays: int = truss_mod.DEFAULT_N_BAYS
+    bay_length_m: float = truss_mod.DEFAULT_BAY_LENGTH_M
+    height_m: float = truss_mod.DEFAULT_HEIGHT_M
+    pattern: str = "diagonal"
+    ea_n: float = truss_mod.DEFAULT_EA_N
+    bar_density_kg_m: float = truss_mod.DEFAULT_BAR_DENSITY_KG_M
+    node_mass_kg: float = truss_mod.DEFAULT_NODE_MASS_KG
+    fixed_nodes: tuple[str, ...] = ("b0", "t0")
+    actuators: tuple[str, ...] = ("t9_z", "b6_z", "t3_z")
+    extra_sensors: tuple[str, ...] = ("b9_x", "t7_z", "b4_z")
+
+    def spec(self) -> truss_mod.TrussSpec:
+        def split(key: str, dofs: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+            out = []
+            for s in dofs:
+                node, _, direction = s.rpartition("_")
+                if not node:
+                    raise ConfigError(f"truss.{key}: {s!r} is not a DOF name; write <node>_<x|z>, e.g. 't9_z'")
+                out.append((node, direction))
+            return tuple(out)
+
+        return truss_mod.TrussSpec(
+            n_bays=self.n_bays, bay_length_m=self.bay_length_m, height_m=self.height_m,
+            pattern=self.pattern, ea_n=self.ea_n, bar_density_kg_m=self.bar_density_kg_m,
+            node_mass_kg=self.node_mass_kg, fixed_nodes=self.fixed_nodes,
+            actuators=split("actuators", self.actuators), extra_sensors=split("extra_sensors", self.extra_sensors))
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """MuJoCo settings and damping.
+
+    ``zeta``: modal damping ratio of every flexible mode (paper: 0.1 %).
+    ``timestep_s``: physics step; RK4 at 1e-4 s keeps the top-mode frequency error ~1e-5.
+    """
+
+    zeta: float = 0.001
+    timestep_s: float = 1e-4
+    integrator: str = "RK4"
+
+
+@dataclass(frozen=True)
+class ImpulseConfig:
+    """Impulse tests: unit-sample ZOH force pulse of 1 N over one sample period on each input."""
+
+    sample_rate_hz: float = 1000.0
+    duration_s: float = 10.0
+    noise_rms_fraction: float = 0.05
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """ERA / CBSI settings. ``order``: realization order (first-order states; paper: 70)."""
+
+    order: int = 70
+    hankel_block_rows: int = 0  # 0: automatic
+    hankel_block_cols: int = 0  # 0: automatic
+    order_sweep_min: int = 40
+    order_sweep_max: int = 80
+    order_sweep_step: int = 2
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """ROM sizes, methods and the LQG rho sweep (Eqs. 30-35)."""
+
+    rom_sizes: tuple[int, ...] = (24, 12)
+    methods: tuple[str, ...] = ROM_METHODS
+    msm_equation: int = 28
+    feedback_sets: tuple[str, ...] = FEEDBACK_SETS
+    rho_min: float = 1e-4
+    rho_max: float = 1e3
+    n_rho: int = 41
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Time-domain closed loop in MuJoCo: cases as ``"<method>:<n_c>:<feedback>"``."""
+
+    cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")
+    rho: float = 1.0
+    controller_rate_hz: float = 1000.0
+    burn_in_s: float = 2.0
+    duration_s: float = 120.0
+    n_batches: int = 40
+    rerun: str = "save"
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole experiment. ``seed`` seeds every random draw (via ``numpy.random.SeedSequence``)."""
+
+    seed: int = 20261213
+    stages: tuple[str, ...] = ("plant", "impulse", "identify", "control", "closed_loop")
+    truss: TrussConfig = field(default_factory=TrussConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    impulse: ImpulseConfig = field(default_factory=ImpulseConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+
+
+STAGES = Config().stages
+
+
+def _check_type(key: str, value: object, tp: object) -> object:
+    """Coerce ``value`` to annotation ``tp`` or raise ConfigError naming ``key``."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (elem, _) = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key} = {value!r}: must be a list")
+        return tuple(_check_type(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} = {value!r}: must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r}: must be finite")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} = {value!r}: must be an integer")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r}: must be a string")
+        return value
+    raise TypeError(f"unsupported config type {tp} for {key}")  # programming error
+
+
+def _build(cls: type, data: dict, prefix: str) -> object:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = f"[{prefix.rstrip('.')}]" if prefix else "top level"
+        raise ConfigError(f"unknown key {prefix + unknown[0]!r} in {where}; valid keys: {', '.join(sorted(names))}")
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{prefix}{name} must be a table [{prefix}{name}]")
+            kwargs[name] = _build(tp, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _check_type(f"{prefix}{name}", value, tp)
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict) -> Config:
+    """Build and validate a Config from a (TOML-shaped) dict; missing keys take defaults."""
+    cfg = _build(Config, data, "")
+    validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a TOML config file (``None``: the built-in default experiment)."""
+    if path is None:
+        return config_from_dict({})
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
+    return config_from_dict(data)
+
+
+def _positive(key: str, v: float) -> None:
+    if not v > 0:
+        raise ConfigError(f"{key} = {v!r}: must be > 0")
+
+
+def integer_ratio(key: str, numerator_s: float, denominator_s: float) -> int:
+    """n = numerator/denominator, which must be a positive integer (to 1e-9 relative)."""
+    n = round(numerator_s / denominator_s)
+    if n < 1 or abs(n * denominator_s - numerator_s) > 1e-9 * numerator_s:
+        raise ConfigError(f"{key}: the physics step {denominator_s:g} s must divide the period {numerator_s:g} s "
+                          f"an integer number of times (ratio is {numerator_s / denominator_s:.6g})")
+    return n
+
+
+def validate(cfg: Config) -> None:
+    """Check every value that can be checked before work starts; raise ConfigError."""
+    if cfg.seed < 0:
+        raise ConfigError(f"seed = {cfg.seed}: must be >= 0")
+    for s in cfg.stages:
+        if s not in STAGES:
+            raise ConfigError(f"stages: {s!r} is not a stage; valid stages, in order: {', '.join(STAGES)}")
+    if list(cfg.stages) != list(STAGES[: len(cfg.stages)]) or not cfg.stages:
+        raise ConfigError(f"stages = {list(cfg.stages)}: must be a non-empty prefix of {list(STAGES)} "
+                          "(each stage needs the ones before it)")
+    try:
+        spec = cfg.truss.spec()
+        t = truss_mod.build_truss(spec)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    ph = cfg.physics
+    if not 0 <= ph.zeta < 1:
+        raise ConfigError(f"physics.zeta = {ph.zeta}: must be in [0, 1)")
+    _positive("physics.timestep_s", ph.timestep_s)
+    from harness.plant import INTEGRATORS  # noqa: PLC0415  (mujoco import only when validating)
+    if ph.integrator not in INTEGRATORS:
+        raise ConfigError(f"physics.integrator = {ph.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
+    imp = cfg.impulse
+    _positive("impulse.sample_rate_hz", imp.sample_rate_hz)
+    _positive("impulse.duration_s", imp.duration_s)
+    if imp.noise_rms_fraction < 0:
+        raise ConfigError(f"impulse.noise_rms_fraction = {imp.noise_rms_fraction}: must be >= 0 (0.05 is 5 % rms)")
+    omega, _ = truss_mod.normal_modes(t.M, t.K)
+    f_max = float(omega.max() / (2 * np.pi))
+    if imp.sample_rate_hz <= 2 * f_max:
+        raise ConfigError(f"impulse.sample_rate_hz = {imp.sample_rate_hz:g}: must exceed twice the highest natural "
+                          f"frequency ({f_max:.1f} Hz), i.e. > {2 * f_max:.1f} Hz")
+    if omega.max() * ph.timestep_s > 1.0:
+        raise ConfigError(f"physics.timestep_s = {ph.timestep_s:g}: too large for the top mode ({f_max:.1f} Hz); "
+                          f"need omega_max * h <= 1, i.e. h <= {1 / omega.max():.3g} s")
+    integer_ratio("impulse.sample_rate_hz", 1.0 / imp.sample_rate_hz, ph.timestep_s)
+    n_t = imp.duration_s * imp.sample_rate_hz
+    if n_t < 200:
+        raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
+    idc = cfg.identification
+    n_modes = t.n_dof
+    if not (2 <= idc.order <= 2 * n_modes + 20) or idc.order % 2:
+        raise ConfigError(f"identification.order = {idc.order}: must be an even number in [2, {2 * n_modes + 20}]")
+    if idc.hankel_block_rows < 0 or idc.hankel_block_cols < 0:
+        raise ConfigError("identification.hankel_block_rows/cols must be >= 0 (0: automatic)")
+    if not (2 <= idc.order_sweep_min <= idc.order_sweep_max) or idc.order_sweep_step < 2 or idc.order_sweep_step % 2:
+        raise ConfigError("identification.order_sweep_min/max/step: need 2 <= min <= max and an even step >= 2")
+    ctl = cfg.control
+    n_u = len(cfg.truss.actuators)
+    for n_c in ctl.rom_sizes:
+        if n_c % 2 or n_c < 2 * n_u + 2 or n_c > idc.order:
+            raise ConfigError(f"control.rom_sizes: {n_c} must be even, >= {2 * n_u + 2} (the {n_u} actuator DOF plus "
+                              f"one residual mode, Eq. 24) and <= identification.order = {idc.order}")
+    for mth in ctl.methods:
+        if mth not in ROM_METHODS:
+            raise ConfigError(f"control.methods: {mth!r} is not a method; valid: {', '.join(ROM_METHODS)}")
+    if ctl.msm_equation not in (27, 28):
+        raise ConfigError(f"control.msm_equation = {ctl.msm_equation}: must be 27 or 28")
+    for fb in ctl.feedback_sets:
+        if fb not in FEEDBACK_SETS:
+            raise ConfigError(f"control.feedback_sets: {fb!r} is not valid; valid: {', '.join(FEEDBACK_SETS)}")
+    if not 0 < ctl.rho_min < ctl.rho_max:
+        raise ConfigError(f"control.rho_min/rho_max = {ctl.rho_min:g}/{ctl.rho_max:g}: need 0 < rho_min < rho_max")
+    if ctl.n_rho < 2:
+        raise ConfigError(f"control.n_rho = {ctl.n_rho}: need >= 2")
+    cl = cfg.closed_loop
+    for case in cl.cases:
+        parse_case(case, rom_sizes=None)
+    _positive("closed_loop.rho", cl.rho)
+    _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
+    integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
+    if cl.burn_in_s < 0:
+        raise ConfigError(f"closed_loop.burn_in_s = {cl.burn_in_s}: must be >= 0")
+    _positive("closed_loop.duration_s", cl.duration_s)
+    if cl.n_batches < 2:
+        raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
+    if cl.rerun not in ("none", "save", "spawn", "serve"):
+        raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of none, save, spawn, serve")
+
+
+def parse_case(case: str, *, rom_sizes: tuple[int, ...] | None) -> tuple[str, int, str]:
+    """Parse ``"<method>:<n_c>:<feedback>"`` into (method, n_c, feedback)."""
+    parts = case.split(":")
+    if len(parts) != 3:
+        raise ConfigError(f"closed-loop case {case!r}: write <method>:<n_c>:<feedback>, e.g. 'MOMS:24:collocated'")
+    method, n_c_s, fb = parts
+    if method not in ROM_METHODS + ("full",):
+        raise ConfigError(f"closed-loop case {case!r}: method {method!r} must be one of {', '.join(ROM_METHODS)}, full")
+    try:
+        n_c = int(n_c_s)
+    except ValueError:
+        raise ConfigError(f"closed-loop case {case!r}: N_C {n_c_s!r} must be an integer") from None
+    if n_c < 2 or n_c % 2:
+        raise ConfigError(f"closed-loop case {case!r}: N_C = {n_c} must be even and >= 2")
+    if fb not in FEEDBACK_SETS:
+        raise ConfigError(f"closed-loop case {case!r}: feedback {fb!r} must be one of {', '.join(FEEDBACK_SETS)}")
+    return method, n_c, fb
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def to_toml(cfg: Config) -> str:
+    """The fully resolved configuration as TOML (round-trips through ``config_from_dict``)."""
+    top, tables = [], []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            tables.append(f"\n[{f.name}]")
+            tables += [f"{g.name} = {_toml_value(getattr(v, g.name))}" for g in dataclasses.fields(v)]
+        else:
+            top.append(f"{f.name} = {_toml_value(v)}")
+    return "# moms-harness resolved configuration (every default written out)\n" + "\n".join(top + tables) + "\n"
+
+
+def rng_for(cfg: Config, stream: str) -> np.random.Generator:
+    """Independent Generator per named stream, all derived from ``cfg.seed``.
+
+    Streams are keyed by name (not by call order), so adding a stage never
+    changes the draws of another.
+    """
+    key = [int.from_bytes(stream.encode(), "little") % (2**63)]
+    return np.random.default_rng(np.random.SeedSequence([cfg.seed, *key]))
+
+

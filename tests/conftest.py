@@ -1,0 +1,42 @@
+"""Shared fixtures. Fixtures that need MuJoCo import it lazily so ``moms`` tests run without it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+
+ZETA = 1e-3
+
+
+@pytest.fixture(scope="session")
+def truss():
+    return build_truss(TrussSpec())
+
+
+@pytest.fixture(scope="session")
+def plant(truss):
+    from harness.plant import load_plant
+    from harness.truss import to_mjcf
+
+    return load_plant(to_mjcf(truss), truss, zeta=ZETA, timestep_s=1e-4)
+
+
+@pytest.fixture(scope="session")
+def truth(plant):
+    from harness.plant import linearize
+
+    return linearize(plant)
+
+
+def hand_state_space(t, zeta: float = ZETA):
+    """Continuous (A, B, C) of the hand-assembled truss with modal damping (no MuJoCo)."""
+    omega, phi = normal_modes(t.M, t.K)
+    D = modal_damping_matrix(t.M, phi, omega, np.full(len(omega), zeta))
+    n = t.n_dof
+    minv = np.linalg.inv(t.M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-minv @ t.K, -minv @ D]])
+    B = np.vstack([np.zeros_like(t.B_force), minv @ t.B_force])
+    C = np.hstack([np.zeros_like(t.C_vel), t.C_vel])
+    return A, B, C

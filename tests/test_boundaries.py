@@ -1,0 +1,42 @@
+"""Architecture rules that the code must keep."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+FORBIDDEN = ("mujoco", "mcap", "mcap_protobuf", "rerun")
+
+
+def test_moms_never_imports_mujoco_mcap_or_rerun_statically():
+    for path in sorted((ROOT / "moms").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            for n in names:
+                assert n.split(".")[0] not in FORBIDDEN, f"{path.name} imports {n}"
+
+
+def test_importing_all_of_moms_loads_none_of_them():
+    mods = [f"moms.{p.stem}" for p in (ROOT / "moms").glob("*.py") if p.stem != "__init__"]
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in mods)
+            + f"bad = [m for m in sys.modules if m.split('.')[0] in {FORBIDDEN!r}]\nprint(bad)\n"
+            "sys.exit(1 if bad else 0)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_no_global_numpy_rng_anywhere():
+    for pkg in ("moms", "harness"):
+        for path in (ROOT / pkg).glob("*.py"):
+            text = path.read_text()
+            for bad in ("np.random.seed(", "np.random.rand(", "np.random.randn(", "np.random.normal(",
+                        "np.random.uniform(", "np.random.random("):
+                assert bad not in text, f"{path.name} uses the global RNG ({bad})"
