@@ -117,6 +117,8 @@ def _sym(a: np.ndarray) -> np.ndarray:
 
 
 def _checked_inverse(a: np.ndarray, what: str) -> np.ndarray:
+    if a.size == 0:
+        return a.copy()
     cond = np.linalg.cond(a)
     if not np.isfinite(cond) or cond > MAX_CONDITION:
         raise ValueError(
@@ -151,6 +153,16 @@ def constraint_coordinates(phi_m: np.ndarray, omega_rad_s: np.ndarray, *,
     Kbar phi_mf Omega_f^-2 phi_mf^T Kbar + Kbar_f phi_mr X^-2 phi_mr^T Kbar_f
     (phi_mr^T Mbar phi_mr = I). With m = n_r, Kbar is identically zero.
 
+    The subtraction in Eq. (15) cancels badly when Kbar_f is much larger than Kbar,
+    so the same matrices are computed from the identity (G SPD, V an orthonormal
+    basis of null(phi_mr^T), G_f = Kbar_f^-1 the flexible flexibility)
+
+        G^-1 - G^-1 F (F^T G^-1 F)^-1 F^T G^-1 = V (V^T G V)^-1 V^T,   F = phi_mr,
+
+    i.e. Kbar = V (V^T G_f V)^-1 V^T, and the rigid rows of Psi_c as the exact
+    solution Z of phi_mr Z = I - G_f Kbar. This needs only m - n_r flexible modes
+    (guaranteed by N >= m), never forms Kbar_f, and reduces to Eq. (13) when n_r = 0 (V = I).
+
     Parameters
     ----------
     phi_m : (m, N) mass-normalized mode shapes at q_m, 1/sqrt(kg).
@@ -160,7 +172,7 @@ def constraint_coordinates(phi_m: np.ndarray, omega_rad_s: np.ndarray, *,
     Returns
     -------
     Kbar : (m, m), N/m.
-    Psi_c : (N, m), sqrt(kg)/m-free modal participation of unit q_m displacements.
+    Psi_c : (N, m), modal coordinates of unit q_m displacements (sqrt(kg) per m).
     n_rigid : number of rigid-body modes found.
     """
     omega = np.asarray(omega_rad_s, dtype=float)
@@ -173,18 +185,20 @@ def constraint_coordinates(phi_m: np.ndarray, omega_rad_s: np.ndarray, *,
     flex = ~rigid
     phi_f = phi_m[:, flex]
     inv_lam_f = 1.0 / omega[flex] ** 2
-    kbar_f = _checked_inverse((phi_f * inv_lam_f) @ phi_f.T,
-                              "flexibility phi_m Omega^-1 phi_m^T (Eq. 13)")  # Eq. (13)
+    g_f = _sym((phi_f * inv_lam_f) @ phi_f.T)  # flexible flexibility G_f = Kbar_f^-1 (Eq. 13)
     psi_c = np.zeros((omega.size, m))
     if n_rigid == 0:
-        kbar = kbar_f
+        kbar = _checked_inverse(g_f, "flexibility phi_m Omega^-1 phi_m^T (Eq. 13)")  # Eq. (13)
     else:
         phi_r = phi_m[:, rigid]
-        x_inv = _checked_inverse(phi_r.T @ kbar_f @ phi_r,
-                                 "rigid-body matrix X = phi_mr^T Kbar_f phi_mr (Eq. 15)")
-        kr = kbar_f @ phi_r
-        kbar = _sym(kbar_f - kr @ x_inv @ kr.T)  # Eq. (15)
-        psi_c[rigid] = x_inv @ kr.T
+        q, r = np.linalg.qr(phi_r, mode="complete")
+        if np.linalg.cond(r[:n_rigid]) > MAX_CONDITION:
+            raise ValueError(f"rigid-body shapes at q_m phi_mr ({m}x{n_rigid}) have condition number "
+                             f"{np.linalg.cond(r[:n_rigid]):.3g} > {MAX_CONDITION:.0e}: q_m must restrain "
+                             "every rigid-body motion")
+        v = q[:, n_rigid:]  # orthonormal basis of null(phi_mr^T)
+        kbar = _sym(v @ _checked_inverse(v.T @ g_f @ v, "projected flexibility V^T G_f V (Eq. 15)") @ v.T)  # Eq. (15)
+        psi_c[rigid] = np.linalg.lstsq(phi_r, np.eye(m) - g_f @ kbar, rcond=None)[0]  # Eq. (15): X^-1 phi_r^T Kbar_f
     psi_c[flex] = inv_lam_f[:, None] * (phi_f.T @ kbar)
     return kbar, psi_c, n_rigid
 

@@ -1,0 +1,177 @@
+"""A discrete-time ROM controller against the MuJoCo truss, with process and sensor noise.
+
+Timing, per controller tick k (period T_c, an integer multiple n_sub of the physics step h):
+
+1. ``mj_forward``; the sensors give the exact velocities at t_k = k T_c
+   (``sensordata`` after ``mj_step`` would lag one physics step).
+2. Measurement z_k = (feedback rows of the sensors) + v_k, v_k ~ N(0, V / T_c).
+3. Controller: u_k = C_k x_k + D_k z_k, then x_{k+1} = A_k x_k + B_k z_k.
+   With D_k != 0 the control uses the measurement of the same tick (no
+   computational delay); the controller design decides (``moms.lqg``).
+4. Actuator force over [t_k, t_k + T_c): u_k + w_k (zero-order hold), with the
+   process disturbance w_k ~ N(0, W / T_c) entering at the actuators (H = B).
+5. ``mj_step`` n_sub times with the modal damping callback.
+
+The sampled white noise has the variance intensity / T_c, so that its
+integrated effect over a period matches continuous white noise of intensity
+W (resp. V) (Eq. 35), the standard sampled-data model.
+
+Every block of ``block_ticks`` ticks is handed to ``on_block`` (MCAP, Rerun),
+so memory stays bounded for long runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from harness.config import integer_ratio
+from harness.plant import Plant, modal_damping
+
+#: Ticks per recorded block (0.1 s at 1 kHz).
+DEFAULT_BLOCK_TICKS = 100
+
+
+@dataclass(frozen=True, eq=False)
+class DiscreteController:
+    """x_{k+1} = a x_k + b z_k,  u_k = c x_k + d z_k  at period ``dt_s``.
+
+    Attributes
+    ----------
+    a : (n_c, n_c); b : (n_c, n_z); c : (n_u, n_c); d : (n_u, n_z).
+    dt_s : controller period, s.
+    feedback_rows : (n_z,) sensor indices forming z.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    dt_s: float
+    feedback_rows: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class LoopBlock:
+    """One block of closed-loop samples at the controller ticks (time first).
+
+    t_s (n,), u (n, n_u) control force N, w (n, n_u) process disturbance N,
+    v (n, n_z) sensor noise m/s, z (n, n_z) measurements m/s, y (n, n_y) all
+    velocity sensors (noise-free) m/s, xhat (n, n_c) controller state,
+    q (n, n_dof) nodal displacements m. ``burn_in`` is True while t < burn-in.
+    """
+
+    t_s: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    v: np.ndarray
+    z: np.ndarray
+    y: np.ndarray
+    xhat: np.ndarray
+    q: np.ndarray
+    burn_in: bool
+
+
+class NoiseSource:
+    """Sampled white noise for the loop, drawn block by block from one Generator.
+
+    w_k ~ N(0, W / T_c) (n_u,), v_k ~ N(0, V / T_c) (n_z,). The draw order is
+    fixed (per block: all w, then all v), so a linear reference simulation fed
+    by an identical ``NoiseSource`` sees the same sequences.
+    """
+
+    def __init__(self, *, W: np.ndarray, V: np.ndarray, dt_s: float, rng: np.random.Generator):
+        self._lw = np.linalg.cholesky(np.atleast_2d(W) / dt_s)
+        self._lv = np.linalg.cholesky(np.atleast_2d(V) / dt_s)
+        self._rng = rng
+
+    def draw(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        w = self._rng.standard_normal((n, self._lw.shape[0])) @ self._lw.T
+        v = self._rng.standard_normal((n, self._lv.shape[0])) @ self._lv.T
+        return w, v
+
+
+def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *, n_ticks: int,
+             burn_in_ticks: int = 0, block_ticks: int = DEFAULT_BLOCK_TICKS,
+             on_block: Callable[[LoopBlock], None] | None = None,
+             progress: Callable[[int, int], None] | None = None) -> int:
+    """Run the MuJoCo closed loop from rest for ``burn_in_ticks + n_ticks`` ticks.
+
+    Returns the number of ticks completed (equal to the request unless
+    interrupted, in which case KeyboardInterrupt propagates after the partial
+    block has been handed to ``on_block``).
+    """
+    m = plant.model
+    d = mujoco.MjData(m)
+    n_sub = integer_ratio("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
+    rows = np.asarray(controller.feedback_rows)
+    sens = plant.sensor_adr
+    act = plant.actuator_ids
+    ak, bk, ck, dk = controller.a, controller.b, controller.c, controller.d
+    x = np.zeros(ak.shape[0])
+    total = burn_in_ticks + n_ticks
+    done = 0
+    with modal_damping(plant):
+        while done < total:
+            n = min(block_ticks, total - done, burn_in_ticks - done if done < burn_in_ticks else total - done)
+            w, v = noise.draw(n)
+            t = (done + np.arange(n)) * controller.dt_s
+            u = np.empty((n, ck.shape[0]))
+            z = np.empty((n, len(rows)))
+            y = np.empty((n, len(sens)))
+            xs = np.empty((n, ak.shape[0]))
+            q = np.empty((n, m.nq))
+            k = 0
+            try:
+                for k in range(n):
+                    mujoco.mj_forward(m, d)
+                    y[k] = d.sensordata[sens]
+                    q[k] = d.qpos
+                    z[k] = y[k, rows] + v[k]
+                    xs[k] = x
+                    u[k] = ck @ x + dk @ z[k]
+                    x = ak @ x + bk @ z[k]
+                    d.ctrl[act] = u[k] + w[k]
+                    mujoco.mj_step(m, d, nstep=n_sub)
+                k = n
+            finally:
+                if k < n and on_block is not None and k > 0:  # interrupted mid-block: keep what was simulated
+                    on_block(LoopBlock(t[:k], u[:k], w[:k], v[:k], z[:k], y[:k], xs[:k], q[:k],
+                                       burn_in=done < burn_in_ticks))
+            if on_block is not None:
+                on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
+            done += n
+            if progress is not None:
+                progress(done, total)
+    return done
+
+
+def simulate_linear(a_d: np.ndarray, b_d: np.ndarray, c_y: np.ndarray, controller: DiscreteController,
+                    noise: NoiseSource, *, n_ticks: int, block_ticks: int = DEFAULT_BLOCK_TICKS
+                    ) -> dict[str, np.ndarray]:
+    """Reference: the same loop on the ZOH-discretized truth (x_{k+1} = a_d x_k + b_d (u_k + w_k), y_k = c_y x_k).
+
+    Draws noise in the same block order as ``simulate``, so with an identically
+    seeded ``NoiseSource`` both loops see the same w and v. Returns arrays (time first).
+    """
+    rows = np.asarray(controller.feedback_rows)
+    x = np.zeros(a_d.shape[0])
+    xc = np.zeros(controller.a.shape[0])
+    out = {k: [] for k in ("u", "y", "z", "w", "v")}
+    done = 0
+    while done < n_ticks:
+        n = min(block_ticks, n_ticks - done)
+        w, v = noise.draw(n)
+        for k in range(n):
+            y = c_y @ x
+            z = y[rows] + v[k]
+            u = controller.c @ xc + controller.d @ z
+            xc = controller.a @ xc + controller.b @ z
+            x = a_d @ x + b_d @ (u + w[k])
+            for key, val in (("u", u), ("y", y), ("z", z), ("w", w[k]), ("v", v[k])):
+                out[key].append(val)
+        done += n
+    return {k: np.array(v) for k, v in out.items()}

@@ -1,0 +1,499 @@
+"""Reduced-order models (ROMs) of an identified structure, and the seed's Tables 1-2.
+
+ROM builders (all continuous, velocity outputs of every sensor, D = 0):
+
+* ``moms_rom``: keep q_m and the residual coordinates with the largest effective
+  interface mass (Sec. IV.B, Eqs. 21-25).
+* ``modal_truncation`` / ``mt_msv_rom`` / ``mt_msm_rom``: keep the top-ranked normal
+  modes of eta'' + Xi eta' + Omega eta = phi_u^T u, y = phi_s eta' (Sec. V.B).
+* ``balanced_rom``: square-root balanced truncation of the full identified
+  normal-mode model (python-control ``balred``, SLICOT AB09AD).
+
+Static completeness (Eq. 29) and Tables 1-2 are built from these; the table
+*text* (Markdown, CSV) is produced by pure functions, no file I/O.
+
+References
+----------
+The seed paper, Secs. IV-V.B, Eqs. (21)-(29), Tables 1 and 2; Moore, "Principal
+component analysis in linear systems", IEEE TAC 26(1), 1981 (balanced truncation).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import warnings
+from dataclasses import dataclass, fields
+from typing import ClassVar, Sequence
+
+import control
+import numpy as np
+
+from moms.mass_stiffness import MomsModel, build_moms
+from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
+from moms.types import NormalModes, StateSpace
+
+#: Method labels, as in the seed's Table 2.
+METHOD_FULL = "Full order"
+METHOD_MOMS = "MOMS"
+METHOD_MT_MSV = "MT-MSV"
+METHOD_BR = "Balanced Reduction"
+METHOD_MT_MSM = "MT-MSM"
+#: ROM orders of the seed's Table 2 (large and small ROM), first-order states.
+TABLE2_ORDERS = (24, 12)
+#: Largest ROM order of the seed's Table 1, first-order states (15 second-order DOF).
+TABLE1_N_C = 30
+#: Decimals printed in the Markdown tables (the seed prints 4).
+TABLE_DIGITS = 4
+#: Text for "not applicable" cells (Table 1: MOMS rows of the physical DOF).
+NOT_APPLICABLE = "N/A"
+
+
+@dataclass(frozen=True, eq=False)
+class ReducedModel:
+    """A reduced-order model and how it was chosen.
+
+    Attributes
+    ----------
+    method : one of the ``METHOD_*`` labels.
+    n_c : requested order N_C (first-order states). ``system.n_states == n_c`` except
+        for ``moms_rom(..., n_z > 0)`` (Eq. 25), which has n_c + 2 n_z states of which
+        n_c are estimated.
+    system : continuous ``StateSpace``; inputs are the actuator forces (N), outputs the
+        velocities of all sensors (m/s), D = 0.
+    retained : (k,) int, retained candidates, ascending: residual-coordinate indices
+        (MOMS), normal-mode indices (MT-*, full), balanced-state indices (BR).
+    measure : (k,) the ranking measure of each retained candidate, normalized to a
+        maximum of 1 over all candidates (BR: Hankel singular values, normalized).
+    ranking : the full ``Ranking`` the selection came from.
+    """
+
+    method: str
+    n_c: int
+    system: StateSpace
+    retained: np.ndarray
+    measure: np.ndarray
+    ranking: Ranking
+
+
+@dataclass(frozen=True, eq=False)
+class StaticCompleteness:
+    """Zero-frequency receptance of a ROM against the truth (Eq. 29).
+
+    Attributes
+    ----------
+    H_rom, H_true : (n_y, n_u) displacement receptances H_d(0), m/N.
+    percent_norm_difference : 100 | ||H_rom|| - ||H_true|| | / ||H_true|| (spectral norm;
+        the seed's "percentage difference in the norm").
+    percent_error_norm : 100 ||H_rom - H_true|| / ||H_true|| (spectral norm).
+    """
+
+    H_rom: np.ndarray
+    H_true: np.ndarray
+    percent_norm_difference: float
+    percent_error_norm: float
+
+
+def _check_order(n_c: int, n_max: int, what: str, *, n_min: int = 2) -> None:
+    if not isinstance(n_c, (int, np.integer)) or n_c % 2 or not n_min <= n_c <= n_max:
+        raise ValueError(f"n_c = {n_c!r}: must be an even integer in [{n_min}, {n_max}] for {what}")
+
+
+def second_order_state_space(*, M: np.ndarray, D: np.ndarray, K: np.ndarray, B: np.ndarray,
+                             C_vel: np.ndarray) -> StateSpace:
+    """State space of M q'' + D q' + K q = B u with velocity outputs y = C_vel q'.
+
+        x = [q; q'],  A = [[0, I], [-M^-1 K, -M^-1 D]],  B = [0; M^-1 B],  C = [0, C_vel]
+
+    Parameters
+    ----------
+    M, D, K : (n, n) mass (kg), damping (N s/m) and stiffness (N/m).
+    B : (n, n_u) force influence; C_vel : (n_y, n) velocity output matrix.
+
+    Returns
+    -------
+    StateSpace with 2n states, D = 0.
+    """
+    n = M.shape[0]
+    for name, a in (("D", D), ("K", K)):
+        if a.shape != (n, n):
+            raise ValueError(f"{name} has shape {a.shape}; must be ({n}, {n}) like M")
+    if B.shape[0] != n or C_vel.shape[1] != n:
+        raise ValueError(f"B {B.shape} and C_vel {C_vel.shape} must be ({n}, n_u) and (n_y, {n})")
+    minv = np.linalg.solve(M, np.hstack([K, D, B]))
+    a = np.block([[np.zeros((n, n)), np.eye(n)], [-minv[:, :n], -minv[:, n:2 * n]]])
+    b = np.vstack([np.zeros((n, B.shape[1])), minv[:, 2 * n:]])
+    c = np.hstack([np.zeros((C_vel.shape[0], n)), C_vel])
+    return StateSpace(a=a, b=b, c=c, d=np.zeros((C_vel.shape[0], B.shape[1])))
+
+
+def truth_state_space(M: np.ndarray, K: np.ndarray, D: np.ndarray, B: np.ndarray,
+                      C_vel: np.ndarray) -> StateSpace:
+    """Full-order truth model from physical (M, K, D, B, C_vel); see ``second_order_state_space``."""
+    return second_order_state_space(M=M, D=D, K=K, B=B, C_vel=C_vel)
+
+
+def normal_mode_state_space(modes: NormalModes, *, mode_indices: Sequence[int] | np.ndarray | None = None
+                            ) -> StateSpace:
+    """State space of (a subset of) the normal-mode model.
+
+        eta'' + Xi eta' + Omega eta = phi_u^T u,   y = phi_s eta'
+        x = [eta; eta'],  A = [[0, I], [-Omega, -Xi]],  B = [0; phi_u^T],  C = [0, phi_s]
+
+    Parameters
+    ----------
+    modes : ``NormalModes`` (N modes).
+    mode_indices : modes to keep (default all), in the state order wanted.
+
+    Returns
+    -------
+    StateSpace with 2 len(mode_indices) states, D = 0.
+    """
+    idx = np.arange(modes.n_modes) if mode_indices is None else np.asarray(mode_indices, dtype=int)
+    if idx.size and (idx.min() < 0 or idx.max() >= modes.n_modes):
+        raise ValueError(f"mode_indices must be in [0, {modes.n_modes - 1}]; got {idx.tolist()}")
+    k = idx.size
+    lam = np.asarray(modes.omega_rad_s, dtype=float)[idx] ** 2
+    xi = np.asarray(modes.Xi, dtype=float)[np.ix_(idx, idx)]
+    a = np.block([[np.zeros((k, k)), np.eye(k)], [-np.diag(lam), -xi]])
+    b = np.vstack([np.zeros((k, modes.phi_inputs.shape[0])), modes.phi_inputs[:, idx].T])
+    c = np.hstack([np.zeros((modes.phi_sensors.shape[0], k)), modes.phi_sensors[:, idx]])
+    return StateSpace(a=a, b=b, c=c, d=np.zeros((c.shape[0], b.shape[1])))
+
+
+def full_order_model(modes: NormalModes) -> ReducedModel:
+    """The full identified normal-mode model (all N modes, 2N states)."""
+    n = modes.n_modes
+    ranking = rank_by("all identified modes", np.ones(n))
+    return ReducedModel(method=METHOD_FULL, n_c=2 * n, system=normal_mode_state_space(modes),
+                        retained=np.arange(n), measure=np.ones(n), ranking=ranking)
+
+
+def moms_rom(moms: MomsModel, n_c: int, *, n_z: int = 0) -> ReducedModel:
+    """MOMS ROM: q_m plus the n_r residual coordinates of largest effective interface mass.
+
+    n_r = N_C/2 - n_u (Eq. 24), or N_C/2 - n_u + n_z (Eq. 25) when n_z of the q_m are
+    measured and not estimated (the returned model then has N_C + 2 n_z states). With
+    retained partitions M_R, D_R, K_R of Mhat, Dhat, Khat and C_R of C_s,
+
+        A_R = [[0, I], [-M_R^-1 K_R, -M_R^-1 D_R]],  B_R = [0; M_R^-1 [I; 0]],  C_R = [0, C_R]
+
+    Parameters
+    ----------
+    moms : ``MomsModel`` (m = n_u retained DOF, N - m residual coordinates).
+    n_c : ROM order N_C, even, in [2 n_u, 2 (N - n_z)].
+    n_z : measured q_m DOF not estimated (Eq. 25), in [0, n_u]; 0 (Eq. 24) by default.
+
+    Returns
+    -------
+    ReducedModel (method ``"MOMS"``); ``retained`` are residual-coordinate indices.
+    """
+    m, n_res = moms.n_retained, moms.n_residual
+    if not isinstance(n_z, (int, np.integer)) or not 0 <= n_z <= m:
+        raise ValueError(f"n_z = {n_z!r}: must be an integer in [0, {m}] (number of measured q_m DOF)")
+    _check_order(n_c, 2 * (m + n_res - n_z), "a MOMS ROM", n_min=max(2, 2 * (m - n_z)))
+    n_r = n_c // 2 - m + n_z  # Eq. (24) / (25)
+    ranking = effective_interface_mass(moms.Mc)
+    res = np.sort(ranking.top(n_r))
+    idx = np.concatenate([np.arange(m), m + res])
+    sel = np.ix_(idx, idx)
+    sys = second_order_state_space(M=moms.Mhat[sel], D=moms.Dhat[sel], K=moms.Khat[sel],
+                                   B=moms.B_hat[idx], C_vel=moms.C_s[:, idx])
+    return ReducedModel(method=METHOD_MOMS, n_c=int(n_c), system=sys, retained=res,
+                        measure=ranking.normalized[res], ranking=ranking)
+
+
+def modal_truncation(modes: NormalModes, n_c: int, *, ranking: Ranking, method: str) -> ReducedModel:
+    """Modal truncation: keep the N_C/2 top-ranked normal modes.
+
+    Parameters
+    ----------
+    modes : ``NormalModes`` (N modes).
+    n_c : ROM order N_C, even, in [2, 2N].
+    ranking : ``Ranking`` over the N modes.
+    method : label stored in the result.
+
+    Returns
+    -------
+    ReducedModel; ``retained`` are mode indices, ascending (the state order).
+    """
+    if ranking.measure.shape != (modes.n_modes,):
+        raise ValueError(f"ranking has {ranking.measure.size} candidates; must have N = {modes.n_modes}")
+    _check_order(n_c, 2 * modes.n_modes, "modal truncation")
+    keep = np.sort(ranking.top(n_c // 2))
+    return ReducedModel(method=method, n_c=int(n_c), system=normal_mode_state_space(modes, mode_indices=keep),
+                        retained=keep, measure=ranking.normalized[keep], ranking=ranking)
+
+
+def mt_msv_rom(modes: NormalModes, n_c: int, *, msv: np.ndarray) -> ReducedModel:
+    """Modal truncation with modes ranked by modal singular value (MT-MSV).
+
+    Parameters
+    ----------
+    msv : (N,) modal singular values of the identified modes (from the ERA).
+    """
+    msv = np.asarray(msv, dtype=float)
+    if msv.shape != (modes.n_modes,):
+        raise ValueError(f"msv has shape {msv.shape}; must be ({modes.n_modes},), one per mode")
+    return modal_truncation(modes, n_c, ranking=msv_ranking(msv), method=METHOD_MT_MSV)
+
+
+def mt_msm_rom(modes: NormalModes, n_c: int, *, equation: int = 28) -> ReducedModel:
+    """Modal truncation with modes ranked by mode shape magnitude, Eq. (28) (default) or (27)."""
+    ranking = mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=equation)
+    return modal_truncation(modes, n_c, ranking=ranking, method=METHOD_MT_MSM)
+
+
+def balanced_rom(modes: NormalModes, n_c: int) -> ReducedModel:
+    """Balanced truncation of the full identified normal-mode model to exactly N_C states.
+
+    Uses ``control.balred(sys, n_c, method='truncate')`` (square-root balanced
+    truncation, SLICOT AB09AD); the Hankel singular values come from
+    ``control.hankel_singular_values``. The error bound is
+    ||G - G_r||_inf <= 2 sum_{i > N_C} sigma_i.
+
+    Parameters
+    ----------
+    modes : ``NormalModes``; the normal-mode model must be asymptotically stable.
+    n_c : ROM order N_C, even, in [2, 2N] and at most the minimal order that SLICOT
+        finds at its default tolerance.
+
+    Returns
+    -------
+    ReducedModel (method ``"Balanced Reduction"``); ``retained`` = arange(N_C) and
+    ``measure`` the normalized Hankel singular values of the kept balanced states.
+
+    Raises
+    ------
+    ValueError : unstable model, or balred returned fewer than N_C states.
+    """
+    full = normal_mode_state_space(modes)
+    _check_order(n_c, full.n_states, "balanced truncation")
+    eig = np.linalg.eigvals(full.a)
+    if np.any(eig.real >= 0):
+        raise ValueError(f"balanced truncation needs a stable model; max Re(eig) = {eig.real.max():.3g} >= 0 "
+                         "(remove or flip unstable identified modes first)")
+    sys = control.ss(full.a, full.b, full.c, full.d)
+    hsv = np.asarray(control.hankel_singular_values(sys), dtype=float)
+    with warnings.catch_warnings(record=True) as caught:
+        # SLICOT warns when N_C exceeds the minimal order; that case becomes the ValueError below.
+        warnings.simplefilter("always")
+        red = control.balred(sys, n_c, method="truncate")
+    if red.nstates != n_c:
+        notes = " ".join(" ".join(str(w.message).split()) for w in caught)
+        raise ValueError(f"n_c = {n_c}: balanced truncation returned {red.nstates} states (the model's minimal "
+                         f"order at SLICOT's tolerance); choose n_c in [2, {red.nstates}]. SLICOT: {notes}")
+    for w in caught:  # anything else SLICOT said is passed on
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    ranking = rank_by("Hankel singular value", hsv)
+    kept = np.arange(n_c)
+    system = StateSpace(a=np.asarray(red.A), b=np.asarray(red.B), c=np.asarray(red.C), d=np.asarray(red.D))
+    return ReducedModel(method=METHOD_BR, n_c=int(n_c), system=system, retained=kept,
+                        measure=ranking.normalized[kept], ranking=ranking)
+
+
+def build_roms(modes: NormalModes, n_c: int, *, msv: np.ndarray, moms: MomsModel | None = None,
+               msm_equation: int = 28) -> tuple[ReducedModel, ...]:
+    """The four ROMs of the seed at order N_C: MOMS, MT-MSV, balanced, MT-MSM (Table 2 order).
+
+    Parameters
+    ----------
+    modes : identified ``NormalModes``; msv : (N,) modal singular values.
+    moms : ``MomsModel`` of ``modes`` (built here if ``None``).
+    msm_equation : 27 or 28 for MT-MSM.
+    """
+    moms = build_moms(modes) if moms is None else moms
+    return (moms_rom(moms, n_c), mt_msv_rom(modes, n_c, msv=msv), balanced_rom(modes, n_c),
+            mt_msm_rom(modes, n_c, equation=msm_equation))
+
+
+def static_receptance(sys: StateSpace) -> np.ndarray:
+    """Zero-frequency displacement receptance of a velocity-output model (Eq. 29).
+
+    Eq. (29) is H_d(0) = -C_d A^-1 B for displacement outputs; with velocity outputs
+    y = C_v x the displacement is y/s, i.e. C_d = C_v A^-1, so H_d(0) = -C_v A^-2 B.
+
+    Parameters
+    ----------
+    sys : continuous ``StateSpace`` with nonsingular A (no rigid-body modes).
+
+    Returns
+    -------
+    (n_y, n_u) array, m/N.
+    """
+    if sys.dt_s is not None:
+        raise ValueError(f"static_receptance needs a continuous model; got dt_s = {sys.dt_s}")
+    x = np.linalg.solve(sys.a, sys.b)
+    return -sys.c @ np.linalg.solve(sys.a, x)  # Eq. (29) with C_d = C_v A^-1
+
+
+def static_completeness(rom: StateSpace, truth: StateSpace) -> StaticCompleteness:
+    """Error in static completeness of a ROM against the truth (Table 2, Eq. 29).
+
+    Parameters
+    ----------
+    rom, truth : continuous velocity-output models with the same inputs and outputs.
+
+    Returns
+    -------
+    StaticCompleteness (spectral norms, percent).
+    """
+    if (rom.n_outputs, rom.n_inputs) != (truth.n_outputs, truth.n_inputs):
+        raise ValueError(f"rom is {rom.n_outputs}x{rom.n_inputs} but truth is {truth.n_outputs}x{truth.n_inputs} "
+                         "(outputs x inputs); they must match")
+    h_r, h_t = static_receptance(rom), static_receptance(truth)
+    n_t = np.linalg.norm(h_t, 2)
+    if not n_t > 0:
+        raise ValueError("truth static receptance is zero; the static completeness error is undefined")
+    return StaticCompleteness(
+        H_rom=h_r, H_true=h_t,
+        percent_norm_difference=float(100.0 * abs(np.linalg.norm(h_r, 2) - n_t) / n_t),
+        percent_error_norm=float(100.0 * np.linalg.norm(h_r - h_t, 2) / n_t),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Table1Row:
+    """One row of Table 1 (ordered, max-normalized modal controllability measures).
+
+    Mode numbers are 1-based: residual coordinates by ascending residual frequency,
+    normal modes by ascending frequency. MOMS cells are ``None`` (N/A) for the rows of
+    the retained physical DOF.
+    """
+
+    rom_dof: int
+    moms_residual_mode: int | None
+    moms_measure: float | None
+    msv_mode: int
+    msv_measure: float
+    msm_mode: int
+    msm_measure: float
+
+    COLUMNS: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("rom_dof", "Second-order ROM DOF"),
+        ("moms_residual_mode", "MOMS residual mode"), ("moms_measure", "MOMS normalized measure"),
+        ("msv_mode", "MT-MSV normal mode"), ("msv_measure", "MT-MSV normalized measure"),
+        ("msm_mode", "MT-MSM normal mode"), ("msm_measure", "MT-MSM normalized measure"),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Table2Row:
+    """One row of Table 2 (error in ROM static completeness, percent)."""
+
+    model: str
+    n_c: int
+    percent_norm_difference: float
+    percent_error_norm: float
+
+    COLUMNS: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("model", "Model"), ("n_c", "N_c"),
+        ("percent_norm_difference", "Percent error (norm difference)"),
+        ("percent_error_norm", "Percent error (error norm)"),
+    )
+
+
+def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: int = TABLE1_N_C,
+                msm_equation: int = 28) -> tuple[Table1Row, ...]:
+    """Table 1: ordered normalized measures for MOMS, MT-MSV and MT-MSM up to N_C.
+
+    Row k (1..N_C/2) is the k-th second-order ROM DOF: for MOMS rows 1..n_u are the
+    physical DOF (N/A) and row n_u + j the j-th ranked residual coordinate by
+    effective interface mass (Eq. 23); for MT-MSV / MT-MSM the k-th ranked mode.
+
+    Parameters
+    ----------
+    moms : ``MomsModel`` of ``modes``; modes : ``NormalModes``.
+    msv : (N,) modal singular values.
+    n_c : largest ROM order, even, in [2 n_u, 2 N].
+    msm_equation : 27 or 28.
+    """
+    m = moms.n_retained
+    _check_order(n_c, 2 * modes.n_modes, "Table 1", n_min=2 * m)
+    k = n_c // 2
+    eim = effective_interface_mass(moms.Mc)
+    msv_r = msv_ranking(np.asarray(msv, dtype=float))
+    msm_r = mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=msm_equation)
+    if msv_r.measure.shape != (modes.n_modes,):
+        raise ValueError(f"msv has shape {msv_r.measure.shape}; must be ({modes.n_modes},)")
+    rows = []
+    for r in range(k):
+        res = int(eim.order[r - m]) if r >= m else None
+        rows.append(Table1Row(
+            rom_dof=r + 1,
+            moms_residual_mode=None if res is None else res + 1,
+            moms_measure=None if res is None else float(eim.normalized[res]),
+            msv_mode=int(msv_r.order[r]) + 1, msv_measure=float(msv_r.normalized[msv_r.order[r]]),
+            msm_mode=int(msm_r.order[r]) + 1, msm_measure=float(msm_r.normalized[msm_r.order[r]]),
+        ))
+    return tuple(rows)
+
+
+def table2_rows(modes: NormalModes, truth: StateSpace, *, msv: np.ndarray, moms: MomsModel | None = None,
+                orders: Sequence[int] = TABLE2_ORDERS, msm_equation: int = 28) -> tuple[Table2Row, ...]:
+    """Table 2: static completeness error of the full identified model and of each ROM.
+
+    Rows: full order (2N), then for each method (MOMS, MT-MSV, balanced, MT-MSM) one
+    row per order in ``orders``, as in the seed.
+
+    Parameters
+    ----------
+    modes : identified ``NormalModes``; truth : full-order truth ``StateSpace``.
+    msv : (N,) modal singular values; moms : ``MomsModel`` (built if ``None``).
+    orders : ROM orders N_C.
+    msm_equation : 27 or 28.
+    """
+    moms = build_moms(modes) if moms is None else moms
+    full = full_order_model(modes)
+    by_method: dict[str, list[Table2Row]] = {}
+    for n_c in orders:
+        for rom in build_roms(modes, n_c, msv=msv, moms=moms, msm_equation=msm_equation):
+            e = static_completeness(rom.system, truth)
+            by_method.setdefault(rom.method, []).append(
+                Table2Row(rom.method, rom.n_c, e.percent_norm_difference, e.percent_error_norm))
+    e = static_completeness(full.system, truth)
+    rows = [Table2Row(full.method, full.n_c, e.percent_norm_difference, e.percent_error_norm)]
+    for method_rows in by_method.values():
+        rows.extend(method_rows)
+    return tuple(rows)
+
+
+def _cell_text(value: object, digits: int) -> str:
+    if value is None:
+        return NOT_APPLICABLE
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table_to_markdown(rows: Sequence[Table1Row] | Sequence[Table2Row], *, digits: int = TABLE_DIGITS) -> str:
+    """Markdown text of table rows (``Table1Row`` or ``Table2Row``); ``None`` prints as N/A.
+
+    Parameters
+    ----------
+    rows : non-empty sequence of rows of one type.
+    digits : decimals for floats, >= 0.
+    """
+    if not rows:
+        raise ValueError("rows is empty: nothing to format")
+    if not isinstance(digits, int) or digits < 0:
+        raise ValueError(f"digits = {digits!r}: must be an integer >= 0")
+    cols = type(rows[0]).COLUMNS
+    lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for row in rows:
+        lines.append("| " + " | ".join(_cell_text(getattr(row, f), digits) for f, _ in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_to_csv(rows: Sequence[Table1Row] | Sequence[Table2Row]) -> str:
+    """CSV text of table rows: header = field names, floats at full precision, ``None`` empty."""
+    if not rows:
+        raise ValueError("rows is empty: nothing to format")
+    names = [f.name for f in fields(rows[0])]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    for row in rows:
+        w.writerow(["" if (v := getattr(row, n)) is None else (repr(v) if isinstance(v, float) else v)
+                    for n in names])
+    return buf.getvalue()
