@@ -6,13 +6,21 @@ Expected errors (bad config, existing output, bad MCAP file) print one line
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import signal
-import sys
-from pathlib import Path
+import os
 
-from harness.config import ConfigError
+# Small dense problems (36-100 states) run 10-20x slower with OpenBLAS threads contending
+# on 2 cores (measured: the 1230-design rho sweep took 128 s threaded vs 6.4 s single-threaded).
+# Must be set before numpy is first imported; an explicit user setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from harness.config import ConfigError  # noqa: E402
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130

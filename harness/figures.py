@@ -91,3 +91,116 @@ def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sens
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
+
+
+def freq_response(a: np.ndarray, b: np.ndarray, c: np.ndarray, omega_rad_s: np.ndarray) -> np.ndarray:
+    """G(i w) = C (i w I - A)^-1 B at each frequency: (n_w, n_y, n_u) complex, via an eigendecomposition."""
+    lam, v = np.linalg.eig(a)
+    cb = c @ v
+    bb = np.linalg.solve(v, b)
+    return np.einsum("yk,wk,ku->wyu", cb, 1.0 / (1j * omega_rad_s[:, None] - lam[None, :]), bb)
+
+
+def plot_order_convergence(orders: np.ndarray, kbar_norm: np.ndarray, kbar_true_norm: float, chosen: int,
+                           path: Path) -> None:
+    """Paper Fig. 3: norm of the identified reduced stiffness K-bar against realization order."""
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(orders, kbar_norm, "o-", ms=3, label="identified $\\|\\bar K\\|_2$")
+    ax.axhline(kbar_true_norm, color="k", ls="--", lw=1, label="truth (Guyan) $\\|\\bar K\\|_2$")
+    ax.axvline(chosen, color="tab:red", lw=1, label=f"chosen order {chosen}")
+    ax.set_xlabel("realization order (first-order states)")
+    ax.set_ylabel("$\\|\\bar K\\|_2$, N/m")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title("Convergence of the reduced stiffness (cf. paper Fig. 3)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def plot_stabilization(orders: list[int], freqs_hz: list[np.ndarray], stable: list[np.ndarray],
+                       truth_hz: np.ndarray, path: Path) -> None:
+    """Stabilization diagram: identified frequencies per order, stable poles filled."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for f in truth_hz:
+        ax.axvline(f, color="0.85", lw=0.8, zorder=0)
+    for n, f, s in zip(orders, freqs_hz, stable):
+        s = np.asarray(s, dtype=bool)
+        ax.scatter(f[~s], np.full((~s).sum(), n), s=8, facecolors="none", edgecolors="tab:gray", lw=0.6)
+        ax.scatter(f[s], np.full(s.sum(), n), s=8, color="tab:blue")
+    ax.set_xlabel("frequency, Hz (grey lines: truth)")
+    ax.set_ylabel("realization order")
+    ax.set_title("Stabilization diagram (filled: stable in f, zeta and shape vs the previous order)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def plot_matrix(mat: np.ndarray, title: str, path: Path, *, n_physical: int) -> None:
+    """Paper Figs. 4-5: |entries| of an identified MOMS matrix (log colour), physical block marked."""
+    fig, ax = plt.subplots(figsize=(5.2, 4.6))
+    mag = np.abs(mat)
+    floor = mag.max() * 1e-8
+    im = ax.imshow(np.log10(np.maximum(mag, floor)), cmap="viridis")
+    ax.axhline(n_physical - 0.5, color="w", lw=0.8)
+    ax.axvline(n_physical - 0.5, color="w", lw=0.8)
+    fig.colorbar(im, ax=ax, label="log10 |entry|")
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(f"coordinate (first {n_physical}: q_m; then residual modes by frequency)", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def plot_frf_overlay(omega: np.ndarray, curves: dict[str, np.ndarray], truth: np.ndarray,
+                     sensor_names: tuple[str, ...], actuator_names: tuple[str, ...], path: Path,
+                     *, channels: list[tuple[int, int]] | None = None, title: str = "") -> None:
+    """|G(i w)| of models against the truth; ``curves`` name -> (n_w, n_y, n_u) complex."""
+    n_w, n_y, n_u = truth.shape
+    channels = channels or [(i, j) for i in range(n_y) for j in range(n_u)]
+    n_col = n_u if len(channels) == n_y * n_u else len(channels)
+    n_row = int(np.ceil(len(channels) / n_col))
+    fig, axes = plt.subplots(n_row, n_col, figsize=(3.6 * n_col, 2.0 * n_row + 0.6), squeeze=False, sharex=True)
+    f = omega / (2 * np.pi)
+    for ax, (i, j) in zip(axes.flat, channels):
+        ax.loglog(f, np.abs(truth[:, i, j]), color="k", lw=1.2, label="truth")
+        for name, g in curves.items():
+            ax.loglog(f, np.abs(g[:, i, j]), lw=0.8, label=name)
+        ax.set_title(f"{sensor_names[i]} / {actuator_names[j]}", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for ax in axes[-1]:
+        ax.set_xlabel("f, Hz", fontsize=7)
+    axes.flat[0].legend(fontsize=6)
+    fig.suptitle(title or "Frequency-response magnitude, m/s per N", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
+                      references: list[dict] | None = None, paper_fig: str = "") -> None:
+    """Paper Figs. 6-11: sigma_y against sigma_u (log-log), one curve per method, unstable points marked."""
+    fig, ax = plt.subplots(figsize=(6.2, 4.6))
+    methods = sorted({r["method"] for r in rows if r["n_c"] == n_c and r["feedback"] == feedback})
+    groups = [(m, [r for r in rows if r["method"] == m and r["n_c"] == n_c and r["feedback"] == feedback])
+              for m in methods]
+    if references:
+        groups += [(m, [r for r in references if r["method"] == m and r["feedback"] == feedback])
+                   for m in sorted({r["method"] for r in references})]
+    for m, rs in groups:
+        rs = sorted(rs, key=lambda r: r["rho"])
+        st = [r for r in rs if r["stable"]]
+        ax.loglog([r["sigma_u"] for r in st], [r["sigma_y"] for r in st], "o-", ms=2.5, lw=1, label=m,
+                  ls="--" if m.startswith("full") else "-")
+    # an unstable closed loop has no finite covariance: it is counted (with its rho range) in the title
+    txt = "; ".join(f"{m}: {len(u)} (rho {min(u):.2g}..{max(u):.2g})" for m, rs in groups
+                    if (u := [r["rho"] for r in rs if not r["stable"]]))
+    ax.set_xlabel("$\\sigma_u$ = tr U, N$^2$")
+    ax.set_ylabel("$\\sigma_y$ = tr Y, (m/s)$^2$")
+    ax.set_title(f"{feedback} feedback, N_C = {n_c}" + (f" (cf. paper {paper_fig})" if paper_fig else "")
+                 + (f"\nunstable designs (not plotted): {txt}" if txt else ""), fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import os
 
-from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+# Same single-threaded BLAS as the CLI (see harness/cli.py): small dense problems run far faster.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes  # noqa: E402
 
 ZETA = 1e-3
 

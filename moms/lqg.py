@@ -1,0 +1,807 @@
+"""ROM-based LQG design and its closed-loop covariance against the full-order truth.
+
+Continuous design and evaluation (seed Sec. V.C, Eqs. 30-40)
+-----------------------------------------------------------
+Truth (Eq. 30): x' = A x + B u + H w, y = C x, z = M x + v, with H = B
+(disturbances at the actuators) and M = C[feedback rows]. ROM (Eq. 31): the same
+with (A_R, B_R, H_R = B_R, C_R, M_R = C_R[feedback rows]).
+
+* Regulator (Eqs. 32-33): minimizes J = int (y^T Q y + rho^2 u^T R u) dt (the
+  paper's factors 1/2 cancel), Q = 0.25 I on the performance outputs y (all
+  outputs), R = 0.01 I, so the state weight is Q_x = C_R^T Q C_R and the control
+  weight R_eff = rho^2 R. ``control.lqr`` returns K_lqr for u = -K_lqr x; the
+  paper writes u = G x_R, so here **G = -K_lqr** and u = G x_hat.
+* Estimator (Eqs. 34-35): x_hat' = A_R x_hat + B_R u + K (z - M_R x_hat), the
+  Kalman gain of ``control.lqe`` with process noise through H_R = B_R,
+  E[w w^T] = W delta, W = I; E[v v^T] = V delta, V = 0.01 I.
+* Closed loop (Eqs. 36-37): x_C = [x; x_hat], w_C = [w; v], y_C = [y; u],
+  A_C = [[A, B G], [K M, A_R + B_R G - K M_R]], B_C = blkdiag(H, K),
+  C_C = blkdiag(C, G). If A_C is Hurwitz, X_C solves Eq. 38,
+  A_C X_C + X_C A_C^T + B_C blkdiag(W, V) B_C^T = 0, and Y, U, sigma_y = tr Y,
+  sigma_u = tr U follow from Eqs. 39-40. If not, the result is recorded as
+  unstable with sigma = inf (no exception, no NaN).
+
+Conditioning. The truss is 0.1 % damped with K ~ 1e6 N/m: in physical
+coordinates [q; q'] the state scales differ by omega (up to 1.8e3 rad/s). All
+Riccati equations here are solved in *energy-scaled real modal coordinates*
+(block-diagonal Schur form, each 2x2 block rescaled to [[s, w], [-w, s]]) and
+the gains are mapped back to the ROM's own coordinates; the discrete Riccati
+equations fail outright in physical coordinates (both slycot and scipy back
+ends, measured), and the continuous Lyapunov solution of Eq. 38 loses ~1e-7
+relative accuracy there versus ~1e-11 in modal coordinates (measured on the
+36-DOF truss), hence ``to_modal_coordinates`` for the truth.
+
+Speed. One design + evaluation, N_C = 24 against the 72-state truth, takes
+~7 ms with single-threaded BLAS (1230 designs: 6.4 s on this 2-core machine)
+but 10-20x longer with OpenBLAS's default threading on these small matrices
+(128 s measured); callers running sweeps should set ``OPENBLAS_NUM_THREADS=1``
+before numpy is imported (and parallelize over processes if at all).
+
+Sampled-data controller (for the time-domain loop at period T_c)
+-----------------------------------------------------------------
+Timing convention ("current" estimator, no computational delay): at tick
+t_k = k T_c the measurement z_k = M x(t_k) + v_k is taken, u_k is computed from
+z_k and all earlier measurements, and u_k + w_k is held (ZOH) over
+[t_k, t_k + T_c). This, rather than a one-sample-delay controller, is the
+discrete counterpart of the paper's delay-free continuous compensator (it
+converges to it as T_c -> 0), and in simulation computing u_k inside the tick
+costs no time; a real-time implementation with non-negligible compute time
+would need the delayed form. Continuous white noises are replaced by their sampled
+equivalents: w_k held over the period with covariance W / T_c (the same
+low-frequency PSD W), v_k with covariance V / T_c (white noise averaged over one
+period). The controller is *designed* for this sampled plant, not emulated:
+
+* ROM discretized exactly by ZOH: x_{k+1} = A_d x_k + B_d (u_k + w_k).
+* Sampled-data LQR: the continuous cost J of Eq. 32 integrated exactly over each
+  period under the ZOH constraint (Van Loan), giving (Q_d, R_d, N_d) and the
+  discrete gain G_d = -K_dlqr (u_k = G_d x_hat_{k|k}).
+* Discrete Kalman filter on the ZOH ROM with Q_n = W / T_c through B_d and
+  R_n = V / T_c; with the a-priori DARE solution P, the filter ("current") gain
+  is M_f = P M_R^T (M_R P M_R^T + V / T_c)^-1.
+* Controller, state xi_k = x_hat_{k|k-1} (the prediction):
+  x_hat_{k|k} = xi_k + M_f (z_k - M_R xi_k), u_k = G_d x_hat_{k|k},
+  xi_{k+1} = A_d x_hat_{k|k} + B_d u_k, i.e. (A_k, B_k, C_k, D_k) =
+  ((A_d + B_d G_d)(I - M_f M_R), (A_d + B_d G_d) M_f, G_d (I - M_f M_R), G_d M_f).
+
+As T_c -> 0, G_d -> G and M_f / T_c -> K, and the loop's covariances converge
+to the continuous ones of Eq. 38 (tested). The sampled-loop covariance is that
+of the *tick samples* y(t_k), u_k; intersample ripple of y is not included
+(the time-domain simulation also records at the ticks). On the truss at
+T_c = 1 ms and rho = 1 (collocated) the sampled sigma_y is 3.4 % below the
+continuous one, almost all from the held disturbance, whose PSD
+W sinc^2(omega T_c / 2) under-excites the upper modes; the gap is O(T_c^2).
+
+References
+----------
+The seed paper, "Consistent Model Reduction of Experimental Modal Parameters for
+Reduced-Order Control", Sec. V.C, Eqs. (30)-(40). C. F. Van Loan, "Computing
+integrals involving the matrix exponential", IEEE TAC 23(3), 1978 (sampled
+cost). G. F. Franklin, J. D. Powell, M. Workman, *Digital Control of Dynamic
+Systems*, 3rd ed. (current estimator; sampled-data LQR by cost discretization).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import control as ct
+import numpy as np
+import scipy.linalg
+
+from moms.sampling import discretize_zoh
+from moms.types import StateSpace
+
+#: Output weight Q = Q_WEIGHT * I on the performance outputs y, per (m/s)^2 (Eq. 33).
+Q_WEIGHT = 0.25
+#: Control weight R = R_WEIGHT * I, per N^2, scaled by rho^2 (Eq. 33).
+R_WEIGHT = 0.01
+#: Disturbance intensity W = W_INTENSITY * I at the actuators, N^2 s (Eq. 35).
+W_INTENSITY = 1.0
+#: Measurement-noise intensity V = V_INTENSITY * I, (m/s)^2 s (Eq. 35).
+V_INTENSITY = 0.01
+
+#: Feedback sets: names -> rows of the output vector used as measurements z.
+#: Output rows 0-2 are collocated with the 3 actuators, 3-5 are noncollocated.
+FEEDBACK_SETS = MappingProxyType({"collocated": (0, 1, 2), "noncollocated": (3, 4, 5),
+                                  "hybrid": (0, 1, 2, 3, 4, 5)})
+
+#: Default rho grid, log-spaced. On the 36-DOF truss with the exact full-order
+#: design (ROM = truth), sigma_y at rho = 1e-3 is within 0.04 % of its value at
+#: rho = 1e-5 (the cheap-control floor, estimation-limited) and at rho = 1e3 within
+#: 0.07 % of the open-loop value (collocated, noncollocated and hybrid alike); the
+#: grid adds one decade at each end. Below rho ~ 1e-7 (R_eff ~ 1e-16) the CARE
+#: itself fails in double precision, so the paper's 1e-10 is not reachable.
+RHO_MIN = 1e-4
+RHO_MAX = 1e4
+#: Points of the default grid: 5 per decade.
+N_RHO = 41
+
+#: Default controller period T_c, s (the time-domain loop runs at 1 kHz).
+DEFAULT_PERIOD_S = 1e-3
+
+#: Closed-loop status labels.
+STABLE = "stable"
+UNSTABLE = "unstable"
+DESIGN_FAILED = "design_failed"
+
+#: Exceptions a Riccati solver raises when no stabilizing solution is found:
+#: slycot's ``SlycotArithmeticError`` is an ``ArithmeticError``; scipy raises
+#: ``LinAlgError``/``ValueError``.
+_RICCATI_ERRORS = (ValueError, np.linalg.LinAlgError, ArithmeticError)
+
+
+class _NotStabilizing(ArithmeticError):
+    """A Riccati solution was returned but its gain does not stabilize the ROM."""
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True, eq=False)
+class LqgDesign:
+    """Continuous LQG compensator designed on a ROM (Eqs. 32-35).
+
+    Compensator: x_hat' = (A_R + B_R G - K M_R) x_hat + K z, u = G x_hat.
+
+    Attributes
+    ----------
+    rom : continuous ROM (A_R (n, n), B_R (n, n_u), C_R (n_y, n), D = 0); y = C_R x.
+    feedback : name of the feedback set (a key of ``FEEDBACK_SETS``) or ``"rows(...)"``.
+    feedback_rows : (n_z,) rows of y used as measurements z; M_R = C_R[feedback_rows].
+    rho : control-weight parameter of Eq. 32, > 0.
+    q_weight, r_weight : Q = q_weight I, R = r_weight I (Eq. 33).
+    w_intensity, v_intensity : W = w_intensity I_{n_u}, V = v_intensity I_{n_z} (Eq. 35).
+    ok : ``False`` if a Riccati equation had no stabilizing solution.
+    failure : the solver's message if not ``ok``, else ``""``.
+    G : (n_u, n) regulator gain, u = G x_hat (= -K_lqr), N per state unit; NaN if not ok.
+    K_est : (n, n_z) estimator gain K of Eq. 34; NaN if not ok.
+    regulator_riccati : (n, n) S of A_R^T S + S A_R - S B_R R_eff^-1 B_R^T S + Q_x = 0.
+    estimator_riccati : (n, n) P of A_R P + P A_R^T - P M_R^T V^-1 M_R P + B_R W B_R^T = 0.
+    regulator_residual, estimator_residual : relative CARE residuals,
+        ||res||_F / (sum of the Frobenius norms of the terms); inf if not ok.
+    """
+
+    rom: StateSpace
+    feedback: str
+    feedback_rows: tuple[int, ...]
+    rho: float
+    q_weight: float
+    r_weight: float
+    w_intensity: float
+    v_intensity: float
+    ok: bool
+    failure: str
+    G: np.ndarray
+    K_est: np.ndarray
+    regulator_riccati: np.ndarray
+    estimator_riccati: np.ndarray
+    regulator_residual: float
+    estimator_residual: float
+
+    @property
+    def n_c(self) -> int:
+        """Compensator order N_C (ROM states)."""
+        return self.rom.n_states
+
+    @property
+    def compensator(self) -> StateSpace:
+        """Continuous compensator z -> u: (A_R + B_R G - K M_R, K, G, 0) (Eq. 34 with u = G x_hat)."""
+        a_r, b_r = self.rom.a, self.rom.b
+        m_r = self.rom.c[list(self.feedback_rows)]
+        return StateSpace(a=a_r + b_r @ self.G - self.K_est @ m_r, b=self.K_est, c=self.G,
+                          d=np.zeros((self.G.shape[0], len(self.feedback_rows))))
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoopCovariance:
+    """Stationary covariance of the continuous closed loop truth + ROM compensator (Eqs. 36-40).
+
+    Attributes
+    ----------
+    status : ``STABLE``, ``UNSTABLE`` (A_C not Hurwitz) or ``DESIGN_FAILED``.
+    stable : ``status == STABLE``.
+    max_real_pole : max Re eig(A_C), 1/s (NaN only if ``DESIGN_FAILED``: no loop exists).
+    sigma_y : tr Y, (m/s)^2 (Eq. 40); inf unless stable.
+    sigma_u : tr U, N^2 (Eq. 40); inf unless stable.
+    Y : (n_y, n_y) output covariance (Eq. 39); inf unless stable.
+    U : (n_u, n_u) control covariance (Eq. 39); inf unless stable.
+    y_var, u_var : (n_y,), (n_u,) per-channel variances (diagonals of Y, U).
+    X_C : (n + n_c, n + n_c) closed-loop state covariance (Eq. 38); inf unless stable.
+    lyapunov_residual : ||A_C X_C + X_C A_C^T + Q_C||_F / (2 ||A_C||_F ||X_C||_F + ||Q_C||_F);
+        inf unless stable.
+    """
+
+    status: str
+    stable: bool
+    max_real_pole: float
+    sigma_y: float
+    sigma_u: float
+    Y: np.ndarray
+    U: np.ndarray
+    y_var: np.ndarray
+    u_var: np.ndarray
+    X_C: np.ndarray
+    lyapunov_residual: float
+
+
+@dataclass(frozen=True, eq=False)
+class SweepRow:
+    """One design of a rho sweep (one point of a sigma_y vs sigma_u curve, Figs. 6-10).
+
+    Attributes
+    ----------
+    method : ROM method label, passed through. n_c : ROM order N_C.
+    feedback : feedback set name. rho : Eq. 32 parameter.
+    sigma_y, sigma_u : Eq. 40 traces ((m/s)^2, N^2); inf unless stable.
+    stable : closed loop Hurwitz. max_real_pole : 1/s (NaN if the design failed).
+    status : ``STABLE``, ``UNSTABLE`` or ``DESIGN_FAILED``.
+    riccati_residual : max of the two relative CARE residuals (inf if failed).
+    lyapunov_residual : relative Eq. 38 residual (inf unless stable).
+    """
+
+    method: str
+    n_c: int
+    feedback: str
+    rho: float
+    sigma_y: float
+    sigma_u: float
+    stable: bool
+    max_real_pole: float
+    status: str
+    riccati_residual: float
+    lyapunov_residual: float
+
+
+@dataclass(frozen=True, eq=False)
+class SampledLqgDesign:
+    """Discrete-time LQG controller for the sampled ROM at period T_c (current estimator).
+
+    Controller z_k -> u_k with state xi_k = x_hat_{k|k-1}:
+    xi_{k+1} = A_k xi_k + B_k z_k, u_k = C_k xi_k + D_k z_k (see module docstring).
+
+    Attributes
+    ----------
+    continuous : the ``LqgDesign`` with the same ROM, feedback, rho, weights and noises.
+    period_s : controller period T_c, s.
+    ok : ``False`` if a discrete Riccati equation failed; failure : its message.
+    rom_d : ZOH-discretized ROM (A_d (n, n), B_d (n, n_u), C_R, 0, dt_s = T_c).
+    G_d : (n_u, n) discrete regulator gain, u_k = G_d x_hat_{k|k}.
+    filter_gain : (n, n_z) current-estimator gain M_f, x_hat_{k|k} = xi_k + M_f (z_k - M_R xi_k).
+    predictor_gain : (n, n_z) predictor gain A_d M_f (``control.dlqe``'s L).
+    controller : discrete ``StateSpace`` (A_k, B_k, C_k, D_k, dt_s = T_c), z -> u.
+    cost_weights_d : (n + n_u, n + n_u) sampled cost [[Q_d, N_d], [N_d^T, R_d]] of Eq. 32 over
+        one period in ROM coordinates: the period's cost is [x_k; u_k]^T S [x_k; u_k].
+    regulator_residual, estimator_residual : relative DARE residuals (inf if not ok).
+    """
+
+    continuous: LqgDesign
+    period_s: float
+    ok: bool
+    failure: str
+    rom_d: StateSpace
+    G_d: np.ndarray
+    filter_gain: np.ndarray
+    predictor_gain: np.ndarray
+    controller: StateSpace
+    cost_weights_d: np.ndarray
+    regulator_residual: float
+    estimator_residual: float
+
+
+@dataclass(frozen=True, eq=False)
+class SampledLoopCovariance:
+    """Stationary covariance at the ticks of the sampled loop: ZOH truth + discrete controller.
+
+    Attributes
+    ----------
+    status : ``STABLE``, ``UNSTABLE`` or ``DESIGN_FAILED``; stable : ``status == STABLE``.
+    spectral_radius : max |eig| of the closed-loop transition matrix (NaN if design failed).
+    max_real_pole : ln(spectral_radius) / T_c, 1/s: the continuous-equivalent of
+        the slowest pole, comparable with ``ClosedLoopCovariance.max_real_pole``.
+    sigma_y : tr E[y(t_k) y(t_k)^T], (m/s)^2; sigma_u : tr E[u_k u_k^T], N^2; inf unless stable.
+    Y : (n_y, n_y), U : (n_u, n_u) covariances of the tick samples; y_var, u_var their diagonals.
+    X : (n + n_c, n + n_c) stationary covariance of [x(t_k); xi_k].
+    lyapunov_residual : ||Phi X Phi^T - X + Q||_F / (||Phi||_F^2 ||X||_F + ||X||_F + ||Q||_F).
+    """
+
+    status: str
+    stable: bool
+    spectral_radius: float
+    max_real_pole: float
+    sigma_y: float
+    sigma_u: float
+    Y: np.ndarray
+    U: np.ndarray
+    y_var: np.ndarray
+    u_var: np.ndarray
+    X: np.ndarray
+    lyapunov_residual: float
+
+
+# --------------------------------------------------------------------------- coordinates
+
+
+def _modal_transform(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T, T^-1 with T^-1 a T block diagonal and each complex 2x2 block [[s, w], [-w, s]].
+
+    ``control.bdschur`` gives standardized 2x2 blocks [[s, b], [c, s]], b c < 0;
+    for a lightly damped mode in physical coordinates |b / c| ~ omega^2. The
+    diagonal rescaling diag(1, sqrt(|c / b|)) equalizes the off-diagonals
+    (energy scaling), which is what makes the discrete Riccati equations solvable.
+    """
+    a_modal, t, blocks = ct.bdschur(a)
+    scale = np.ones(a.shape[0])
+    i = 0
+    for size in blocks:
+        if size == 2 and a_modal[i, i + 1] * a_modal[i + 1, i] < 0:
+            scale[i + 1] = np.sqrt(abs(a_modal[i + 1, i] / a_modal[i, i + 1]))
+        i += size
+    t = t * scale
+    return t, np.linalg.solve(t, np.eye(a.shape[0]))
+
+
+def to_modal_coordinates(ss: StateSpace) -> StateSpace:
+    """The same model in energy-scaled real modal coordinates (a similarity transform).
+
+    Input-output behaviour, and therefore every covariance of y and u in this
+    module, is unchanged; the numerical accuracy of Riccati and Lyapunov solutions
+    on lightly damped structures is much better (module docstring).
+
+    Parameters
+    ----------
+    ss : continuous or discrete ``StateSpace`` with (n, n) ``a``.
+
+    Returns
+    -------
+    ``StateSpace`` (T^-1 a T, T^-1 b, c T, d, dt_s).
+    """
+    t, t_inv = _modal_transform(ss.a)
+    return StateSpace(a=t_inv @ ss.a @ t, b=t_inv @ ss.b, c=ss.c @ t, d=ss.d, dt_s=ss.dt_s)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def default_rho_grid(*, rho_min: float = RHO_MIN, rho_max: float = RHO_MAX, n: int = N_RHO) -> np.ndarray:
+    """Log-spaced rho values, (n,) array (default 1e-4 .. 1e4, 41 points; see ``RHO_MIN``)."""
+    if not (0 < rho_min < rho_max < np.inf):
+        raise ValueError(f"rho_min = {rho_min!r}, rho_max = {rho_max!r}: need 0 < rho_min < rho_max < inf")
+    if n < 2:
+        raise ValueError(f"n = {n!r}: need at least 2 rho values")
+    return np.logspace(np.log10(rho_min), np.log10(rho_max), n)
+
+
+def _feedback_rows(feedback: str | Sequence[int], n_y: int) -> tuple[str, tuple[int, ...]]:
+    if isinstance(feedback, str):
+        if feedback not in FEEDBACK_SETS:
+            raise ValueError(f"feedback = {feedback!r}: must be one of {tuple(FEEDBACK_SETS)} or a sequence of output rows")
+        rows = FEEDBACK_SETS[feedback]
+        label = feedback
+    else:
+        rows = tuple(int(r) for r in feedback)
+        label = f"rows{rows}"
+    if not rows or len(set(rows)) != len(rows) or min(rows) < 0 or max(rows) >= n_y:
+        raise ValueError(f"feedback rows {rows}: must be distinct, non-empty, within 0..{n_y - 1} (the model has {n_y} outputs)")
+    return label, rows
+
+
+def _check_continuous(ss: StateSpace, name: str) -> None:
+    if ss.dt_s is not None:
+        raise ValueError(f"{name}.dt_s = {ss.dt_s}: a continuous model (dt_s = None) is needed")
+    if np.any(ss.d != 0):
+        raise ValueError(f"{name}.d has max |d| = {np.abs(ss.d).max():.3g}: Eqs. 30-31 need strictly proper "
+                         "models (D = 0); use balanced truncation without DC matching")
+
+
+def _check_positive(value: float, name: str) -> float:
+    value = float(value)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} = {value!r}: must be a finite number > 0")
+    return value
+
+
+def _care_residual(a, b, q, r_inv, s) -> float:
+    """Relative residual of a^T s + s a - s b r^-1 b^T s + q = 0."""
+    sa = s @ a
+    sb = s @ b
+    quad = sb @ r_inv @ sb.T
+    res = sa.T + sa - quad + q
+    return float(np.linalg.norm(res) / (2 * np.linalg.norm(sa) + np.linalg.norm(quad) + np.linalg.norm(q)))
+
+
+def _dare_residual(a, b, q, r, n, s) -> float:
+    """Relative residual of a^T s a - s - (a^T s b + n)(r + b^T s b)^-1 (b^T s a + n^T) + q = 0."""
+    asa = a.T @ s @ a
+    k = a.T @ s @ b + n
+    quad = k @ np.linalg.solve(r + b.T @ s @ b, k.T)
+    res = asa - s - quad + q
+    return float(np.linalg.norm(res) / (np.linalg.norm(asa) + np.linalg.norm(s) + np.linalg.norm(quad) + np.linalg.norm(q)))
+
+
+def _nan(shape) -> np.ndarray:
+    return np.full(shape, np.nan)
+
+
+# --------------------------------------------------------------------------- continuous design
+
+
+def design_lqg(rom: StateSpace, *, feedback: str | Sequence[int], rho: float,
+               q_weight: float = Q_WEIGHT, r_weight: float = R_WEIGHT,
+               w_intensity: float = W_INTENSITY, v_intensity: float = V_INTENSITY) -> LqgDesign:
+    """LQR (Eqs. 32-33) + Kalman estimator (Eqs. 34-35) on a ROM.
+
+    Parameters
+    ----------
+    rom : continuous ROM, A_R (n, n), B_R (n, n_u) in m/s^2 per N (per state unit),
+        C_R (n_y, n) velocity outputs y, m/s; D must be 0.
+    feedback : a key of ``FEEDBACK_SETS`` or a sequence of rows of y used as z.
+    rho : Eq. 32 parameter, > 0; R_eff = rho^2 r_weight I.
+    q_weight, r_weight : Q = q_weight I_{n_y} per (m/s)^2, R = r_weight I_{n_u} per N^2.
+    w_intensity, v_intensity : W = w_intensity I_{n_u} (N^2 s), V = v_intensity I_{n_z} ((m/s)^2 s).
+
+    Returns
+    -------
+    ``LqgDesign``. A Riccati equation without a stabilizing solution (e.g. at
+    extreme rho, or an unstabilizable ROM) gives ``ok = False`` and NaN gains,
+    not an exception.
+    """
+    _check_continuous(rom, "rom")
+    t, t_inv = _modal_transform(rom.a)
+    return _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
+                       w_intensity=w_intensity, v_intensity=v_intensity)
+
+
+def _design_lqg(rom, t, t_inv, *, feedback, rho, q_weight, r_weight, w_intensity, v_intensity) -> LqgDesign:
+    label, rows = _feedback_rows(feedback, rom.n_outputs)
+    rho = _check_positive(rho, "rho")
+    q_weight = _check_positive(q_weight, "q_weight")
+    r_weight = _check_positive(r_weight, "r_weight")
+    w_intensity = _check_positive(w_intensity, "w_intensity")
+    v_intensity = _check_positive(v_intensity, "v_intensity")
+    n, n_u, n_z = rom.n_states, rom.n_inputs, len(rows)
+    a, b, c = rom.a, rom.b, rom.c
+    m_r = c[list(rows)]
+    r_eff = rho**2 * r_weight * np.eye(n_u)  # Eqs. 32-33 (the 1/2 factors cancel)
+    w = w_intensity * np.eye(n_u)  # Eq. 35
+    v = v_intensity * np.eye(n_z)  # Eq. 35
+    q_x = q_weight * c.T @ c  # Eq. 32: Q weights y = C_R x
+    # Riccati equations in modal coordinates x = T xi; gains mapped back.
+    a_m, b_m, c_m = t_inv @ a @ t, t_inv @ b, c @ t
+    common = dict(rom=rom, feedback=label, feedback_rows=rows, rho=rho, q_weight=q_weight, r_weight=r_weight,
+                  w_intensity=w_intensity, v_intensity=v_intensity)
+    try:
+        k_m, s_m, e_reg = ct.lqr(a_m, b_m, q_weight * c_m.T @ c_m, r_eff)
+        l_m, p_m, e_est = ct.lqe(a_m, b_m, c_m[list(rows)], w, v)  # Eq. 34, H_R = B_R
+        for name, eig in (("regulator A_R + B_R G", e_reg), ("estimator A_R - K M_R", e_est)):
+            if not np.max(np.real(eig)) < 0:
+                raise _NotStabilizing(f"{name} has max Re eig = {np.max(np.real(eig)):.3g} >= 0")
+    except _RICCATI_ERRORS as exc:
+        return LqgDesign(**common, ok=False, failure=f"{type(exc).__name__}: {exc}".strip(),
+                         G=_nan((n_u, n)), K_est=_nan((n, n_z)), regulator_riccati=_nan((n, n)),
+                         estimator_riccati=_nan((n, n)), regulator_residual=np.inf, estimator_residual=np.inf)
+    g = -np.asarray(k_m) @ t_inv  # paper's u = G x_R, python-control's u = -K x
+    k_est = t @ np.asarray(l_m)
+    s = t_inv.T @ s_m @ t_inv
+    s = 0.5 * (s + s.T)
+    p = t @ p_m @ t.T
+    p = 0.5 * (p + p.T)
+    res_reg = _care_residual(a, b, q_x, np.linalg.inv(r_eff), s)
+    res_est = _care_residual(a.T, m_r.T, b @ w @ b.T, np.linalg.inv(v), p)
+    return LqgDesign(**common, ok=True, failure="", G=g, K_est=k_est, regulator_riccati=s,
+                     estimator_riccati=p, regulator_residual=res_reg, estimator_residual=res_est)
+
+
+# --------------------------------------------------------------------------- continuous evaluation
+
+
+def assemble_closed_loop(truth: StateSpace, design: LqgDesign) -> StateSpace:
+    """Closed loop of Eqs. 36-37: inputs w_C = [w; v], outputs y_C = [y; u], D = 0.
+
+    Parameters
+    ----------
+    truth : continuous full-order model (A (n, n), B (n, n_u), C (n_y, n), D = 0);
+        H = B and M = C[design.feedback_rows].
+    design : ``LqgDesign`` on a ROM with the same n_u and n_y.
+
+    Returns
+    -------
+    ``StateSpace`` with a = A_C (n + n_c, n + n_c), b = B_C (n + n_c, n_u + n_z),
+    c = C_C (n_y + n_u, n + n_c).
+    """
+    _check_continuous(truth, "truth")
+    if truth.n_inputs != design.rom.n_inputs or truth.n_outputs != design.rom.n_outputs:
+        raise ValueError(f"truth has {truth.n_inputs} inputs / {truth.n_outputs} outputs but the ROM has "
+                         f"{design.rom.n_inputs} / {design.rom.n_outputs}: they must match")
+    rows = list(design.feedback_rows)
+    a, b, c = truth.a, truth.b, truth.c
+    a_r, b_r = design.rom.a, design.rom.b
+    m, m_r = c[rows], design.rom.c[rows]
+    g, k = design.G, design.K_est
+    a_c = np.block([[a, b @ g], [k @ m, a_r + b_r @ g - k @ m_r]])  # Eq. 37
+    b_c = scipy.linalg.block_diag(b, k)  # Eq. 37, H = B
+    c_c = scipy.linalg.block_diag(c, g)  # Eq. 37
+    return StateSpace(a=a_c, b=b_c, c=c_c, d=np.zeros((c_c.shape[0], b_c.shape[1])))
+
+
+def _unstable_cov(status: str, max_re: float, n_x: int, n_y: int, n_u: int) -> ClosedLoopCovariance:
+    inf = np.inf
+    return ClosedLoopCovariance(status=status, stable=False, max_real_pole=max_re, sigma_y=inf, sigma_u=inf,
+                                Y=np.full((n_y, n_y), inf), U=np.full((n_u, n_u), inf),
+                                y_var=np.full(n_y, inf), u_var=np.full(n_u, inf),
+                                X_C=np.full((n_x, n_x), inf), lyapunov_residual=inf)
+
+
+def evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCovariance:
+    """Hurwitz check, then Eqs. 38-40 for the truth under the ROM compensator.
+
+    Parameters
+    ----------
+    truth : continuous full-order model (see ``assemble_closed_loop``). Any
+        coordinates give the same Y, U; ``to_modal_coordinates(truth)`` gives
+        ~1e-11 instead of ~1e-7 relative accuracy on a 0.1 %-damped structure.
+    design : ``LqgDesign``; its W and V drive the truth (as in Eq. 38).
+
+    Returns
+    -------
+    ``ClosedLoopCovariance``: unstable loops and failed designs are recorded
+    (sigma = inf), never raised.
+    """
+    n_x = truth.n_states + design.rom.n_states
+    n_y, n_u = truth.n_outputs, truth.n_inputs
+    if not design.ok:
+        _check_continuous(truth, "truth")
+        return _unstable_cov(DESIGN_FAILED, np.nan, n_x, n_y, n_u)
+    loop = assemble_closed_loop(truth, design)
+    n_z = len(design.feedback_rows)
+    w_c = scipy.linalg.block_diag(design.w_intensity * np.eye(n_u), design.v_intensity * np.eye(n_z))
+    q_c = loop.b @ w_c @ loop.b.T
+    # One real Schur form serves the Hurwitz check and the Bartels-Stewart solve.
+    # In LAPACK's standardized form a 2x2 block has equal diagonal entries, so
+    # diag(T) holds the real parts of all eigenvalues.
+    t_s, z_s = scipy.linalg.schur(loop.a, output="real")
+    max_re = float(np.max(np.diag(t_s)))
+    if not max_re < 0:
+        return _unstable_cov(UNSTABLE, max_re, n_x, n_y, n_u)
+    trsyl = scipy.linalg.get_lapack_funcs("trsyl", (t_s,))
+    f = -(z_s.T @ q_c @ z_s)
+    y_s, scale, info = trsyl(t_s, t_s, f, tranb="T")  # T Y + Y T^T = scale F
+    if info < 0:
+        raise ValueError(f"LAPACK trsyl: argument {-info} invalid while solving Eq. 38")
+    x_c = z_s @ (y_s / scale) @ z_s.T  # Eq. 38
+    x_c = 0.5 * (x_c + x_c.T)
+    res = loop.a @ x_c + x_c @ loop.a.T + q_c
+    lyap_res = float(np.linalg.norm(res) / (2 * np.linalg.norm(loop.a) * np.linalg.norm(x_c) + np.linalg.norm(q_c)))
+    cov = loop.c @ x_c @ loop.c.T
+    y_cov, u_cov = cov[:n_y, :n_y], cov[n_y:, n_y:]  # Eq. 39
+    return ClosedLoopCovariance(status=STABLE, stable=True, max_real_pole=max_re,
+                                sigma_y=float(np.trace(y_cov)), sigma_u=float(np.trace(u_cov)),  # Eq. 40
+                                Y=y_cov, U=u_cov, y_var=np.diag(y_cov).copy(), u_var=np.diag(u_cov).copy(),
+                                X_C=x_c, lyapunov_residual=lyap_res)
+
+
+def sweep_rho(rom: StateSpace, truth: StateSpace, *, method: str, feedback: str | Sequence[int],
+              rhos: Sequence[float] | np.ndarray | None = None, q_weight: float = Q_WEIGHT,
+              r_weight: float = R_WEIGHT, w_intensity: float = W_INTENSITY,
+              v_intensity: float = V_INTENSITY) -> tuple[SweepRow, ...]:
+    """Design on ``rom`` and evaluate against ``truth`` for each rho (one curve of Figs. 6-10).
+
+    Parameters
+    ----------
+    rom : continuous ROM (see ``design_lqg``); n_c = rom.n_states.
+    truth : continuous full-order model; transformed once to modal coordinates.
+    method : label of the ROM method, copied into every row.
+    feedback : a key of ``FEEDBACK_SETS`` or a sequence of output rows.
+    rhos : (n_rho,) values > 0; default ``default_rho_grid()`` (1e-4 .. 1e4).
+    q_weight, r_weight, w_intensity, v_intensity : see ``design_lqg``.
+
+    Returns
+    -------
+    tuple of ``SweepRow``, in the order of ``rhos``. Failed designs and unstable
+    loops are rows with sigma = inf, never exceptions.
+    """
+    _check_continuous(rom, "rom")
+    _check_continuous(truth, "truth")
+    rhos = default_rho_grid() if rhos is None else np.asarray(rhos, dtype=float)
+    if rhos.ndim != 1 or rhos.size == 0:
+        raise ValueError(f"rhos has shape {rhos.shape}: must be a non-empty 1-D sequence")
+    truth_m = to_modal_coordinates(truth)
+    t, t_inv = _modal_transform(rom.a)
+    rows = []
+    for rho in rhos:
+        design = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
+                             w_intensity=w_intensity, v_intensity=v_intensity)
+        cov = evaluate_closed_loop(truth_m, design)
+        rows.append(SweepRow(method=method, n_c=rom.n_states, feedback=design.feedback, rho=float(rho),
+                             sigma_y=cov.sigma_y, sigma_u=cov.sigma_u, stable=cov.stable,
+                             max_real_pole=cov.max_real_pole, status=cov.status,
+                             riccati_residual=max(design.regulator_residual, design.estimator_residual),
+                             lyapunov_residual=cov.lyapunov_residual))
+    return tuple(rows)
+
+
+# --------------------------------------------------------------------------- sampled-data design
+
+
+def sampled_cost(a: np.ndarray, b: np.ndarray, q_x: np.ndarray, r: np.ndarray, period_s: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact sampled cost of int (x^T q_x x + u^T r u) dt over one ZOH period (Van Loan 1978).
+
+    With A~ = [[a, b], [0, 0]], the period's cost is [x_k; u_k]^T S [x_k; u_k] with
+    S = int_0^T expm(A~^T s) blkdiag(q_x, 0) expm(A~ s) ds + blkdiag(0, r T).
+
+    Parameters
+    ----------
+    a : (n, n), b : (n, n_u) continuous model; q_x : (n, n) and r : (n_u, n_u) weights.
+    period_s : ZOH period T, s, > 0.
+
+    Returns
+    -------
+    S : (n + n_u, n + n_u) symmetric [[Q_d, N_d], [N_d^T, R_d]], and
+    phi : (n + n_u, n + n_u) expm(A~ T) = [[A_d, B_d], [0, I]] (the ZOH model).
+    """
+    period_s = _check_positive(period_s, "period_s")
+    n, n_u = b.shape
+    k = n + n_u
+    a_aug = np.zeros((k, k))
+    a_aug[:n, :n] = a
+    a_aug[:n, n:] = b
+    q_aug = np.zeros((k, k))
+    q_aug[:n, :n] = q_x
+    big = np.block([[-a_aug.T, q_aug], [np.zeros((k, k)), a_aug]])
+    e = scipy.linalg.expm(big * period_s)
+    phi = e[k:, k:]
+    s = phi.T @ e[:k, k:]
+    s = 0.5 * (s + s.T)
+    s[n:, n:] += r * period_s
+    return s, phi
+
+
+def design_sampled_lqg(rom: StateSpace, *, feedback: str | Sequence[int], rho: float,
+                       period_s: float = DEFAULT_PERIOD_S, q_weight: float = Q_WEIGHT,
+                       r_weight: float = R_WEIGHT, w_intensity: float = W_INTENSITY,
+                       v_intensity: float = V_INTENSITY) -> SampledLqgDesign:
+    """Discrete LQG for the ZOH-sampled ROM: sampled-data LQR + current Kalman filter.
+
+    Parameters
+    ----------
+    rom, feedback, rho, q_weight, r_weight, w_intensity, v_intensity : as in ``design_lqg``.
+    period_s : controller period T_c, s, > 0 (default 1 ms).
+
+    Returns
+    -------
+    ``SampledLqgDesign`` (module docstring for the timing convention and
+    equations); the continuous design with the same knobs is in ``.continuous``.
+    Riccati failures give ``ok = False`` and NaN matrices.
+    """
+    _check_continuous(rom, "rom")
+    period_s = _check_positive(period_s, "period_s")
+    t, t_inv = _modal_transform(rom.a)
+    cont = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
+                       w_intensity=w_intensity, v_intensity=v_intensity)
+    n, n_u, n_z = rom.n_states, rom.n_inputs, len(cont.feedback_rows)
+    rows = list(cont.feedback_rows)
+    rom_d = discretize_zoh(rom, period_s)
+    a_m, b_m, c_m = t_inv @ rom.a @ t, t_inv @ rom.b, rom.c @ t
+    r_eff = cont.rho**2 * cont.r_weight * np.eye(n_u)
+    s_cost, phi = sampled_cost(a_m, b_m, cont.q_weight * c_m.T @ c_m, r_eff, period_s)
+    ad_m, bd_m = phi[:n, :n], phi[:n, n:]
+    q_d, n_d, r_d = s_cost[:n, :n], s_cost[:n, n:], s_cost[n:, n:]
+    w_d = cont.w_intensity / period_s * np.eye(n_u)  # w_k held over the period
+    v_d = cont.v_intensity / period_s * np.eye(n_z)  # v averaged over the period
+    m_m = c_m[rows]
+    to_rom = scipy.linalg.block_diag(t_inv, np.eye(n_u))  # [x_m; u] = to_rom [x; u]
+    s_cost_rom = to_rom.T @ s_cost @ to_rom
+    try:
+        kd_m, sd_m, e_reg = ct.dlqr(ad_m, bd_m, q_d, r_d, n_d)
+        lp_m, p_m, e_est = ct.dlqe(ad_m, bd_m, m_m, w_d, v_d)  # predictor form, P a priori
+        for name, eig in (("regulator A_d + B_d G_d", e_reg), ("predictor A_d - L M_R", e_est)):
+            if not np.max(np.abs(eig)) < 1:
+                raise _NotStabilizing(f"{name} has spectral radius {np.max(np.abs(eig)):.6g} >= 1")
+    except _RICCATI_ERRORS as exc:
+        nan_ctrl = StateSpace(a=_nan((n, n)), b=_nan((n, n_z)), c=_nan((n_u, n)), d=_nan((n_u, n_z)), dt_s=period_s)
+        return SampledLqgDesign(continuous=cont, period_s=period_s, ok=False,
+                                failure=f"{type(exc).__name__}: {exc}".strip(), rom_d=rom_d, G_d=_nan((n_u, n)),
+                                filter_gain=_nan((n, n_z)), predictor_gain=_nan((n, n_z)), controller=nan_ctrl,
+                                cost_weights_d=s_cost_rom, regulator_residual=np.inf, estimator_residual=np.inf)
+    p_m = 0.5 * (p_m + p_m.T)
+    mf_m = p_m @ m_m.T @ np.linalg.inv(m_m @ p_m @ m_m.T + v_d)  # current-estimator gain
+    res_reg = _dare_residual(ad_m, bd_m, q_d, r_d, n_d, sd_m)
+    res_est = _dare_residual(ad_m.T, m_m.T, bd_m @ w_d @ bd_m.T, v_d, np.zeros((n, n_z)), p_m)
+    g_d = -np.asarray(kd_m) @ t_inv
+    m_f = t @ mf_m
+    m_r = rom.c[rows]
+    a_d, b_d = rom_d.a, rom_d.b
+    a_cl = a_d + b_d @ g_d
+    i_mm = np.eye(n) - m_f @ m_r
+    controller = StateSpace(a=a_cl @ i_mm, b=a_cl @ m_f, c=g_d @ i_mm, d=g_d @ m_f, dt_s=period_s)
+    return SampledLqgDesign(continuous=cont, period_s=period_s, ok=True, failure="", rom_d=rom_d, G_d=g_d,
+                            filter_gain=m_f, predictor_gain=t @ np.asarray(lp_m), controller=controller,
+                            cost_weights_d=s_cost_rom, regulator_residual=res_reg, estimator_residual=res_est)
+
+
+def assemble_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> StateSpace:
+    """Discrete closed loop at the ticks: ZOH truth + discrete controller.
+
+    State [x(t_k); xi_k], inputs [w_k; v_k], outputs [y(t_k); u_k]:
+    x_{k+1} = A_t x + B_t (u_k + w_k), z_k = M x_k + v_k, u_k = C_k xi_k + D_k z_k,
+    xi_{k+1} = A_k xi_k + B_k z_k, with (A_t, B_t) the ZOH truth at T_c and H = B.
+
+    Parameters
+    ----------
+    truth : continuous full-order model (A (n, n), B (n, n_u), C (n_y, n), D = 0).
+    design : ``SampledLqgDesign`` on a ROM with the same n_u and n_y.
+
+    Returns
+    -------
+    Discrete ``StateSpace`` (a (n + n_c, n + n_c), b (., n_u + n_z), c (n_y + n_u, .),
+    d (n_y + n_u, n_u + n_z) with the feedthrough D_k of v_k into u_k), dt_s = T_c.
+    """
+    _check_continuous(truth, "truth")
+    if truth.n_inputs != design.rom_d.n_inputs or truth.n_outputs != design.rom_d.n_outputs:
+        raise ValueError(f"truth has {truth.n_inputs} inputs / {truth.n_outputs} outputs but the ROM has "
+                         f"{design.rom_d.n_inputs} / {design.rom_d.n_outputs}: they must match")
+    td = discretize_zoh(truth, design.period_s)
+    rows = list(design.continuous.feedback_rows)
+    m = td.c[rows]
+    k = design.controller
+    n, n_c, n_u, n_y, n_z = td.n_states, k.n_states, td.n_inputs, td.n_outputs, len(rows)
+    a = np.block([[td.a + td.b @ k.d @ m, td.b @ k.c], [k.b @ m, k.a]])
+    b = np.block([[td.b, td.b @ k.d], [np.zeros((n_c, n_u)), k.b]])
+    c = np.block([[td.c, np.zeros((n_y, n_c))], [k.d @ m, k.c]])
+    d = np.block([[np.zeros((n_y, n_u)), np.zeros((n_y, n_z))], [np.zeros((n_u, n_u)), k.d]])
+    return StateSpace(a=a, b=b, c=c, d=d, dt_s=design.period_s)
+
+
+def evaluate_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> SampledLoopCovariance:
+    """Stationary covariance of y(t_k) and u_k of the sampled loop (discrete Lyapunov).
+
+    Noise: w_k with covariance W / T_c held over each period, v_k with
+    covariance V / T_c (W, V from the design). X solves
+    Phi X Phi^T - X + Gamma blkdiag(W, V) / T_c Gamma^T = 0, and
+    [Y .; . U] = C_s X C_s^T + D_s blkdiag(W, V) / T_c D_s^T.
+
+    Parameters
+    ----------
+    truth : continuous full-order model; ``to_modal_coordinates(truth)`` recommended.
+    design : ``SampledLqgDesign``.
+
+    Returns
+    -------
+    ``SampledLoopCovariance``; spectral radius >= 1 is recorded as unstable (sigma = inf).
+    """
+    cont = design.continuous
+    n_c = design.rom_d.n_states
+    n_x, n_y, n_u = truth.n_states + n_c, truth.n_outputs, truth.n_inputs
+    inf = np.inf
+
+    def not_stable(status, radius):
+        max_re = np.log(radius) / design.period_s if np.isfinite(radius) else np.nan
+        return SampledLoopCovariance(status=status, stable=False, spectral_radius=radius, max_real_pole=max_re,
+                                     sigma_y=inf, sigma_u=inf, Y=np.full((n_y, n_y), inf),
+                                     U=np.full((n_u, n_u), inf), y_var=np.full(n_y, inf), u_var=np.full(n_u, inf),
+                                     X=np.full((n_x, n_x), inf), lyapunov_residual=inf)
+
+    if not design.ok:
+        _check_continuous(truth, "truth")
+        return not_stable(DESIGN_FAILED, np.nan)
+    loop = assemble_sampled_loop(truth, design)
+    radius = float(np.max(np.abs(np.linalg.eigvals(loop.a))))
+    if not radius < 1:
+        return not_stable(UNSTABLE, radius)
+    n_z = len(cont.feedback_rows)
+    w_k = scipy.linalg.block_diag(cont.w_intensity * np.eye(n_u), cont.v_intensity * np.eye(n_z)) / design.period_s
+    q = loop.b @ w_k @ loop.b.T
+    x = scipy.linalg.solve_discrete_lyapunov(loop.a, q)
+    x = 0.5 * (x + x.T)
+    res = loop.a @ x @ loop.a.T - x + q
+    lyap_res = float(np.linalg.norm(res) / (np.linalg.norm(loop.a) ** 2 * np.linalg.norm(x)
+                                            + np.linalg.norm(x) + np.linalg.norm(q)))
+    cov = loop.c @ x @ loop.c.T + loop.d @ w_k @ loop.d.T
+    y_cov, u_cov = cov[:n_y, :n_y], cov[n_y:, n_y:]
+    return SampledLoopCovariance(status=STABLE, stable=True, spectral_radius=radius,
+                                 max_real_pole=float(np.log(radius) / design.period_s),
+                                 sigma_y=float(np.trace(y_cov)), sigma_u=float(np.trace(u_cov)), Y=y_cov, U=u_cov,
+                                 y_var=np.diag(y_cov).copy(), u_var=np.diag(u_cov).copy(), X=x,
+                                 lyapunov_residual=lyap_res)
