@@ -103,7 +103,7 @@ class ControlConfig:
     msm_equation: int = 28
     feedback_sets: tuple[str, ...] = FEEDBACK_SETS
     rho_min: float = 1e-4
-    rho_max: float = 1e3
+    rho_max: float = 1e4
     n_rho: int = 41
 
 

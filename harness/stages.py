@@ -70,13 +70,13 @@ def _record_impulse(ctx: RunContext, t: np.ndarray, Y: np.ndarray, Yn: np.ndarra
     meta = {"seed": str(ctx.cfg.seed), "dt_s": repr(float(t[1] - t[0])),
             "noise_rms_fraction": repr(ctx.cfg.impulse.noise_rms_fraction),
             "convention": "unit-sample ZOH force pulse, 1 N over [0, dt) on one input; outputs sampled at k dt"}
-    with record.McapRecorder(ctx.path("impulse.mcap"), library="moms-harness impulse",
-                             metadata={"run": meta, "versions": _versions()},
-                             geometry=record.geometry_of(truss)) as rec:
+    with record.McapRecorder(ctx.path("impulse.mcap"), metadata={"run": meta, "versions": _versions()},
+                             geometry=record.TrussGeometry.from_truss(truss)) as rec:
         rec.add_attachment("config.toml", (ctx.run_dir / "config.toml").read_bytes(), "application/toml")
         for j, a in enumerate(truss.actuator_names):
-            rec.add_signal_block(f"/impulse/{a}/y_noisy", t, Yn[:, :, j], names=list(truss.sensor_names), unit="m/s")
-            rec.add_signal_block(f"/impulse/{a}/y_clean", t, Y[:, :, j], names=list(truss.sensor_names), unit="m/s")
+            for kind, data in (("y_noisy", Yn), ("y_clean", Y)):
+                rec.add_signal_block(f"/impulse/{a}/{kind}", t, data[:, :, j], names=list(truss.sensor_names),
+                                     units="m/s", timeline="impulse_time")
 
 
 def _versions() -> dict[str, str]:
@@ -88,8 +88,133 @@ def stage_identify(ctx: RunContext) -> None:
     raise NotImplementedError("identify stage is being built")
 
 
+#: Paper figure numbers of the sigma_y vs sigma_u plots, by (feedback, large/small ROM).
+PAPER_FIGS = {("collocated", 0): "Fig. 6", ("collocated", 1): "Fig. 7", ("noncollocated", 0): "Fig. 8",
+              ("noncollocated", 1): "Fig. 9", ("hybrid", 0): "Fig. 10", ("hybrid", 1): "Fig. 11"}
+#: Frequency grid of the ROM overlays, rad/s.
+FRF_GRID = np.logspace(np.log10(2 * np.pi * 0.5), np.log10(2 * np.pi * 400), 1500)
+LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable", "max_real_pole", "status",
+               "riccati_residual", "lyapunov_residual")
+
+
+def _roms(ctx: RunContext, n_c: int) -> list:
+    """The ROMs of the configured methods at order n_c, plus MT-MSM by Eq. 27 (for the paper's claim)."""
+    from moms import reduction  # noqa: PLC0415
+
+    cfg = ctx.cfg.control
+    modes, msv, mm = ctx.results["modes"], ctx.results["msv"], ctx.results["moms"]
+    out = []
+    for method in cfg.methods:
+        if method == "MOMS":
+            out.append(("MOMS", reduction.moms_rom(mm, n_c)))
+        elif method == "MT-MSV":
+            out.append(("MT-MSV", reduction.mt_msv_rom(modes, n_c, msv=msv)))
+        elif method == "BR":
+            out.append(("Balanced Reduction", reduction.balanced_rom(modes, n_c)))
+        elif method == "MT-MSM":
+            out.append(("MT-MSM", reduction.mt_msm_rom(modes, n_c, equation=cfg.msm_equation)))
+            other = 27 if cfg.msm_equation == 28 else 28
+            out.append((f"MT-MSM (Eq. {other})", reduction.mt_msm_rom(modes, n_c, equation=other)))
+    return out
+
+
 def stage_control(ctx: RunContext) -> None:
-    raise NotImplementedError("control stage is being built")
+    """ROMs, Tables 1-2, LQG rho sweeps against the truth (Figs. 6-11), lqg.csv, report.md."""
+    from harness import report  # noqa: PLC0415
+    from moms import lqg, reduction  # noqa: PLC0415
+
+    cfg = ctx.cfg.control
+    truth = ctx.results["truth"]
+    truss = ctx.results["truss"]
+    modes, msv, mm = ctx.results["modes"], ctx.results["msv"], ctx.results["moms"]
+    truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
+    t1 = reduction.table1_rows(mm, modes, msv=msv, msm_equation=cfg.msm_equation)
+    t2 = reduction.table2_rows(modes, truth_ss, msv=msv, moms=mm, orders=cfg.rom_sizes,
+                               msm_equation=cfg.msm_equation)
+    for name, rows in (("table1", t1), ("table2", t2)):
+        write_text(ctx.path(f"{name}.csv"), reduction.table_to_csv(rows))
+        write_text(ctx.path(f"{name}.md"), reduction.table_to_markdown(rows))
+    t2d = [dict(model=r.model, n_c=r.n_c, percent_norm_difference=r.percent_norm_difference,
+                percent_error_norm=r.percent_error_norm) for r in t2]
+    rhos = np.logspace(np.log10(cfg.rho_min), np.log10(cfg.rho_max), cfg.n_rho)
+    full = reduction.full_order_model(modes)
+    refs = [("full identified", full.system), ("full truth", truth_ss)]
+    rows: list[dict] = []
+    jobs = [(label, rom.system, n_c) for n_c in cfg.rom_sizes for label, rom in _roms(ctx, n_c)]
+    jobs += [(label, ss, ss.n_states) for label, ss in refs]
+    n_jobs = len(jobs) * len(cfg.feedback_sets)
+    k = 0
+    for label, ss, n_c in jobs:
+        for fb in cfg.feedback_sets:
+            for r in lqg.sweep_rho(ss, truth_ss, method=label, feedback=fb, rhos=rhos):
+                rows.append({c: getattr(r, c) for c in LQG_COLUMNS})
+            k += 1
+            ctx.log(f"  LQG sweep {k}/{n_jobs}: {label}, N_C = {n_c}, {fb}, {len(rhos)} rho")
+    lines = [",".join(LQG_COLUMNS)] + [",".join(str(r[c]) for c in LQG_COLUMNS) for r in rows]
+    write_text(ctx.path("lqg.csv"), "\n".join(lines) + "\n")
+    ref_rows = [r for r in rows if r["method"].startswith("full")]
+    rom_rows = [r for r in rows if not r["method"].startswith("full")]
+    for fb in cfg.feedback_sets:
+        for i, n_c in enumerate(cfg.rom_sizes):
+            figures.plot_lqg_tradeoff(rom_rows, feedback=fb, n_c=n_c, references=ref_rows,
+                                      path=ctx.path(f"figures/lqg_{fb}_nc{n_c}.png"),
+                                      paper_fig=PAPER_FIGS.get((fb, i), ""))
+    g_truth = figures.freq_response(truth_ss.a, truth_ss.b, truth_ss.c, FRF_GRID)
+    for n_c in cfg.rom_sizes:
+        curves = {label: figures.freq_response(rom.system.a, rom.system.b, rom.system.c, FRF_GRID)
+                  for label, rom in _roms(ctx, n_c)}
+        figures.plot_frf_overlay(FRF_GRID, curves, g_truth, truss.sensor_names, truss.actuator_names,
+                                 ctx.path(f"figures/rom_frf_nc{n_c}.png"), channels=[(0, 0), (4, 0), (3, 1)],
+                                 title=f"ROMs (N_C = {n_c}) vs truth: collocated {truss.sensor_names[0]}/"
+                                       f"{truss.actuator_names[0]} and noncollocated channels")
+    items = report.claims(rows, t2d, sizes=cfg.rom_sizes)
+    ctx.results.update(lqg_rows=rows, table2=t2d, claims=items, truth_ss=truth_ss)
+    ctx.notes["control"] = {"n_designs": len(rows), "n_unstable": sum(not r["stable"] for r in rows),
+                            "table2": t2d, "claims": [{"claim": a, "numbers": b, "verdict": c} for a, b, c in items]}
+    _write_report(ctx, t1, t2d, items)
+
+
+def _write_report(ctx: RunContext, t1, t2d, items) -> None:
+    from harness import report  # noqa: PLC0415
+    from moms import reduction  # noqa: PLC0415
+
+    cfg = ctx.cfg.control
+    ident = ctx.notes.get("identify", {})
+    figs = "\n".join(f"![{fb} N_C={n_c}](figures/lqg_{fb}_nc{n_c}.png)" for fb in cfg.feedback_sets
+                     for n_c in cfg.rom_sizes)
+    text = f"""# Run report
+
+Seed {ctx.cfg.seed}. Every number below was computed in this run; the paper's values are quoted for comparison.
+
+## Identification
+
+{ident.get("summary_md", "")}
+
+## Table 1: modal controllability measures (normalized to 1)
+
+{reduction.table_to_markdown(t1)}
+The paper's Table 1 has MOMS 1.0000, 0.7410, 0.4497, ...; MT-MSV 1.0000, 0.8514, 0.5379, ...; MT-MSM 1.0000,
+0.1512, 0.0774, ... (its truss; the orderings, not the values, are comparable).
+
+## Table 2: error in ROM static completeness (Eq. 29)
+
+{report.table2_comparison_markdown(t2d)}
+## The paper's statements
+
+{report.claims_markdown(items)}
+## LQG trade-off curves (Figs. 6-11)
+
+sigma_y = tr Y vs sigma_u = tr U (Eqs. 38-40) of each ROM-based LQG controller closed around the full-order truth,
+rho from {cfg.rho_min:g} to {cfg.rho_max:g} ({cfg.n_rho} values, log-spaced; sigma_y saturates at both ends). Dashed:
+full-order designs on the identified model and on the truth.
+
+{figs}
+
+ROM frequency responses against the truth: {", ".join(f"figures/rom_frf_nc{n}.png" for n in cfg.rom_sizes)}.
+"""
+    if "closed_loop_md" in ctx.notes:
+        text += "\n## Closed loop in MuJoCo\n\n" + str(ctx.notes["closed_loop_md"])
+    write_text(ctx.path("report.md"), text)
 
 
 def stage_closed_loop(ctx: RunContext) -> None:

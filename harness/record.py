@@ -1,0 +1,982 @@
+"""MCAP record of a harness run: schemas, channels, metadata, attachments, reading back.
+
+MCAP is the record, Rerun is a view: everything ``harness.view`` draws is rebuilt
+from what this module writes. Signals are stored in blocks, one protobuf message
+per block of samples (``moms_harness.SignalBlock``), because one message per
+1 kHz sample would cost as much as the simulation itself. The truss geometry is
+one ``moms_harness.TrussGeometry`` message. Decimated truss frames are stored
+three ways: exactly, as a ``SignalBlock`` of nodal displacements on
+``/truss/q`` (what ``read_recording`` returns), and for other tools (Foxglove,
+``rerun file.mcap``) as ``foxglove.PointCloud`` node positions on
+``/truss/nodes`` and ``foxglove.SceneUpdate`` bars (LINE_LIST) on
+``/truss/scene``, in the world x-z plane (y = 0).
+
+File layout: zstd chunks, chunk CRCs and a data-section CRC, summary with chunk,
+message, metadata and attachment indexes. A metadata record named
+``FORMAT_METADATA`` marks files written here; ``read_recording`` rejects files
+without it. Times: ``log_time`` of a block is its first sample time in ns of
+simulation time (not wall time), so a run starts near 0.
+
+Interrupt safety: every write holds SIGINT/SIGTERM back until the write is
+complete, so an interrupt never leaves a half-written record, and
+``McapRecorder.__exit__`` finishes the file when the ``with`` block exits by an
+exception (``KeyboardInterrupt`` included). ``sigterm_as_keyboard_interrupt``
+makes SIGTERM exit the ``with`` block the same way. SIGKILL cannot be handled:
+such a file has no footer and ``read_recording`` reports it as truncated.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import signal
+import struct
+import threading
+import time
+import zlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
+from mcap.stream_reader import StreamReader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+#: Value of the ``format`` key of the ``FORMAT_METADATA`` record.
+FORMAT_NAME = "moms-harness-mcap"
+#: Version of the layout described in the module docstring.
+FORMAT_VERSION = "1"
+#: Name of the metadata record that marks a file as written by this module.
+FORMAT_METADATA = "moms_harness.format"
+#: Default MCAP header ``library`` string.
+DEFAULT_LIBRARY = "moms-harness/0.1.0"
+#: Uncompressed chunk size, bytes: 1 MiB holds ~2 s of a 6-wide 1 kHz signal
+#: plus the other channels, and keeps random access cheap.
+DEFAULT_CHUNK_SIZE_B = 1 << 20
+#: Truss frame rate, Hz of simulation time (a smooth animation, 3 % of 1 kHz).
+DEFAULT_FRAME_RATE_HZ = 30.0
+#: Timeline (clock) name of closed-loop signals; impulse tests may use another.
+DEFAULT_TIMELINE = "sim_time"
+
+#: Reserved topics (``/truss/...`` cannot be used by ``add_signal_block``).
+TOPIC_GEOMETRY = "/truss/geometry"
+TOPIC_FRAMES_Q = "/truss/q"
+TOPIC_NODES = "/truss/nodes"
+TOPIC_SCENE = "/truss/scene"
+RESERVED_PREFIX = "/truss/"
+#: Conventional closed-loop signal topics (the view plots y and u by default).
+TOPIC_Y = "/signals/y"
+TOPIC_U = "/signals/u"
+TOPIC_W = "/signals/w"
+TOPIC_V = "/signals/v"
+TOPIC_Z = "/signals/z"
+TOPIC_XHAT = "/signals/xhat"
+
+#: Foxglove frame id of the truss plane; x along the span, z up, y = 0.
+WORLD_FRAME = "world"
+#: Foxglove drawing: bar line thickness, m, and colour (RGBA, 0..1).
+SCENE_BAR_THICKNESS_M = 0.02
+SCENE_BAR_RGBA = (0.2, 0.4, 0.8, 1.0)
+SCENE_ENTITY_ID = "truss"
+
+_NS_PER_S = 1_000_000_000
+#: Tolerance on ``t * rate`` when deciding the frame tick of a sample, in
+#: ticks: keeps a sample at exactly k/rate (up to rounding) on tick k.
+_TICK_TOLERANCE = 1e-9
+_TOPIC_RE = re.compile(r"^(/[A-Za-z0-9_\-]+)+$")
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: Footer record tail: summary_crc (4 bytes) then the closing magic.
+_FOOTER_CRC_AND_MAGIC_B = 4 + len(_MCAP_MAGIC)
+
+
+class RecordingError(ValueError):
+    """A recording cannot be written or read: the message names the file and the problem."""
+
+
+class RecordingExistsError(RecordingError, FileExistsError):
+    """The target file exists; ``McapRecorder`` never overwrites a recording."""
+
+
+# --------------------------------------------------------------------------- schemas
+
+
+def _message_classes() -> dict[str, type]:
+    """Build the ``moms_harness`` protobuf messages at runtime (no protoc)."""
+    fld = descriptor_pb2.FieldDescriptorProto
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="moms_harness/record.proto", package="moms_harness", syntax="proto3")
+    layouts = {
+        "SignalBlock": [  # (n,) times; (n, width) values, row-major
+            ("t_s", fld.TYPE_DOUBLE), ("width", fld.TYPE_UINT32), ("values", fld.TYPE_DOUBLE),
+            ("names", fld.TYPE_STRING), ("units", fld.TYPE_STRING)],
+        "TrussGeometry": [
+            ("node_names", fld.TYPE_STRING), ("node_x_m", fld.TYPE_DOUBLE),
+            ("node_z_m", fld.TYPE_DOUBLE), ("bar_node_i", fld.TYPE_UINT32),
+            ("bar_node_j", fld.TYPE_UINT32), ("dof_names", fld.TYPE_STRING),
+            ("dof_node", fld.TYPE_UINT32), ("dof_dir", fld.TYPE_UINT32),
+            ("actuator_names", fld.TYPE_STRING), ("actuator_dof", fld.TYPE_UINT32),
+            ("sensor_names", fld.TYPE_STRING), ("sensor_dof", fld.TYPE_UINT32),
+            ("bay_length_m", fld.TYPE_DOUBLE)],
+    }
+    scalar = {"width", "bay_length_m"}
+    for msg_name, fields in layouts.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for number, (name, ftype) in enumerate(fields, start=1):
+            label = fld.LABEL_OPTIONAL if name in scalar else fld.LABEL_REPEATED
+            msg.field.add(name=name, number=number, type=ftype, label=label)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"moms_harness.{n}"))
+            for n in layouts}
+
+
+_CLASSES = _message_classes()
+SignalBlockMsg = _CLASSES["SignalBlock"]
+TrussGeometryMsg = _CLASSES["TrussGeometry"]
+SCHEMA_SIGNAL_BLOCK = SignalBlockMsg.DESCRIPTOR.full_name
+SCHEMA_GEOMETRY = TrussGeometryMsg.DESCRIPTOR.full_name
+SCHEMA_POINT_CLOUD = PointCloud.DESCRIPTOR.full_name
+SCHEMA_SCENE_UPDATE = SceneUpdate.DESCRIPTOR.full_name
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True, eq=False)
+class TrussGeometry:
+    """What a view needs to draw the truss: nodes, bars, DOF, actuator and sensor DOF.
+
+    Attributes
+    ----------
+    node_names : (n_nodes,) names.
+    node_xy : (n_nodes, 2) float array, m; columns are world x and z.
+    bars : (n_bars, 2) int array of node indices.
+    dof_names : (n_dof,) names ``<node>_<x|z>``; the columns of q.
+    dof_node : (n_dof,) int array, node index of each DOF.
+    dof_dir : (n_dof,) int array, 0 for x, 1 for z.
+    actuator_names : (n_u,) names; actuator_dof : (n_u,) int array, DOF of each force.
+    sensor_names : (n_y,) names; sensor_dof : (n_y,) int array, DOF of each velocity sensor.
+    bay_length_m : bay length, m (the length scale of the drawing).
+    """
+
+    node_names: tuple[str, ...]
+    node_xy: np.ndarray
+    bars: np.ndarray
+    dof_names: tuple[str, ...]
+    dof_node: np.ndarray
+    dof_dir: np.ndarray
+    actuator_names: tuple[str, ...]
+    actuator_dof: np.ndarray
+    sensor_names: tuple[str, ...]
+    sensor_dof: np.ndarray
+    bay_length_m: float
+
+    @classmethod
+    def from_truss(cls, truss: Any) -> TrussGeometry:
+        """Geometry of a ``harness.truss.Truss``.
+
+        Actuator ``u_<dof>`` and sensor ``v_<dof>`` act on DOF ``<dof>`` (the naming of
+        ``harness.truss.build_truss``).
+        """
+        dof_names = tuple(truss.dof_names)
+
+        def dofs(names: Sequence[str], prefix: str) -> np.ndarray:
+            out = []
+            for n in names:
+                if not n.startswith(prefix) or n[len(prefix):] not in dof_names:
+                    raise ValueError(f"{n!r} is not {prefix}<dof> for a DOF of the truss ({dof_names[0]}, ...)")
+                out.append(dof_names.index(n[len(prefix):]))
+            return np.array(out, dtype=np.int64)
+
+        geometry = cls(
+            node_names=tuple(truss.node_names), node_xy=np.array(truss.node_xy, dtype=float),
+            bars=np.array(truss.bars, dtype=np.int64), dof_names=dof_names,
+            dof_node=np.array(truss.dof_node, dtype=np.int64), dof_dir=np.array(truss.dof_dir, dtype=np.int64),
+            actuator_names=tuple(truss.actuator_names), actuator_dof=dofs(truss.actuator_names, "u_"),
+            sensor_names=tuple(truss.sensor_names), sensor_dof=dofs(truss.sensor_names, "v_"),
+            bay_length_m=float(truss.spec.bay_length_m))
+        geometry.validate()
+        return geometry
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_names)
+
+    @property
+    def n_bars(self) -> int:
+        return self.bars.shape[0]
+
+    @property
+    def n_dof(self) -> int:
+        return len(self.dof_names)
+
+    @property
+    def bar_length_m(self) -> np.ndarray:
+        """(n_bars,) undeformed bar lengths, m."""
+        d = self.node_xy[self.bars[:, 1]] - self.node_xy[self.bars[:, 0]]
+        return np.hypot(d[:, 0], d[:, 1])
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent field."""
+        n_nodes, n_dof = self.n_nodes, self.n_dof
+        if self.node_xy.shape != (n_nodes, 2) or not np.all(np.isfinite(self.node_xy)):
+            raise ValueError(f"geometry.node_xy has shape {self.node_xy.shape}: must be finite ({n_nodes}, 2)")
+        if self.bars.ndim != 2 or self.bars.shape[1] != 2 or self.bars.size == 0:
+            raise ValueError(f"geometry.bars has shape {self.bars.shape}: must be (n_bars >= 1, 2)")
+        for key, arr, upper in (("bars", self.bars, n_nodes), ("dof_node", self.dof_node, n_nodes),
+                                ("dof_dir", self.dof_dir, 2), ("actuator_dof", self.actuator_dof, n_dof),
+                                ("sensor_dof", self.sensor_dof, n_dof)):
+            if arr.size and (arr.min() < 0 or arr.max() >= upper):
+                raise ValueError(f"geometry.{key} has values in [{arr.min()}, {arr.max()}]: must be in [0, {upper})")
+        for key, arr, names in (("dof_node", self.dof_node, self.dof_names),
+                                ("dof_dir", self.dof_dir, self.dof_names),
+                                ("actuator_dof", self.actuator_dof, self.actuator_names),
+                                ("sensor_dof", self.sensor_dof, self.sensor_names)):
+            if arr.shape != (len(names),):
+                raise ValueError(f"geometry.{key} has shape {arr.shape}: must be ({len(names)},), one per name")
+        if len(set(zip(self.dof_node.tolist(), self.dof_dir.tolist()))) != n_dof:
+            raise ValueError("geometry.dof_node/dof_dir: two DOF are the same node and direction")
+        if np.any(self.bar_length_m <= 0):
+            raise ValueError("geometry.bars: a bar has zero length")
+        if not np.isfinite(self.bay_length_m) or self.bay_length_m <= 0:
+            raise ValueError(f"geometry.bay_length_m = {self.bay_length_m!r}: must be a finite number > 0")
+
+    def nodal_displacement(self, q: np.ndarray) -> np.ndarray:
+        """Displacement of every node (zero at fixed nodes).
+
+        Parameters
+        ----------
+        q : (n, n_dof) array of DOF displacements, m.
+
+        Returns
+        -------
+        (n, n_nodes, 2) array, m; last axis is world x, z.
+        """
+        d = np.zeros((q.shape[0], self.n_nodes, 2))
+        d[:, self.dof_node, self.dof_dir] = q
+        return d
+
+    def node_positions(self, q: np.ndarray, *, magnification: float = 1.0) -> np.ndarray:
+        """Node positions x0 + magnification * d, (n, n_nodes, 2) array, m (world x, z)."""
+        return self.node_xy[None, :, :] + magnification * self.nodal_displacement(q)
+
+    def bar_strain(self, q: np.ndarray) -> np.ndarray:
+        """Axial bar strain (elongation / length), linearized in q.
+
+        eps_b = e_b . (d_j - d_i) / L_b with e_b the unit vector from node i to j, the
+        same small-displacement kinematics as the stiffness matrix K.
+
+        Parameters
+        ----------
+        q : (n, n_dof) array of DOF displacements, m.
+
+        Returns
+        -------
+        (n, n_bars) array, dimensionless; positive is tension.
+        """
+        d = self.nodal_displacement(q)
+        length = self.bar_length_m
+        e = (self.node_xy[self.bars[:, 1]] - self.node_xy[self.bars[:, 0]]) / length[:, None]
+        rel = d[:, self.bars[:, 1], :] - d[:, self.bars[:, 0], :]
+        return np.einsum("nbk,bk->nb", rel, e) / length
+
+
+@dataclass(frozen=True, eq=False)
+class Signal:
+    """One recorded signal topic, all blocks concatenated in time order.
+
+    Attributes
+    ----------
+    t_s : (n,) sample times, s, strictly increasing.
+    values : (n, width) samples, in ``units``.
+    names : (width,) column names.
+    units : (width,) column units (SI, e.g. ``"m/s"``, ``"N"``).
+    timeline : name of the clock ``t_s`` is on (``"sim_time"`` for the closed loop).
+    n_blocks : number of messages the signal was written in.
+    """
+
+    t_s: np.ndarray
+    values: np.ndarray
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    timeline: str
+    n_blocks: int
+
+
+@dataclass(frozen=True, eq=False)
+class TrussFrames:
+    """Decimated truss frames: exact nodal displacements at the frame times.
+
+    Attributes
+    ----------
+    t_s : (n_frames,) frame times, s of simulation time.
+    q : (n_frames, n_dof) DOF displacements, m.
+    frame_rate_hz : decimation rate the frames were taken at, Hz of simulation time.
+    """
+
+    t_s: np.ndarray
+    q: np.ndarray
+    frame_rate_hz: float
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """Everything read back from one MCAP recording.
+
+    Attributes
+    ----------
+    path : the file.
+    library : MCAP header ``library`` string.
+    metadata : metadata records by name (the ``FORMAT_METADATA`` record excluded).
+    attachments : attachment bytes by name; attachment_media_types : media type by name.
+    geometry : the truss geometry.
+    signals : by topic, each with its blocks concatenated.
+    frames : decimated truss frames, or ``None`` if none were written.
+    message_count : number of MCAP messages in the file.
+    """
+
+    path: Path
+    library: str
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    attachment_media_types: dict[str, str]
+    geometry: TrussGeometry
+    signals: dict[str, Signal]
+    frames: TrussFrames | None
+    message_count: int
+
+
+class FrameDecimator:
+    """Picks samples at a fixed rate of simulation time, the same way whatever the blocking.
+
+    Sample i is a frame when its tick ``floor(t_i * rate_hz)`` is above the tick of
+    every earlier sample: the first sample at or after each time k / rate_hz. The
+    choice depends only on the sample times, not on how they are split into
+    blocks, so the recorder and the view (live or replayed) pick the same frames.
+    This object is stateful (the last tick seen); use one per stream of samples.
+
+    Parameters
+    ----------
+    rate_hz : frame rate, Hz of simulation time, > 0.
+    """
+
+    def __init__(self, rate_hz: float):
+        if not np.isfinite(rate_hz) or rate_hz <= 0:
+            raise ValueError(f"frame rate_hz = {rate_hz!r}: must be a finite number > 0")
+        self.rate_hz = float(rate_hz)
+        self._last_tick = -np.inf
+
+    def select(self, t_s: np.ndarray) -> np.ndarray:
+        """Indices into ``t_s`` (non-decreasing, s) of the frame samples, in order."""
+        tick = np.floor(np.asarray(t_s, dtype=float) * self.rate_hz + _TICK_TOLERANCE)
+        if tick.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        prev = np.concatenate([[self._last_tick], tick[:-1]])
+        self._last_tick = max(self._last_tick, float(tick[-1]))
+        return np.flatnonzero(tick > prev)
+
+
+# --------------------------------------------------------------------------- signals
+
+
+class _InterruptGate:
+    """Holds SIGINT/SIGTERM back while a write is in progress, then delivers them.
+
+    A write interrupted half-way would leave the MCAP writer's chunk and index
+    state inconsistent, and then even ``finish()`` could not produce a valid file.
+    The gate is installed once per recorder (a handler swap per write would cost
+    ~17 us); ``with gate:`` marks a write. Signals outside writes go straight to
+    the previous handler. Only the main thread can install handlers; elsewhere
+    the gate does nothing.
+    """
+
+    def __init__(self) -> None:
+        self._busy = 0
+        self._pending: list[int] = []
+        self._old: dict[int, Any] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handler = signal.getsignal(sig)
+            if handler is None:  # installed from C; cannot be restored from Python
+                continue
+            self._old[sig] = handler
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self._busy:
+            self._pending.append(signum)
+        else:
+            self._deliver(signum, frame)
+
+    def _deliver(self, signum: int, frame: Any) -> None:
+        handler = self._old[signum]
+        if callable(handler):
+            handler(signum, frame)
+        elif handler == signal.SIG_DFL:
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
+
+    def __enter__(self) -> None:
+        self._busy += 1
+
+    def __exit__(self, *exc: object) -> None:
+        self._busy -= 1
+        if not self._busy and self._pending:
+            signum = self._pending[0]
+            self._pending.clear()
+            self._deliver(signum, None)
+
+    def remove(self) -> None:
+        """Restore the previous handlers (unless someone replaced the gate since).
+
+        A gate that someone else saved and reinstalls later keeps passing signals on.
+        """
+        for sig, handler in self._old.items():
+            if signal.getsignal(sig) == self._handle:
+                signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def sigterm_as_keyboard_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into ``KeyboardInterrupt`` for the duration of a run.
+
+    SIGTERM's default action ends the process without unwinding, so an open
+    ``McapRecorder`` could not finish its file. Inside this block SIGTERM raises
+    ``KeyboardInterrupt`` like SIGINT does; the previous handler is restored after.
+    Must be used from the main thread (Python only runs signal handlers there).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("sigterm_as_keyboard_interrupt() must be used in the main thread")
+
+    def handler(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    old = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _check_topic(topic: str) -> None:
+    if not isinstance(topic, str) or not _TOPIC_RE.match(topic):
+        raise ValueError(f"topic {topic!r}: must look like '/a/b' (letters, digits, '_', '-')")
+
+
+def _check_str_dict(what: str, data: Mapping[str, str]) -> dict[str, str]:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what}: must be a dict of str to str, got {type(data).__name__}")
+    for k, v in data.items():
+        if not isinstance(k, str) or not isinstance(v, str):
+            raise ValueError(f"{what}[{k!r}] = {v!r}: keys and values must be str")
+    return dict(data)
+
+
+def _check_times(what: str, t_s: np.ndarray, after_s: float | None) -> np.ndarray:
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1:
+        raise ValueError(f"{what}: t_s has shape {t.shape}: must be (n,)")
+    if t.size == 0:
+        return t
+    if not np.all(np.isfinite(t)) or t[0] < 0:
+        raise ValueError(f"{what}: t_s must be finite and >= 0 (got first {t[0]!r})")
+    if np.any(np.diff(t) <= 0):
+        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ValueError(f"{what}: t_s must be strictly increasing; t_s[{k}] = {t[k]!r} >= t_s[{k + 1}] = {t[k + 1]!r}")
+    if after_s is not None and t[0] <= after_s:
+        raise ValueError(f"{what}: block starts at t = {t[0]!r} s, "
+                         f"not after the previous block's last t = {after_s!r} s")
+    return t
+
+
+def _ns(t_s: float) -> int:
+    return int(round(t_s * _NS_PER_S))
+
+
+@dataclass(frozen=True, eq=False)
+class _SignalChannel:
+    channel_id: int
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    timeline: str
+
+
+class McapRecorder:
+    """Writes one run to a new MCAP file; use as a context manager.
+
+    Parameters
+    ----------
+    path : file to create; an existing file is never overwritten.
+    geometry : the truss (written once, as ``/truss/geometry``).
+    metadata : metadata records to write at once, ``{name: {key: value}}`` (all str).
+    library : MCAP header ``library`` string.
+    frame_rate_hz : decimation rate of ``add_truss_frames``, Hz of simulation time.
+    foxglove_magnification : displacement magnification of the Foxglove channels
+        (``/truss/nodes``, ``/truss/scene``) only; 1 draws true positions. The exact
+        q on ``/truss/q`` is never scaled.
+    chunk_size_b : uncompressed chunk size, bytes.
+
+    Raises
+    ------
+    RecordingExistsError : ``path`` exists.
+    RecordingError : ``path``'s directory does not exist or cannot be written.
+    """
+
+    def __init__(self, path: str | Path, *, geometry: TrussGeometry,
+                 metadata: Mapping[str, Mapping[str, str]] | None = None,
+                 library: str = DEFAULT_LIBRARY, frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ,
+                 foxglove_magnification: float = 1.0, chunk_size_b: int = DEFAULT_CHUNK_SIZE_B):
+        geometry.validate()
+        if not np.isfinite(foxglove_magnification) or foxglove_magnification <= 0:
+            raise ValueError(f"foxglove_magnification = {foxglove_magnification!r}: must be a finite number > 0")
+        if not isinstance(chunk_size_b, int) or chunk_size_b < 1024:
+            raise ValueError(f"chunk_size_b = {chunk_size_b!r}: must be an integer >= 1024")
+        initial = {}
+        for name, data in (metadata or {}).items():
+            if not isinstance(name, str) or not name or name == FORMAT_METADATA:
+                raise ValueError(f"metadata name {name!r}: must be a non-empty str other than {FORMAT_METADATA!r}")
+            initial[name] = _check_str_dict(f"metadata {name!r}", data)
+        self.path = Path(path)
+        self.geometry = geometry
+        self._decimator = FrameDecimator(frame_rate_hz)
+        self._magnification = float(foxglove_magnification)
+        self._scene_template = self._make_scene_template()
+        try:
+            self._file = open(self.path, "xb")  # noqa: SIM115 (closed in close())
+        except FileExistsError:
+            raise RecordingExistsError(f"{self.path}: file exists; a recording is never overwritten "
+                                       "(choose a new path or delete it)") from None
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot create the recording ({e.strerror})") from e
+        self._closed = False
+        self._sequence: dict[int, int] = {}
+        self._channels: dict[str, _SignalChannel] = {}
+        self._last_t: dict[str, float] = {}
+        self._metadata_names: set[str] = set()
+        self._attachment_names: set[str] = set()
+        self._last_log_time_ns = 0
+        self._message_count = 0
+        self._gate = _InterruptGate()
+        try:
+            with self._gate:
+                self._writer = Writer(self._file, chunk_size=chunk_size_b, compression=CompressionType.ZSTD,
+                                      enable_crcs=True, enable_data_crcs=True)
+                self._writer.start(profile="", library=library)
+                self._schema_ids = {
+                    cls.DESCRIPTOR.full_name: self._writer.register_schema(
+                        name=cls.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
+                        data=build_file_descriptor_set(cls).SerializeToString())
+                    for cls in (SignalBlockMsg, TrussGeometryMsg, PointCloud, SceneUpdate)}
+                self._writer.add_metadata(FORMAT_METADATA, {
+                    "format": FORMAT_NAME, "version": FORMAT_VERSION,
+                    "frame_rate_hz": repr(self._decimator.rate_hz),
+                    "foxglove_magnification": repr(self._magnification)})
+                self._fixed_channels = {
+                    topic: self._register(topic, schema, {})
+                    for topic, schema in ((TOPIC_GEOMETRY, SCHEMA_GEOMETRY), (TOPIC_FRAMES_Q, SCHEMA_SIGNAL_BLOCK),
+                                          (TOPIC_NODES, SCHEMA_POINT_CLOUD), (TOPIC_SCENE, SCHEMA_SCENE_UPDATE))}
+                self._write(self._fixed_channels[TOPIC_GEOMETRY], 0, _geometry_message(geometry).SerializeToString())
+                for name, data in initial.items():
+                    self._writer.add_metadata(name, data)
+                    self._metadata_names.add(name)
+        except BaseException:  # nothing useful was written: leave no file behind
+            self._file.close()
+            self.path.unlink()
+            self._gate.remove()
+            raise
+
+    # -- context manager
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def message_count(self) -> int:
+        """Number of messages written so far."""
+        return self._message_count
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes, footer) and close it; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            with self._gate:
+                self._writer.finish()
+        finally:
+            self._file.close()
+            self._gate.remove()
+
+    # -- low level
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RecordingError(f"{self.path}: the recorder is closed")
+
+    def _register(self, topic: str, schema: str, metadata: dict[str, str]) -> int:
+        cid = self._writer.register_channel(topic=topic, message_encoding=MessageEncoding.Protobuf,
+                                            schema_id=self._schema_ids[schema], metadata=metadata)
+        self._sequence[cid] = 0
+        return cid
+
+    def _write(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
+        seq = self._sequence[channel_id]
+        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, publish_time=log_time_ns,
+                                 sequence=seq, data=data)
+        self._sequence[channel_id] = seq + 1
+        self._last_log_time_ns = max(self._last_log_time_ns, log_time_ns)
+        self._message_count += 1
+
+    # -- public writes
+
+    def add_signal_block(self, topic: str, t_s: np.ndarray, values: np.ndarray, *, names: Sequence[str],
+                         units: str | Sequence[str], timeline: str = DEFAULT_TIMELINE) -> None:
+        """Write one block of samples of a signal as one ``SignalBlock`` message.
+
+        Parameters
+        ----------
+        topic : e.g. ``TOPIC_Y``; not under ``/truss/``.
+        t_s : (n,) sample times, s, strictly increasing, >= 0, after the previous
+            block of this topic. ``log_time`` of the message is ``t_s[0]`` in ns.
+        values : (n, width) samples.
+        names : (width,) column names; must be the same in every block of a topic.
+        units : unit of every column (one str) or (width,) units, SI.
+        timeline : clock of ``t_s``; same in every block of a topic.
+
+        An empty block (n = 0) is checked and then not written.
+        """
+        self._check_open()
+        _check_topic(topic)
+        if topic.startswith(RESERVED_PREFIX):
+            raise ValueError(f"topic {topic!r}: topics under {RESERVED_PREFIX} are reserved for the truss")
+        v = np.asarray(values, dtype=float)
+        t = _check_times(topic, t_s, self._last_t.get(topic))
+        if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] == 0:
+            raise ValueError(f"{topic}: values has shape {v.shape}: must be ({t.shape[0]}, width >= 1)")
+        names = tuple(names)
+        units = (units,) * v.shape[1] if isinstance(units, str) else tuple(units)
+        if len(names) != v.shape[1] or len(units) != v.shape[1]:
+            raise ValueError(f"{topic}: {len(names)} names and {len(units)} units for width {v.shape[1]}")
+        if not all(isinstance(s, str) for s in names + units) or not isinstance(timeline, str) or not timeline:
+            raise ValueError(f"{topic}: names, units and timeline must be str")
+        channel = self._channels.get(topic)
+        if channel is not None and (channel.names, channel.units, channel.timeline) != (names, units, timeline):
+            raise ValueError(f"{topic}: names/units/timeline {names}/{units}/{timeline!r} differ from the first "
+                             f"block's {channel.names}/{channel.units}/{channel.timeline!r}")
+        if t.size == 0:
+            return
+        msg = SignalBlockMsg(t_s=t.tolist(), width=v.shape[1], values=v.ravel().tolist(), names=names, units=units)
+        data = msg.SerializeToString()
+        with self._gate:
+            if channel is None:
+                cid = self._register(topic, SCHEMA_SIGNAL_BLOCK, {"timeline": timeline})
+                channel = self._channels[topic] = _SignalChannel(cid, names, units, timeline)
+            self._write(channel.channel_id, _ns(t[0]), data)
+            self._last_t[topic] = float(t[-1])
+
+    def add_truss_frames(self, t_s: np.ndarray, q: np.ndarray) -> int:
+        """Decimate a block of truss states to frames and write them.
+
+        Writes one ``SignalBlock`` with the frames' exact q on ``/truss/q`` and, per
+        frame, a ``foxglove.PointCloud`` of node positions (``/truss/nodes``) and a
+        ``foxglove.SceneUpdate`` with the bars as a LINE_LIST (``/truss/scene``).
+
+        Parameters
+        ----------
+        t_s : (n,) sample times, s of simulation time, strictly increasing, after
+            the previous call's.
+        q : (n, n_dof) DOF displacements, m, columns ``geometry.dof_names``.
+
+        Returns
+        -------
+        Number of frames written (samples chosen by ``FrameDecimator``).
+        """
+        self._check_open()
+        t = _check_times(TOPIC_FRAMES_Q, t_s, self._last_t.get(TOPIC_FRAMES_Q))
+        q = np.asarray(q, dtype=float)
+        if q.shape != (t.shape[0], self.geometry.n_dof) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q has shape {q.shape}: must be finite ({t.shape[0]}, {self.geometry.n_dof})")
+        if t.size == 0:
+            return 0
+        self._last_t[TOPIC_FRAMES_Q] = float(t[-1])
+        idx = self._decimator.select(t)
+        if idx.size == 0:
+            return 0
+        tf, qf = t[idx], q[idx]
+        block = SignalBlockMsg(t_s=tf.tolist(), width=qf.shape[1], values=qf.ravel().tolist(),
+                               names=self.geometry.dof_names, units=("m",) * qf.shape[1]).SerializeToString()
+        pos = self.geometry.node_positions(qf, magnification=self._magnification)
+        xyz = np.zeros((len(idx), self.geometry.n_nodes, 3), dtype="<f8")
+        xyz[:, :, 0], xyz[:, :, 2] = pos[:, :, 0], pos[:, :, 1]
+        clouds, scenes = [], []
+        for k in range(len(idx)):
+            t_ns = _ns(tf[k])
+            sec, nsec = divmod(t_ns, _NS_PER_S)
+            cloud = PointCloud(frame_id=WORLD_FRAME, point_stride=24, data=xyz[k].tobytes(), fields=[
+                PackedElementField(name=c, offset=8 * i, type=PackedElementField.FLOAT64)
+                for i, c in enumerate("xyz")])
+            cloud.timestamp.seconds, cloud.timestamp.nanos = sec, nsec
+            cloud.pose.orientation.w = 1.0
+            scene = SceneUpdate()
+            scene.CopyFrom(self._scene_template)
+            entity = scene.entities[0]
+            entity.timestamp.seconds, entity.timestamp.nanos = sec, nsec
+            entity.lines[0].points.extend([Point3(x=x, y=0.0, z=z) for x, z in pos[k].tolist()])
+            clouds.append((t_ns, cloud.SerializeToString()))
+            scenes.append((t_ns, scene.SerializeToString()))
+        with self._gate:
+            self._write(self._fixed_channels[TOPIC_FRAMES_Q], _ns(tf[0]), block)
+            for (t_ns, cloud), (_, scene) in zip(clouds, scenes):
+                self._write(self._fixed_channels[TOPIC_NODES], t_ns, cloud)
+                self._write(self._fixed_channels[TOPIC_SCENE], t_ns, scene)
+        return len(idx)
+
+    def _make_scene_template(self) -> SceneUpdate:
+        scene = SceneUpdate()
+        entity = scene.entities.add(id=SCENE_ENTITY_ID, frame_id=WORLD_FRAME)
+        line = entity.lines.add(type=LinePrimitive.LINE_LIST, thickness=SCENE_BAR_THICKNESS_M,
+                                color=Color(r=SCENE_BAR_RGBA[0], g=SCENE_BAR_RGBA[1],
+                                            b=SCENE_BAR_RGBA[2], a=SCENE_BAR_RGBA[3]))
+        line.pose.orientation.w = 1.0
+        line.indices.extend(self.geometry.bars.ravel().tolist())
+        return scene
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write a metadata record ``name`` (unique) with str keys and values."""
+        self._check_open()
+        if not isinstance(name, str) or not name or name == FORMAT_METADATA or name in self._metadata_names:
+            raise ValueError(f"metadata name {name!r}: must be a new non-empty str other than {FORMAT_METADATA!r}")
+        data = _check_str_dict(f"metadata {name!r}", data)
+        with self._gate:
+            self._writer.add_metadata(name, data)
+            self._metadata_names.add(name)
+
+    def add_attachment(self, name: str, data: bytes, media_type: str) -> None:
+        """Attach a file (e.g. controller matrices as .npz, the config as TOML).
+
+        Parameters
+        ----------
+        name : unique file name, e.g. ``"controller.npz"``.
+        data : the bytes.
+        media_type : e.g. ``"application/x-npz"``, ``"application/toml"``.
+        """
+        self._check_open()
+        if not isinstance(name, str) or not name or name in self._attachment_names:
+            raise ValueError(f"attachment name {name!r}: must be a new non-empty str")
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError(f"attachment {name!r}: data must be bytes, got {type(data).__name__}")
+        if not isinstance(media_type, str) or not media_type:
+            raise ValueError(f"attachment {name!r}: media_type {media_type!r} must be a non-empty str")
+        with self._gate:
+            self._writer.add_attachment(create_time=time.time_ns(), log_time=self._last_log_time_ns,
+                                        name=name, media_type=media_type, data=bytes(data))
+            self._attachment_names.add(name)
+
+
+def _geometry_message(g: TrussGeometry) -> Any:
+    return TrussGeometryMsg(
+        node_names=g.node_names, node_x_m=g.node_xy[:, 0].tolist(), node_z_m=g.node_xy[:, 1].tolist(),
+        bar_node_i=g.bars[:, 0].tolist(), bar_node_j=g.bars[:, 1].tolist(), dof_names=g.dof_names,
+        dof_node=g.dof_node.tolist(), dof_dir=g.dof_dir.tolist(), actuator_names=g.actuator_names,
+        actuator_dof=g.actuator_dof.tolist(), sensor_names=g.sensor_names, sensor_dof=g.sensor_dof.tolist(),
+        bay_length_m=g.bay_length_m)
+
+
+def _geometry_from_message(m: Any) -> TrussGeometry:
+    def ints(field: Any) -> np.ndarray:
+        return np.array(field, dtype=np.int64)
+
+    g = TrussGeometry(
+        node_names=tuple(m.node_names), node_xy=np.column_stack([np.array(m.node_x_m), np.array(m.node_z_m)]),
+        bars=np.column_stack([ints(m.bar_node_i), ints(m.bar_node_j)]), dof_names=tuple(m.dof_names),
+        dof_node=ints(m.dof_node), dof_dir=ints(m.dof_dir), actuator_names=tuple(m.actuator_names),
+        actuator_dof=ints(m.actuator_dof), sensor_names=tuple(m.sensor_names), sensor_dof=ints(m.sensor_dof),
+        bay_length_m=float(m.bay_length_m))
+    g.validate()
+    return g
+
+
+# --------------------------------------------------------------------------- reader
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read a recording written by ``McapRecorder``, validating it completely.
+
+    Every record is read once, in file order, with the chunk CRCs, the
+    data-section CRC and the summary CRC checked, and per-channel sequence
+    numbers checked for gaps.
+
+    Parameters
+    ----------
+    path : the ``.mcap`` file.
+
+    Raises
+    ------
+    RecordingError : the file is missing, is not MCAP, is truncated or corrupt
+        (CRC mismatch, undecodable record), or was not written by this module.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such file")
+    try:
+        with open(path, "rb") as f:
+            return _read(f, path)
+    except RecordingError:
+        raise
+    except (McapError, DecodeError, zstandard.ZstdError, struct.error, EOFError, ValueError, KeyError) as e:
+        # mcap raises CRCValidationError (a ValueError), EndOfFile, struct.error on cut records
+        raise RecordingError(f"{path}: corrupt or truncated MCAP ({type(e).__name__}: {e})") from e
+
+
+def _read(f: Any, path: Path) -> Recording:
+    size = path.stat().st_size
+    if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+    f.seek(size - len(_MCAP_MAGIC))
+    if size < 2 * len(_MCAP_MAGIC) or f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+        raise RecordingError(f"{path}: truncated MCAP (no closing magic: the writer did not finish, "
+                             "e.g. the process was killed with SIGKILL or the disk filled up)")
+    f.seek(0)
+    header: Header | None = None
+    footer: Footer | None = None
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, Attachment] = {}
+    messages: dict[int, list[Message]] = {}
+    statistics: Statistics | None = None
+    data_end = False
+    for record in StreamReader(f, validate_crcs=True).records:
+        if isinstance(record, Message):
+            messages.setdefault(record.channel_id, []).append(record)
+        elif isinstance(record, Header):
+            header = record
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Metadata) and not data_end:
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            attachments[record.name] = record
+        elif isinstance(record, DataEnd):
+            data_end = True
+        elif isinstance(record, Statistics):
+            statistics = record
+        elif isinstance(record, Footer):
+            footer = record
+    if header is None or footer is None or not data_end:
+        raise RecordingError(f"{path}: corrupt MCAP (missing header, data end or footer record)")
+    _check_summary_crc(f, path, size, footer)
+    fmt = metadata.pop(FORMAT_METADATA, None)
+    if fmt is None or fmt.get("format") != FORMAT_NAME:
+        raise RecordingError(f"{path}: not a moms-harness recording (no {FORMAT_METADATA!r} metadata record; "
+                             f"MCAP library {header.library!r})")
+    if fmt.get("version") != FORMAT_VERSION:
+        raise RecordingError(f"{path}: recording format version {fmt.get('version')!r}; "
+                             f"this reader reads version {FORMAT_VERSION}")
+    n_messages = sum(len(m) for m in messages.values())
+    if statistics is not None and statistics.message_count != n_messages:
+        raise RecordingError(f"{path}: corrupt MCAP ({n_messages} messages, statistics say {statistics.message_count})")
+
+    by_topic: dict[str, tuple[Channel, list[Message]]] = {}
+    for cid, channel in channels.items():
+        schema = schemas.get(channel.schema_id)
+        expected = {TOPIC_GEOMETRY: SCHEMA_GEOMETRY, TOPIC_NODES: SCHEMA_POINT_CLOUD,
+                    TOPIC_SCENE: SCHEMA_SCENE_UPDATE}.get(channel.topic, SCHEMA_SIGNAL_BLOCK)
+        if schema is None or schema.name != expected or schema.encoding != SchemaEncoding.Protobuf:
+            raise RecordingError(f"{path}: channel {channel.topic!r} has schema "
+                                 f"{schema.name if schema else None!r}, expected protobuf {expected!r}")
+        msgs = sorted(messages.get(cid, []), key=lambda m: m.sequence)
+        if [m.sequence for m in msgs] != list(range(len(msgs))):
+            raise RecordingError(f"{path}: channel {channel.topic!r} has gaps in its message sequence numbers")
+        by_topic[channel.topic] = (channel, msgs)
+
+    geometry_msgs = by_topic.get(TOPIC_GEOMETRY, (None, []))[1]
+    if len(geometry_msgs) != 1:
+        raise RecordingError(f"{path}: {len(geometry_msgs)} messages on {TOPIC_GEOMETRY}, expected 1")
+    try:
+        geometry = _geometry_from_message(TrussGeometryMsg.FromString(geometry_msgs[0].data))
+    except ValueError as e:
+        raise RecordingError(f"{path}: invalid truss geometry ({e})") from e
+
+    signals: dict[str, Signal] = {}
+    for topic, (channel, msgs) in by_topic.items():
+        if topic.startswith(RESERVED_PREFIX) or not msgs:
+            continue
+        signals[topic] = _concat_blocks(path, topic, msgs, channel.metadata.get("timeline", DEFAULT_TIMELINE))
+
+    frames = None
+    q_msgs = by_topic.get(TOPIC_FRAMES_Q, (None, []))[1]
+    if q_msgs:
+        q = _concat_blocks(path, TOPIC_FRAMES_Q, q_msgs, DEFAULT_TIMELINE)
+        if q.names != geometry.dof_names:
+            raise RecordingError(f"{path}: {TOPIC_FRAMES_Q} columns do not match the geometry's DOF")
+        frames = TrussFrames(t_s=q.t_s, q=q.values, frame_rate_hz=float(fmt["frame_rate_hz"]))
+    n_frames = 0 if frames is None else frames.t_s.size
+    for topic in (TOPIC_NODES, TOPIC_SCENE):
+        n = len(by_topic.get(topic, (None, []))[1])
+        if n != n_frames:
+            raise RecordingError(f"{path}: {n} messages on {topic} for {n_frames} truss frames")
+
+    return Recording(
+        path=path, library=header.library, metadata=metadata,
+        attachments={n: a.data for n, a in attachments.items()},
+        attachment_media_types={n: a.media_type for n, a in attachments.items()},
+        geometry=geometry, signals=signals, frames=frames, message_count=n_messages)
+
+
+def _check_summary_crc(f: Any, path: Path, size: int, footer: Footer) -> None:
+    """Footer.summary_crc covers the summary section up to the footer's crc field."""
+    if footer.summary_start == 0 or footer.summary_crc == 0:
+        return
+    f.seek(footer.summary_start)
+    crc = zlib.crc32(f.read(size - _FOOTER_CRC_AND_MAGIC_B - footer.summary_start))
+    if crc != footer.summary_crc:
+        raise RecordingError(f"{path}: corrupt MCAP (summary CRC {crc:#010x} != footer's {footer.summary_crc:#010x})")
+
+
+def _concat_blocks(path: Path, topic: str, msgs: list[Message], timeline: str) -> Signal:
+    blocks = [SignalBlockMsg.FromString(m.data) for m in msgs]
+    first = blocks[0]
+    width = first.width
+    names, units = tuple(first.names), tuple(first.units)
+    ts, vs = [], []
+    for k, b in enumerate(blocks):
+        t, v = np.array(b.t_s, dtype=float), np.array(b.values, dtype=float)
+        if b.width != width or tuple(b.names) != names or tuple(b.units) != units or v.size != t.size * width:
+            raise RecordingError(f"{path}: block {k} of {topic!r} is inconsistent with block 0 "
+                                 f"(width {b.width} vs {width}, {v.size} values for {t.size} samples)")
+        ts.append(t)
+        vs.append(v.reshape(t.size, width))
+    t_s = np.concatenate(ts)
+    if np.any(np.diff(t_s) <= 0):
+        raise RecordingError(f"{path}: {topic!r} sample times are not strictly increasing")
+    return Signal(t_s=t_s, values=np.concatenate(vs), names=names, units=units, timeline=timeline,
+                  n_blocks=len(blocks))

@@ -1,0 +1,919 @@
+"""Rerun view of a harness run, live or replayed from its MCAP record.
+
+MCAP is the record, Rerun is a view: ``replay`` rebuilds from the MCAP file
+alone (via ``harness.record.read_recording``) the same entities, with the same
+row counts, as live logging of the same data through ``RunView``; both go
+through the one ``RunView`` class, which is the only place entity paths are
+decided. Every logging concern is one small ``log_xxx()`` function that sends a
+whole block with ``send_columns``; fixed data is ``static``.
+
+What is drawn (entity paths in ``ENTITY_*``):
+
+* ``/truss``: the truss in 2-D, undeformed (grey, static) and deformed at the
+  decimated frame rate, the deformation magnified (``TrussStyle.magnification``,
+  by default so that the largest nodal displacement is ``AUTO_DISPLAY_FRACTION``
+  of a bay); bars coloured by axial strain (blue compression, grey zero, red
+  tension; static colour legend under the truss); actuator forces as arrows at
+  the actuated nodes; fixed supports and sensor nodes labelled (static).
+  Rerun's 2-D views have y pointing down, so world (x, z) is drawn at (x, -z).
+* ``/signals/<name>``: every recorded signal as time series (names static).
+* ``/covariance/<name>``: for y and u, the running RMS of the vector,
+  sqrt(mean_k |x_k|^2) = sqrt(trace of the running covariance estimate), against
+  the analytic (Lyapunov) value as a constant line.
+
+The deformation scale cannot be known before the run, so a live ``RunView``
+fixes each style parameter at the first flushed block where it is needed (a
+block of zeros draws the same whatever the scale). Record
+``RunView.view_metadata()`` in the MCAP (metadata record ``VIEW_METADATA``) so a
+replay uses the same scales; without it ``replay`` chooses them from all
+recorded frames (same entities and rows, other scales). Live use::
+
+    viewer = open_viewer("save", rrd_path=rrd, blueprint=default_blueprint(geometry, topics))
+    with McapRecorder(mcap, geometry=geometry) as rec, \
+            RunView(viewer.rec, geometry, analytic_rms={TOPIC_Y: s_y, TOPIC_U: s_u}) as view:
+        try:
+            for t, y, u, q in blocks:
+                rec.add_signal_block(TOPIC_Y, t, y, names=..., units="m/s")
+                view.log_signal(TOPIC_Y, t, y, names=..., units="m/s")  # same for u
+                rec.add_truss_frames(t, q)
+                view.log_truss(t, q, u=u)
+        finally:  # also on Ctrl-C: the replay then draws with the same scales
+            view.flush()
+            rec.add_metadata(VIEW_METADATA, view.view_metadata())
+    viewer.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.parse
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from harness.record import (
+    DEFAULT_FRAME_RATE_HZ,
+    DEFAULT_TIMELINE,
+    TOPIC_U,
+    TOPIC_Y,
+    FrameDecimator,
+    Recording,
+    RecordingError,
+    TrussGeometry,
+    read_recording,
+    sigterm_as_keyboard_interrupt,
+)
+
+APPLICATION_ID = "moms_harness"
+VIEWER_MODES = ("save", "spawn", "serve", "none")
+#: Rerun's default ports (gRPC log server, web viewer over HTTP).
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+#: ``serve`` binds here only: the run's data is not exposed to the network.
+LOCALHOST = "127.0.0.1"
+#: ``serve``: memory the server keeps for viewers that connect late (Rerun's default).
+DEFAULT_SERVER_MEMORY_LIMIT = "1GiB"
+#: ``serve``: seconds to wait for the server to listen, and for it to stop.
+SERVER_START_TIMEOUT_S = 20.0
+SERVER_STOP_TIMEOUT_S = 5.0
+#: ``replay_main --serve``: how often to check that the server is still running, s.
+SERVE_POLL_S = 0.5
+#: Name of the MCAP metadata record holding the view's scales and analytic values.
+VIEW_METADATA = "view"
+
+ENTITY_TRUSS = "/truss"
+ENTITY_UNDEFORMED = "/truss/undeformed"
+ENTITY_SUPPORTS = "/truss/supports"
+ENTITY_SENSORS = "/truss/sensors"
+ENTITY_BARS = "/truss/bars"
+ENTITY_NODES = "/truss/nodes"
+ENTITY_FORCES = "/truss/forces"
+ENTITY_LEGEND_COLORS = "/truss/legend/colors"
+ENTITY_LEGEND_LABELS = "/truss/legend/labels"
+ENTITY_COVARIANCE = "/covariance"
+
+#: Auto magnification: the largest nodal displacement is drawn as this fraction of a bay.
+AUTO_DISPLAY_FRACTION = 0.10
+#: Auto force scale: the largest actuator force is drawn as this fraction of a bay.
+AUTO_ARROW_FRACTION = 0.5
+#: Running-RMS lines are logged at this rate, Hz of simulation time (every
+#: sample enters the estimate; 100 Hz is smooth at any zoom of a minutes-long run).
+DEFAULT_COVARIANCE_RATE_HZ = 100.0
+#: RunView buffers this much simulation time per topic before sending, s.
+DEFAULT_FLUSH_EVERY_S = 1.0
+#: Drawing sizes, as fractions of the bay length.
+BAR_RADIUS_FRACTION = 0.012
+UNDEFORMED_RADIUS_FRACTION = 0.004
+NODE_RADIUS_FRACTION = 0.025
+SUPPORT_RADIUS_FRACTION = 0.06
+ARROW_RADIUS_FRACTION = 0.015
+#: Colour legend: number of colour segments, offset below the truss in bays,
+#: length as a fraction of the span, bar radius as a fraction of the bay.
+LEGEND_SEGMENTS = 33
+LEGEND_OFFSET_BAYS = 0.6
+LEGEND_LENGTH_FRACTION = 1.0 / 3.0
+LEGEND_RADIUS_FRACTION = 0.05
+#: Empty space around the truss in the 2-D view, bays.
+VIEW_MARGIN_BAYS = 0.5
+#: Diverging strain colormap (blue, grey, red), RGB at -1, 0, +1 of the strain limit
+#: (end points of Moreland's cool-warm map).
+STRAIN_COLORMAP_RGB = np.array([[59, 76, 192], [221, 221, 221], [180, 4, 38]], dtype=float)
+UNDEFORMED_RGB = (150, 150, 150)
+SUPPORT_RGB = (60, 60, 60)
+NODE_RGB = (40, 40, 40)
+SENSOR_RGB = (0, 150, 0)
+FORCE_RGB = (255, 140, 0)
+
+
+class ViewerError(RuntimeError):
+    """A viewer cannot be opened (no display, file exists, ...); the message says why."""
+
+
+# --------------------------------------------------------------------------- style
+
+
+@dataclass(frozen=True, eq=False)
+class TrussStyle:
+    """Scales of the truss drawing.
+
+    Attributes
+    ----------
+    magnification : drawn displacement per true displacement (dimensionless).
+    strain_limit : |axial strain| drawn at the ends of the colormap (dimensionless).
+    force_scale_m_n : drawn arrow length per actuator force, m/N.
+    """
+
+    magnification: float
+    strain_limit: float
+    force_scale_m_n: float
+
+    def __post_init__(self) -> None:
+        for key in ("magnification", "strain_limit", "force_scale_m_n"):
+            v = getattr(self, key)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"TrussStyle.{key} = {v!r}: must be a finite number > 0")
+
+    @classmethod
+    def auto(cls, geometry: TrussGeometry, q: np.ndarray, u: np.ndarray | None = None) -> TrussStyle:
+        """Scales from data: the largest displacement, strain and force of the samples.
+
+        Parameters
+        ----------
+        geometry : the truss.
+        q : (n, n_dof) DOF displacements, m.
+        u : (n, n_u) actuator forces, N, or ``None``.
+
+        A scale whose data is all zero is set to 1 (nothing is drawn differently).
+        """
+        return cls(magnification=_auto_magnification(geometry, q) or 1.0,
+                   strain_limit=_auto_strain_limit(geometry, q) or 1.0,
+                   force_scale_m_n=_auto_force_scale(geometry, u) or 1.0)
+
+
+def _auto_magnification(geometry: TrussGeometry, q: np.ndarray) -> float | None:
+    d = geometry.nodal_displacement(np.asarray(q, dtype=float))
+    d_max = float(np.max(np.hypot(d[..., 0], d[..., 1]), initial=0.0))
+    return AUTO_DISPLAY_FRACTION * geometry.bay_length_m / d_max if d_max > 0 else None
+
+
+def _auto_strain_limit(geometry: TrussGeometry, q: np.ndarray) -> float | None:
+    s_max = float(np.max(np.abs(geometry.bar_strain(np.asarray(q, dtype=float))), initial=0.0))
+    return s_max if s_max > 0 else None
+
+
+def _auto_force_scale(geometry: TrussGeometry, u: np.ndarray | None) -> float | None:
+    if u is None:
+        return None
+    u_max = float(np.max(np.abs(u), initial=0.0))
+    return AUTO_ARROW_FRACTION * geometry.bay_length_m / u_max if u_max > 0 else None
+
+
+def strain_colors(strain: np.ndarray, strain_limit: float) -> np.ndarray:
+    """RGB colours of strains on the diverging map ``STRAIN_COLORMAP_RGB``.
+
+    Parameters
+    ----------
+    strain : (...,) axial strains (dimensionless); clipped to +-strain_limit.
+    strain_limit : strain drawn at the ends of the map, > 0.
+
+    Returns
+    -------
+    (..., 3) uint8 array.
+    """
+    s = np.clip(np.asarray(strain, dtype=float) / strain_limit, -1.0, 1.0)
+    knots = np.array([-1.0, 0.0, 1.0])
+    rgb = np.stack([np.interp(s, knots, STRAIN_COLORMAP_RGB[:, c]) for c in range(3)], axis=-1)
+    return np.round(rgb).astype(np.uint8)
+
+
+def _time_column(timeline: str, t_s: np.ndarray) -> rr.TimeColumn:
+    """Duration column in ns, rounded like the MCAP log times (Rerun truncates float seconds)."""
+    t_ns = np.round(np.asarray(t_s, dtype=float) * 1e9).astype(np.int64)
+    return rr.TimeColumn(timeline, duration=t_ns.astype("timedelta64[ns]"))
+
+
+def _screen(xz: np.ndarray) -> np.ndarray:
+    """World (x, z) -> Rerun 2-D (x, -z): Rerun's 2-D y axis points down."""
+    out = np.array(xz, dtype=float)
+    out[..., 1] *= -1.0
+    return out
+
+
+class RunningMeanSquare:
+    """Running mean of |x|^2 over all samples seen, as an RMS.
+
+    sigma(k) = sqrt( sum_{j<=k} |x_j|^2 / (k + 1) ): the square root of the trace
+    of the running covariance estimate (zero-mean signals), to compare with the
+    analytic sqrt(trace(C P C^T)). The sums are carried sequentially, so the
+    result does not depend on how the samples are split into blocks (bit for bit).
+    """
+
+    def __init__(self) -> None:
+        self.n_samples = 0
+        self.sum_sq = 0.0
+
+    def update(self, values: np.ndarray) -> np.ndarray:
+        """Add (n, width) samples; return the (n,) running RMS after each of them."""
+        v = np.asarray(values, dtype=float)
+        row = (v * v).sum(axis=1)
+        cum = np.cumsum(np.concatenate([[self.sum_sq], row]))[1:]
+        count = self.n_samples + np.arange(1, row.size + 1)
+        if row.size:
+            self.sum_sq, self.n_samples = float(cum[-1]), int(count[-1])
+        return np.sqrt(cum / count)
+
+
+# --------------------------------------------------------------------------- log_xxx
+
+
+def log_geometry(rec: rr.RecordingStream, geometry: TrussGeometry) -> None:
+    """Static parts of the truss: undeformed bars, fixed supports, labelled sensor nodes."""
+    bay = geometry.bay_length_m
+    xy = _screen(geometry.node_xy)
+    rec.log(ENTITY_UNDEFORMED, rr.LineStrips2D(xy[geometry.bars], radii=UNDEFORMED_RADIUS_FRACTION * bay,
+                                               colors=UNDEFORMED_RGB, draw_order=1.0), static=True)
+    fixed = np.setdiff1d(np.arange(geometry.n_nodes), geometry.dof_node)
+    if fixed.size:
+        rec.log(ENTITY_SUPPORTS, rr.Points2D(xy[fixed], radii=SUPPORT_RADIUS_FRACTION * bay, colors=SUPPORT_RGB,
+                                             labels=[geometry.node_names[i] for i in fixed], draw_order=2.0),
+                static=True)
+    if geometry.sensor_names:
+        nodes = geometry.dof_node[geometry.sensor_dof]
+        rec.log(ENTITY_SENSORS, rr.Points2D(xy[nodes], radii=NODE_RADIUS_FRACTION * bay, colors=SENSOR_RGB,
+                                            labels=list(geometry.sensor_names), draw_order=2.0), static=True)
+
+
+def log_strain_legend(rec: rr.RecordingStream, geometry: TrussGeometry, style: TrussStyle) -> None:
+    """Static colour bar under the truss, labelled with the strain range and magnification."""
+    bay = geometry.bay_length_m
+    x0, x1 = float(geometry.node_xy[:, 0].min()), float(geometry.node_xy[:, 0].max())
+    y = -float(geometry.node_xy[:, 1].min()) + LEGEND_OFFSET_BAYS * bay
+    width = (x1 - x0) * LEGEND_LENGTH_FRACTION
+    edges = np.linspace(x0, x0 + width, LEGEND_SEGMENTS + 1)
+    strips = np.stack([np.column_stack([edges[:-1], np.full(LEGEND_SEGMENTS, y)]),
+                       np.column_stack([edges[1:], np.full(LEGEND_SEGMENTS, y)])], axis=1)
+    colors = strain_colors(np.linspace(-1.0, 1.0, LEGEND_SEGMENTS) * style.strain_limit, style.strain_limit)
+    rec.log(ENTITY_LEGEND_COLORS, rr.LineStrips2D(strips, colors=colors, radii=LEGEND_RADIUS_FRACTION * bay), static=True)
+    lim = style.strain_limit
+    rec.log(ENTITY_LEGEND_LABELS, rr.Points2D(
+        [[x0, y], [x0 + width, y], [x0 + width / 2.0, y]], radii=0.0, labels=[
+            f"{-lim:.2e} compression", f"+{lim:.2e} tension",
+            f"axial strain (deformation drawn x{style.magnification:.3g})"]),
+        static=True)
+
+
+def log_signal_style(rec: rr.RecordingStream, entity: str, names: Sequence[str], units: Sequence[str]) -> None:
+    """Static series names (with units) of a time-series entity."""
+    rec.log(entity, rr.SeriesLines(names=[f"{n} [{u}]" for n, u in zip(names, units)]), static=True)
+
+
+def log_signal_block(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, values: np.ndarray, *,
+                     timeline: str = DEFAULT_TIMELINE) -> None:
+    """One block of a signal as one ``send_columns`` call.
+
+    Parameters
+    ----------
+    entity : e.g. ``"/signals/y"``.
+    t_s : (n,) times, s, on ``timeline``.
+    values : (n, width) samples.
+    """
+    if len(t_s) == 0:
+        return
+    rec.send_columns(entity, indexes=[_time_column(timeline, t_s)],
+                     columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
+
+
+def log_covariance_block(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, running_rms: np.ndarray, *,
+                         analytic: float | None = None, timeline: str = DEFAULT_TIMELINE) -> None:
+    """Running RMS (and the constant analytic value, if known) at the given samples.
+
+    Parameters
+    ----------
+    entity : e.g. ``"/covariance/y"``.
+    t_s : (n,) times, s.
+    running_rms : (n,) running RMS values (``RunningMeanSquare.update``), in the signal's unit.
+    analytic : analytic RMS sqrt(trace(C P C^T)) in the same unit, or ``None``.
+    """
+    if len(t_s) == 0:
+        return
+    cols = [np.asarray(running_rms, dtype=float)]
+    if analytic is not None:
+        cols.append(np.full(len(t_s), float(analytic)))
+    rec.send_columns(entity, indexes=[_time_column(timeline, t_s)],
+                     columns=rr.Scalars.columns(scalars=np.column_stack(cols)))
+
+
+def log_truss_block(rec: rr.RecordingStream, geometry: TrussGeometry, t_s: np.ndarray, q: np.ndarray, *,
+                    style: TrussStyle, u: np.ndarray | None = None, timeline: str = DEFAULT_TIMELINE) -> None:
+    """Truss frames (all given rows; decimate first): bars by strain, nodes, force arrows.
+
+    Parameters
+    ----------
+    geometry : the truss.
+    t_s : (n_frames,) frame times, s.
+    q : (n_frames, n_dof) DOF displacements, m.
+    style : scales of the drawing.
+    u : (n_frames, n_u) actuator forces, N, drawn as arrows at the actuated nodes;
+        ``None`` draws no arrows.
+    """
+    n = len(t_s)
+    if n == 0:
+        return
+    bay = geometry.bay_length_m
+    q = np.asarray(q, dtype=float)
+    index = [_time_column(timeline, t_s)]
+    pos = _screen(geometry.node_positions(q, magnification=style.magnification))  # (n, n_nodes, 2)
+    colors = strain_colors(geometry.bar_strain(q), style.strain_limit)
+    rec.send_columns(ENTITY_BARS, indexes=index, columns=rr.LineStrips2D.columns(
+        strips=pos[:, geometry.bars].reshape(-1, 2, 2), colors=colors.reshape(-1, 3),
+        radii=np.full(n * geometry.n_bars, BAR_RADIUS_FRACTION * bay)).partition(lengths=[geometry.n_bars] * n))
+    rec.send_columns(ENTITY_NODES, indexes=index, columns=rr.Points2D.columns(
+        positions=pos.reshape(-1, 2)).partition(lengths=[geometry.n_nodes] * n))
+    if u is None:
+        return
+    u = np.asarray(u, dtype=float)
+    n_u = len(geometry.actuator_dof)
+    if u.shape != (n, n_u):
+        raise ValueError(f"u has shape {u.shape}: must be ({n}, {n_u}), one force per actuator")
+    direction = _screen(np.eye(2)[geometry.dof_dir[geometry.actuator_dof]])  # (n_u, 2)
+    vectors = style.force_scale_m_n * u[:, :, None] * direction[None, :, :]
+    origins = pos[:, geometry.dof_node[geometry.actuator_dof]]
+    rec.send_columns(ENTITY_FORCES, indexes=index, columns=rr.Arrows2D.columns(
+        origins=origins.reshape(-1, 2), vectors=vectors.reshape(-1, 2)).partition(lengths=[n_u] * n))
+
+
+def covariance_entity(topic: str) -> str:
+    """Entity of the running RMS of a signal topic: ``/signals/y`` -> ``/covariance/y``."""
+    return f"{ENTITY_COVARIANCE}/{topic.rsplit('/', 1)[-1]}"
+
+
+# --------------------------------------------------------------------------- blueprint
+
+
+def default_blueprint(geometry: TrussGeometry, signal_topics: Sequence[str], *,
+                      covariance_topics: Sequence[str] = (TOPIC_Y, TOPIC_U),
+                      timeline: str = DEFAULT_TIMELINE) -> rrb.Blueprint:
+    """Layout: truss (2-D) beside y, u and running RMS plots; other signals in a second tab."""
+    bay = geometry.bay_length_m
+    xy = _screen(geometry.node_xy)
+    margin = (SUPPORT_RADIUS_FRACTION + VIEW_MARGIN_BAYS) * bay
+    bounds = rrb.VisualBounds2D(
+        x_range=[float(xy[:, 0].min() - margin), float(xy[:, 0].max() + margin)],
+        y_range=[float(xy[:, 1].min() - margin), float(xy[:, 1].max() + LEGEND_OFFSET_BAYS * bay + margin)])
+    truss = rrb.Spatial2DView(origin=ENTITY_TRUSS, name="truss (world x-z; deformation magnified)",
+                              visual_bounds=bounds)
+    names = {TOPIC_Y: "y: sensor velocities", TOPIC_U: "u: actuator forces"}
+    plots = [rrb.TimeSeriesView(origin=t, name=names[t]) for t in (TOPIC_Y, TOPIC_U) if t in signal_topics]
+    if any(t in signal_topics for t in covariance_topics):
+        plots.append(rrb.TimeSeriesView(origin=ENTITY_COVARIANCE, name="running RMS vs analytic"))
+    main = rrb.Horizontal(truss, rrb.Vertical(*plots), column_shares=[3, 2], name="closed loop") if plots else truss
+    others = [rrb.TimeSeriesView(origin=t, name=t) for t in signal_topics if t not in (TOPIC_Y, TOPIC_U)]
+    root = rrb.Tabs(main, rrb.Grid(*others, name="other signals")) if others else main
+    return rrb.Blueprint(root, rrb.TimePanel(timeline=timeline), collapse_panels=False)
+
+
+# --------------------------------------------------------------------------- run view
+
+
+class RunView:
+    """The Rerun view of one run: decides every entity path; live logging and replay both use it.
+
+    Blocks are buffered and sent once a topic holds ``flush_every_s`` of
+    simulation time (one ``send_columns`` costs ~0.3 ms whatever its size, so
+    0.1 s blocks made live logging 6x slower than 1 s blocks). Call ``flush()``
+    (or use the view as a context manager) before closing the viewer.
+
+    Parameters
+    ----------
+    rec : the Rerun stream (``open_viewer(...).rec``).
+    geometry : the truss; its static parts are logged at once.
+    style : scales of the truss drawing; ``None`` picks each scale from the first
+        flushed block that needs it (see the module docstring).
+    frame_rate_hz : truss frame rate, Hz of simulation time (decimated by
+        ``FrameDecimator``, as in ``McapRecorder``).
+    covariance_topics : signals whose running RMS is drawn.
+    analytic_rms : analytic RMS per topic (same unit as the signal), drawn as
+        constant lines.
+    covariance_rate_hz : rate of the running-RMS lines, Hz of simulation time.
+    signal_topics : the signals drawn (``log_signal`` ignores others); ``None`` draws
+        all. Every drawn signal goes to Rerun at full rate.
+    flush_every_s : buffer span per topic before sending, s of simulation time; 0
+        sends every block at once.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, geometry: TrussGeometry, *, style: TrussStyle | None = None,
+                 frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ,
+                 covariance_topics: Sequence[str] = (TOPIC_Y, TOPIC_U),
+                 analytic_rms: Mapping[str, float] | None = None,
+                 covariance_rate_hz: float = DEFAULT_COVARIANCE_RATE_HZ,
+                 signal_topics: Sequence[str] | None = None,
+                 flush_every_s: float = DEFAULT_FLUSH_EVERY_S):
+        geometry.validate()
+        if not np.isfinite(flush_every_s) or flush_every_s < 0:
+            raise ValueError(f"flush_every_s = {flush_every_s!r}: must be a finite number >= 0")
+        FrameDecimator(covariance_rate_hz)  # validates the rate
+        self.rec = rec
+        self.geometry = geometry
+        self.frame_rate_hz = float(frame_rate_hz)
+        self.covariance_rate_hz = float(covariance_rate_hz)
+        self.analytic_rms = {k: float(v) for k, v in (analytic_rms or {}).items()}
+        self.flush_every_s = float(flush_every_s)
+        self._signal_topics = None if signal_topics is None else tuple(signal_topics)
+        self._covariance_topics = tuple(covariance_topics)
+        self._magnification = style.magnification if style else None
+        self._strain_limit = style.strain_limit if style else None
+        self._force_scale = style.force_scale_m_n if style else None
+        self._frames = FrameDecimator(frame_rate_hz)
+        self._last_t: dict[str, float] = {}
+        self._signals: dict[str, _SignalBuffer] = {}
+        self._truss: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._truss_has_u: bool | None = None
+        self._covariance: dict[str, tuple[RunningMeanSquare, FrameDecimator]] = {}
+        self._legend_logged = False
+        log_geometry(rec, geometry)
+
+    def __enter__(self) -> RunView:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.flush()
+
+    @property
+    def style(self) -> TrussStyle:
+        """The scales in use (1 for any not fixed yet)."""
+        return TrussStyle(magnification=self._magnification or 1.0, strain_limit=self._strain_limit or 1.0,
+                          force_scale_m_n=self._force_scale or 1.0)
+
+    def view_metadata(self) -> dict[str, str]:
+        """What ``replay`` needs to draw the same: record it as MCAP metadata ``VIEW_METADATA``.
+
+        Call it after ``flush()``: the automatic scales are fixed when blocks are sent.
+        """
+        style = self.style
+        out = {"magnification": repr(style.magnification), "strain_limit": repr(style.strain_limit),
+               "force_scale_m_n": repr(style.force_scale_m_n),
+               "covariance_rate_hz": repr(self.covariance_rate_hz),
+               "covariance_topics": ",".join(self._covariance_topics)}
+        if self._signal_topics is not None:
+            out["signal_topics"] = ",".join(self._signal_topics)
+        out.update({f"analytic_rms:{k}": repr(v) for k, v in self.analytic_rms.items()})
+        return out
+
+    def _check_times(self, key: str, t_s: np.ndarray) -> None:
+        if t_s.ndim != 1 or (t_s.size > 1 and np.any(np.diff(t_s) <= 0)):
+            raise ValueError(f"{key}: t_s must be a strictly increasing (n,) array")
+        if t_s.size and t_s[0] <= self._last_t.get(key, -np.inf):
+            raise ValueError(f"{key}: block starts at t = {t_s[0]!r} s, not after the previous block's end")
+        if t_s.size:
+            self._last_t[key] = float(t_s[-1])
+
+    def log_signal(self, topic: str, t_s: np.ndarray, values: np.ndarray, *, names: Sequence[str],
+                   units: str | Sequence[str], timeline: str = DEFAULT_TIMELINE) -> None:
+        """One block of a signal (the same arguments as ``McapRecorder.add_signal_block``)."""
+        if self._signal_topics is not None and topic not in self._signal_topics:
+            return
+        t_s = np.asarray(t_s, dtype=float)
+        values = np.asarray(values, dtype=float)
+        buf = self._signals.get(topic)
+        width = buf.width if buf else (values.shape[1] if values.ndim == 2 else -1)
+        if values.shape != (t_s.shape[0], width) or width < 1:
+            raise ValueError(f"{topic}: values has shape {values.shape}: must be ({t_s.shape[0]}, width"
+                             f"{'' if buf is None else f' = {width}'})")
+        self._check_times(topic, t_s)
+        if buf is None:
+            units = (units,) * width if isinstance(units, str) else tuple(units)
+            log_signal_style(self.rec, topic, names, units)
+            if topic in self._covariance_topics:
+                seg = topic.rsplit("/", 1)[-1]
+                series = [f"running RMS |{seg}|"] + ([f"analytic RMS |{seg}|"] if topic in self.analytic_rms else [])
+                self.rec.log(covariance_entity(topic), rr.SeriesLines(names=series), static=True)
+                self._covariance[topic] = (RunningMeanSquare(), FrameDecimator(self.covariance_rate_hz))
+            buf = self._signals[topic] = _SignalBuffer(width=width, timeline=timeline)
+        if t_s.size:
+            buf.t.append(t_s)
+            buf.v.append(values)
+        if buf.t and buf.t[-1][-1] - buf.t[0][0] >= self.flush_every_s:
+            self._flush_signal(topic)
+
+    def log_truss(self, t_s: np.ndarray, q: np.ndarray, *, u: np.ndarray | None = None) -> int:
+        """One block of truss states (the same as ``McapRecorder.add_truss_frames``), decimated.
+
+        Parameters
+        ----------
+        t_s : (n,) times, s of simulation time.
+        q : (n, n_dof) DOF displacements, m.
+        u : (n, n_u) actuator forces, N, at the same times, or ``None`` (no arrows);
+            the same choice in every block.
+
+        Returns
+        -------
+        Number of frames selected (sent with the next flush).
+        """
+        t_s = np.asarray(t_s, dtype=float)
+        q = np.asarray(q, dtype=float)
+        n_u = len(self.geometry.actuator_dof)
+        if q.shape != (t_s.shape[0], self.geometry.n_dof):
+            raise ValueError(f"q has shape {q.shape}: must be ({t_s.shape[0]}, {self.geometry.n_dof})")
+        if u is not None and np.shape(u) != (t_s.shape[0], n_u):
+            raise ValueError(f"u has shape {np.shape(u)}: must be ({t_s.shape[0]}, {n_u}), one force per actuator")
+        if self._truss_has_u is not None and self._truss_has_u != (u is not None):
+            raise ValueError("u must be given in every truss block or in none")
+        self._truss_has_u = u is not None
+        self._check_times(ENTITY_TRUSS, t_s)
+        idx = self._frames.select(t_s)
+        if idx.size:
+            self._truss.append((t_s[idx], q[idx], None if u is None else np.asarray(u, dtype=float)[idx]))
+        if self._truss and self._truss[-1][0][-1] - self._truss[0][0][0] >= self.flush_every_s:
+            self._flush_truss()
+        return int(idx.size)
+
+    def flush(self) -> None:
+        """Send everything buffered."""
+        for topic in list(self._signals):
+            self._flush_signal(topic)
+        self._flush_truss()
+
+    def _flush_signal(self, topic: str) -> None:
+        buf = self._signals[topic]
+        if not buf.t:
+            return
+        t_s, values = np.concatenate(buf.t), np.concatenate(buf.v)
+        buf.t.clear()
+        buf.v.clear()
+        log_signal_block(self.rec, topic, t_s, values, timeline=buf.timeline)
+        if topic in self._covariance:
+            acc, decimator = self._covariance[topic]
+            rms = acc.update(values)
+            idx = decimator.select(t_s)
+            log_covariance_block(self.rec, covariance_entity(topic), t_s[idx], rms[idx],
+                                 analytic=self.analytic_rms.get(topic), timeline=buf.timeline)
+
+    def _flush_truss(self) -> None:
+        if not self._truss:
+            return
+        tf = np.concatenate([b[0] for b in self._truss])
+        qf = np.concatenate([b[1] for b in self._truss])
+        uf = None if self._truss[0][2] is None else np.concatenate([b[2] for b in self._truss])
+        self._truss.clear()
+        if self._magnification is None:
+            self._magnification = _auto_magnification(self.geometry, qf)
+        if self._strain_limit is None:
+            self._strain_limit = _auto_strain_limit(self.geometry, qf)
+        if self._force_scale is None:
+            self._force_scale = _auto_force_scale(self.geometry, uf)
+        if not self._legend_logged and self._magnification and self._strain_limit:
+            log_strain_legend(self.rec, self.geometry, self.style)
+            self._legend_logged = True
+        log_truss_block(self.rec, self.geometry, tf, qf, style=self.style, u=uf)
+
+
+@dataclass(eq=False)
+class _SignalBuffer:
+    """Blocks of one topic waiting to be sent (mutable on purpose)."""
+
+    width: int
+    timeline: str
+    t: list[np.ndarray] = field(default_factory=list)
+    v: list[np.ndarray] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- viewer
+
+
+@dataclass(frozen=True, eq=False)
+class Viewer:
+    """An open Rerun stream and where it goes.
+
+    Attributes
+    ----------
+    rec : the stream to log to.
+    mode : one of ``VIEWER_MODES``.
+    url : ``"serve"``: the web-viewer URL to open; ``"spawn"``: the viewer's gRPC URL; else ``None``.
+    rrd_path : ``"save"``: the .rrd file; else ``None``.
+    server : ``"serve"``: the ``rerun`` server process (ended by ``close``); else ``None``.
+    """
+
+    rec: rr.RecordingStream
+    mode: str
+    url: str | None
+    rrd_path: Path | None
+    server: subprocess.Popen | None = None
+
+    def close(self) -> None:
+        """Flush and disconnect (finalizes a .rrd footer); ends a ``serve`` server."""
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        finally:
+            if self.server is not None and self.server.poll() is None:
+                self.server.terminate()
+                try:
+                    self.server.wait(timeout=SERVER_STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    self.server.kill()
+                    self.server.wait()
+
+
+def _has_display() -> bool:
+    if sys.platform != "linux":
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+
+
+def _rerun_binary() -> str:
+    """The ``rerun`` executable shipped with rerun-sdk (the ``rerun`` on PATH is a Python wrapper)."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    try:
+        import rerun_cli
+
+        bundled = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform == "win32" else "rerun")
+        if bundled.is_file():
+            return str(bundled)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError("cannot serve: the rerun executable was not found (is rerun-sdk installed?)")
+    return found
+
+
+def _check_port_free(port: int, what: str) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((LOCALHOST, port))
+        except OSError as e:
+            raise ViewerError(f"cannot serve: {what} port {port} on {LOCALHOST} is in use ({e.strerror})") from None
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.5)
+        return s.connect_ex((LOCALHOST, port)) == 0
+
+
+def _start_server(grpc_port: int, web_port: int, server_memory_limit: str) -> subprocess.Popen:
+    """``rerun --serve-web`` bound to localhost; waits until both ports accept connections."""
+    _check_port_free(grpc_port, "gRPC")
+    _check_port_free(web_port, "web viewer")
+    log = tempfile.TemporaryFile()
+    cmd = [_rerun_binary(), "--serve-web", "--bind", LOCALHOST, "--port", str(grpc_port),
+           "--web-viewer-port", str(web_port), "--server-memory-limit", server_memory_limit]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "RERUN_APP_ONLY": "true"})
+    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+    while not (_port_open(grpc_port) and _port_open(web_port)):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            log.seek(0)
+            tail = log.read().decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
+            log.close()
+            raise ViewerError(f"cannot serve: rerun server did not start on ports {grpc_port}/{web_port} "
+                              f"({tail[0]})")
+        time.sleep(0.1)
+    log.close()  # the server keeps its own descriptor
+    return proc
+
+
+def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id: str = APPLICATION_ID,
+                recording_id: str | None = None, blueprint: rrb.Blueprint | None = None,
+                grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
+                server_memory_limit: str = DEFAULT_SERVER_MEMORY_LIMIT) -> Viewer:
+    """Open a Rerun stream.
+
+    Parameters
+    ----------
+    mode : ``"save"`` (write ``rrd_path``; never overwrites), ``"spawn"`` (start a
+        native viewer; needs a display), ``"serve"`` (start ``rerun --serve-web``
+        bound to 127.0.0.1: a gRPC server on ``grpc_port`` and the web viewer over
+        HTTP on ``web_port``; prints the URL to open), ``"none"`` (logging disabled).
+    rrd_path : the .rrd file for ``"save"``.
+    application_id, recording_id : Rerun store identity (same id: the viewer merges).
+    blueprint : default layout (``default_blueprint``).
+    grpc_port, web_port : ports for ``"spawn"`` (``grpc_port`` only) and ``"serve"``.
+    server_memory_limit : ``"serve"``: the server keeps this much for late viewers.
+
+    Raises
+    ------
+    ValueError : unknown mode, or ``"save"`` without ``rrd_path``.
+    ViewerError : ``rrd_path`` exists, ``"spawn"`` without a display, ``"serve"``
+        ports in use or server not starting.
+    """
+    if mode not in VIEWER_MODES:
+        raise ValueError(f"viewer mode {mode!r}: must be one of {VIEWER_MODES}")
+    if mode == "save" and rrd_path is None:
+        raise ValueError("viewer mode 'save' needs rrd_path")
+    if mode == "spawn" and not _has_display():
+        raise ViewerError("cannot spawn a Rerun viewer: no display (DISPLAY/WAYLAND_DISPLAY unset); "
+                          "use --save FILE.rrd and open it elsewhere, or --serve and a browser")
+    path: Path | None = None
+    if mode == "save":
+        path = Path(rrd_path)
+        if path.exists():
+            raise ViewerError(f"{path}: file exists; choose a new .rrd path or delete it")
+        if not path.parent.is_dir():
+            raise ViewerError(f"{path}: directory {path.parent} does not exist")
+    server = _start_server(grpc_port, web_port, server_memory_limit) if mode == "serve" else None
+    rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=mode != "none")
+    viewer = Viewer(rec=rec, mode=mode, url=None, rrd_path=path, server=server)
+    try:
+        if mode == "save":
+            rec.save(path, default_blueprint=blueprint)
+        elif mode == "spawn":
+            rec.spawn(port=grpc_port, default_blueprint=blueprint)
+            viewer = Viewer(rec=rec, mode=mode, url=f"rerun+http://{LOCALHOST}:{grpc_port}/proxy", rrd_path=None)
+        elif mode == "serve":
+            grpc_url = f"rerun+http://{LOCALHOST}:{grpc_port}/proxy"
+            rec.connect_grpc(grpc_url, default_blueprint=blueprint)
+            url = f"http://{LOCALHOST}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+            viewer = Viewer(rec=rec, mode=mode, url=url, rrd_path=None, server=server)
+            print(f"Rerun web viewer: {url}", flush=True)
+    except BaseException:
+        viewer.close()
+        raise
+    return viewer
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def _float_or(meta: Mapping[str, str], key: str, default: float) -> float:
+    try:
+        return float(meta[key]) if key in meta else default
+    except ValueError:
+        raise ValueError(f"{key} = {meta[key]!r} is not a number") from None
+
+
+def _topic_list(text: str) -> tuple[str, ...]:
+    return tuple(t for t in text.split(",") if t)
+
+
+@dataclass(frozen=True, eq=False)
+class ReplayPlan:
+    """How a recording is drawn: ``RunView`` settings from its ``VIEW_METADATA`` record.
+
+    Attributes
+    ----------
+    style : truss scales (recorded, else automatic over all frames; ``None`` if no frames).
+    signal_topics : the signals drawn (``None``: all).
+    covariance_topics, analytic_rms, covariance_rate_hz, frame_rate_hz : as ``RunView``.
+    u_frames : (n_frames, n_u) actuator forces at the frame times, N (zero-order hold
+        of ``TOPIC_U``), or ``None`` if no forces or no frames were recorded.
+    """
+
+    style: TrussStyle | None
+    signal_topics: tuple[str, ...] | None
+    covariance_topics: tuple[str, ...]
+    analytic_rms: dict[str, float]
+    covariance_rate_hz: float
+    frame_rate_hz: float
+    u_frames: np.ndarray | None
+
+
+def replay_plan(recording: Recording) -> ReplayPlan:
+    """Read the view settings of a recording; ``RecordingError`` if its view metadata is invalid."""
+    meta = recording.metadata.get(VIEW_METADATA, {})
+    g, frames = recording.geometry, recording.frames
+    u_signal = recording.signals.get(TOPIC_U)
+    u_frames = None
+    if frames is not None and u_signal is not None:
+        # zero-order hold: the force in effect at each frame time (exact when sampled there)
+        k = np.searchsorted(u_signal.t_s, frames.t_s, side="right") - 1
+        u_frames = np.where((k >= 0)[:, None], u_signal.values[np.maximum(k, 0)], 0.0)
+    try:
+        if {"magnification", "strain_limit", "force_scale_m_n"} <= meta.keys():
+            style = TrussStyle(magnification=_float_or(meta, "magnification", 1.0),
+                               strain_limit=_float_or(meta, "strain_limit", 1.0),
+                               force_scale_m_n=_float_or(meta, "force_scale_m_n", 1.0))
+        else:
+            style = None if frames is None else TrussStyle.auto(g, frames.q, u_frames)
+        shown = meta.get("signal_topics")
+        plan = ReplayPlan(
+            style=style, signal_topics=None if shown is None else _topic_list(shown),
+            covariance_topics=_topic_list(meta.get("covariance_topics", f"{TOPIC_Y},{TOPIC_U}")),
+            analytic_rms={k.split(":", 1)[1]: _float_or(meta, k, 0.0) for k in meta if k.startswith("analytic_rms:")},
+            covariance_rate_hz=_float_or(meta, "covariance_rate_hz", DEFAULT_COVARIANCE_RATE_HZ),
+            frame_rate_hz=frames.frame_rate_hz if frames is not None else DEFAULT_FRAME_RATE_HZ,
+            u_frames=u_frames)
+        FrameDecimator(plan.covariance_rate_hz)  # validates the rate
+    except ValueError as e:
+        raise RecordingError(f"{recording.path}: metadata record {VIEW_METADATA!r}: {e}") from e
+    return plan
+
+
+def view_for_recording(rec: rr.RecordingStream, recording: Recording, plan: ReplayPlan | None = None) -> RunView:
+    """Log a whole ``Recording`` through a ``RunView`` (what ``replay`` does after opening a viewer)."""
+    plan = plan or replay_plan(recording)
+    view = RunView(rec, recording.geometry, style=plan.style, signal_topics=plan.signal_topics,
+                   frame_rate_hz=plan.frame_rate_hz, covariance_topics=plan.covariance_topics,
+                   analytic_rms=plan.analytic_rms, covariance_rate_hz=plan.covariance_rate_hz)
+    for topic, sig in recording.signals.items():
+        view.log_signal(topic, sig.t_s, sig.values, names=sig.names, units=sig.units, timeline=sig.timeline)
+    if recording.frames is not None:
+        view.log_truss(recording.frames.t_s, recording.frames.q, u=plan.u_frames)
+    view.flush()
+    return view
+
+
+def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = None,
+           recording_id: str | None = None, grpc_port: int = DEFAULT_GRPC_PORT,
+           web_port: int = DEFAULT_WEB_PORT) -> Viewer:
+    """Rebuild the run's Rerun view from its MCAP file alone.
+
+    Parameters
+    ----------
+    mcap_path : a recording written by ``harness.record.McapRecorder``.
+    mode, rrd_path, grpc_port, web_port : as ``open_viewer``.
+    recording_id : Rerun recording id; default the file's stem.
+
+    Returns
+    -------
+    The viewer, already closed (.rrd finalized) except in ``"serve"`` mode, where the
+    server must stay alive: call ``close()`` when done.
+
+    Raises
+    ------
+    RecordingError : the file is missing, corrupt or not a moms-harness recording.
+    ViewerError : as ``open_viewer``.
+    """
+    recording = read_recording(mcap_path)
+    plan = replay_plan(recording)  # before opening the viewer: a bad record leaves no .rrd behind
+    topics = [t for t in recording.signals if plan.signal_topics is None or t in plan.signal_topics]
+    blueprint = default_blueprint(recording.geometry, topics,
+                                  timeline=next((s.timeline for s in recording.signals.values()), DEFAULT_TIMELINE))
+    viewer = open_viewer(mode, rrd_path=rrd_path, recording_id=recording_id or Path(mcap_path).stem,
+                         blueprint=blueprint, grpc_port=grpc_port, web_port=web_port)
+    try:
+        view_for_recording(viewer.rec, recording, plan)
+    except BaseException:
+        viewer.close()
+        raise
+    if mode != "serve":
+        viewer.close()
+    return viewer
+
+
+def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool = False,
+                serve: bool = False, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT) -> int:
+    """``harness replay FILE.mcap [--save OUT.rrd | --spawn | --serve]``: returns the exit code.
+
+    Expected errors print one line to stderr and return 2. ``--serve`` keeps
+    serving until Ctrl-C.
+    """
+    chosen = [m for m, on in (("save", save is not None), ("spawn", spawn), ("serve", serve)) if on]
+    if len(chosen) != 1:
+        print("harness replay: choose exactly one of --save OUT.rrd, --spawn, --serve", file=sys.stderr)
+        return 2
+    try:
+        viewer = replay(path, mode=chosen[0], rrd_path=save, grpc_port=grpc_port, web_port=web_port)
+    except (RecordingError, ViewerError, OSError) as e:
+        print(f"harness replay: {e}", file=sys.stderr)
+        return 2
+    if chosen[0] == "save":
+        print(f"wrote {viewer.rrd_path}")
+    elif chosen[0] == "serve":
+        print("serving; press Ctrl-C to stop", flush=True)
+        in_main = threading.current_thread() is threading.main_thread()
+        try:
+            with sigterm_as_keyboard_interrupt() if in_main else contextlib.nullcontext():
+                while viewer.server.poll() is None:
+                    time.sleep(SERVE_POLL_S)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            viewer.close()
+    return 0
