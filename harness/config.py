@@ -109,13 +109,21 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
-    """Time-domain closed loop in MuJoCo: cases as ``"<method>:<n_c>:<feedback>"``."""
+    """Time-domain closed loop in MuJoCo: cases as ``"<method>:<n_c>:<feedback>"``.
+
+    ``duration_s = 0`` (default) chooses the simulated time per case from the predicted
+    standard error (``moms.statistics``) so that sigma_y and sigma_u reach
+    ``target_rel_se``, capped at ``max_duration_s``; a positive value fixes it.
+    ``rho = 0.1`` is mid-range: sigma_y is half-way down its transition (Figs. 6-7).
+    """
 
     cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")
-    rho: float = 1.0
+    rho: float = 0.1
     controller_rate_hz: float = 1000.0
     burn_in_s: float = 2.0
-    duration_s: float = 120.0
+    duration_s: float = 0.0
+    target_rel_se: float = 0.025
+    max_duration_s: float = 600.0
     n_batches: int = 40
     rerun: str = "save"
 
@@ -289,7 +297,11 @@ def validate(cfg: Config) -> None:
     integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
     if cl.burn_in_s < 0:
         raise ConfigError(f"closed_loop.burn_in_s = {cl.burn_in_s}: must be >= 0")
-    _positive("closed_loop.duration_s", cl.duration_s)
+    if cl.duration_s < 0:
+        raise ConfigError(f"closed_loop.duration_s = {cl.duration_s}: must be >= 0 (0: automatic)")
+    if not 0 < cl.target_rel_se < 1:
+        raise ConfigError(f"closed_loop.target_rel_se = {cl.target_rel_se}: must be in (0, 1), e.g. 0.025")
+    _positive("closed_loop.max_duration_s", cl.max_duration_s)
     if cl.n_batches < 2:
         raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
     if cl.rerun not in ("none", "save", "spawn", "serve"):

@@ -190,7 +190,7 @@ def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
     for m, rs in groups:
         rs = sorted(rs, key=lambda r: r["rho"])
         st = [r for r in rs if r["stable"]]
-        ax.loglog([r["sigma_u"] for r in st], [r["sigma_y"] for r in st], "o-", ms=2.5, lw=1, label=m,
+        ax.loglog([r["sigma_u"] for r in st], [r["sigma_y"] for r in st], marker="o", ms=2.5, lw=1, label=m,
                   ls="--" if m.startswith("full") else "-")
     # an unstable closed loop has no finite covariance: it is counted (with its rho range) in the title
     txt = "; ".join(f"{m}: {len(u)} (rho {min(u):.2g}..{max(u):.2g})" for m, rs in groups
@@ -201,6 +201,26 @@ def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
                  + (f"\nunstable designs (not plotted): {txt}" if txt else ""), fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row_y: dict, row_u: dict,
+                            path: Path, *, title: str) -> None:
+    """Running estimates of sigma_y and sigma_u converging toward the analytic values."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, tr, row, unit in ((axes[0], sy, row_y, "(m/s)$^2$"), (axes[1], su, row_u, "N$^2$")):
+        ax.plot(t_s, tr, color="tab:blue", lw=1, label="simulated (running mean)")
+        ax.axhline(row["analytic_sampled"], color="k", lw=1, label="analytic, sampled loop (b)")
+        ax.axhline(row["analytic_continuous"], color="tab:red", ls="--", lw=1, label="analytic, continuous Eq. 38 (a)")
+        se = row["std_error"]
+        ax.axhspan(row["simulated"] - 3 * se, row["simulated"] + 3 * se, color="tab:blue", alpha=0.15,
+                   label="final estimate ± 3 SE")
+        ax.set_xlabel("t, s")
+        ax.set_ylabel(f"{row['quantity']}, {unit}")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Running covariance estimates: {title}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

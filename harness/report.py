@@ -58,9 +58,9 @@ def claims(rows: Sequence[dict], table2: Sequence[dict], *, sizes: Sequence[int]
     full = next(r for r in table2 if r["model"] == "Full order")
     moms_rows = [r for r in table2 if r["model"] == "MOMS"]
     dev = max(abs(r["percent_error_norm"] - full["percent_error_norm"]) for r in moms_rows)
+    moms_txt = ", ".join(f"{r['percent_error_norm']:.4f} %" for r in moms_rows)
     out.append(("MOMS static completeness equals the full-order identified model's (Table 2)",
-                f"full {full['percent_error_norm']:.4f} %, MOMS {', '.join(f'{r['percent_error_norm']:.4f} %' for r in moms_rows)} "
-                f"(max difference {dev:.1e} percentage points)",
+                f"full {full['percent_error_norm']:.4f} %, MOMS {moms_txt} (max difference {dev:.1e} percentage points)",
                 "reproduced" if dev < 1e-6 else "not reproduced"))
     others = [r for r in table2 if r["model"] not in ("Full order", "MOMS")]
     worse = all(r["percent_error_norm"] >= full["percent_error_norm"] - 1e-9 for r in others)

@@ -11,6 +11,14 @@ from harness.plant import linearize, load_plant
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
+#: Paper figure numbers of the sigma_y vs sigma_u plots, by (feedback, large/small ROM).
+PAPER_FIGS = {("collocated", 0): "Fig. 6", ("collocated", 1): "Fig. 7", ("noncollocated", 0): "Fig. 8",
+              ("noncollocated", 1): "Fig. 9", ("hybrid", 0): "Fig. 10", ("hybrid", 1): "Fig. 11"}
+#: Frequency grid of the ROM overlays, rad/s.
+FRF_GRID = np.logspace(np.log10(2 * np.pi * 0.5), np.log10(2 * np.pi * 400), 1500)
+LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable", "max_real_pole", "status",
+               "riccati_residual", "lyapunov_residual")
+
 
 def stage_plant(ctx: RunContext) -> None:
     """MuJoCo truss -> truth.npz (exact linear model), figures/truss.png, frequencies.csv."""
@@ -84,17 +92,144 @@ def _versions() -> dict[str, str]:
     return versions()
 
 
+def guyan_stiffness(K: np.ndarray, retained: np.ndarray) -> np.ndarray:
+    """Kbar = K_mm - K_mi K_ii^-1 K_im (Eq. 7) at the retained DOF (the truth's reduced stiffness)."""
+    keep = np.asarray(retained)
+    other = np.setdiff1d(np.arange(K.shape[0]), keep)
+    return K[np.ix_(keep, keep)] - K[np.ix_(keep, other)] @ np.linalg.solve(K[np.ix_(other, other)],
+                                                                             K[np.ix_(other, keep)])
+
+
+def _kbar_from_shapes(phi: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    return np.linalg.inv((phi / omega**2) @ phi.T)  # Eq. (13) for any DOF set with rows phi
+
+
+def _match_modes(f_id: np.ndarray, f_true: np.ndarray) -> np.ndarray:
+    """Index of the nearest truth mode (relative frequency distance) of each identified mode."""
+    return np.argmin(np.abs(np.log(f_id[:, None] / f_true[None, :])), axis=1)
+
+
 def stage_identify(ctx: RunContext) -> None:
-    raise NotImplementedError("identify stage is being built")
+    """ERA (order study, stabilization) -> CBSI normal modes -> MOMS; era/modal/moms.npz, Figs. 3-5."""
+    from moms import cbsi as cbsi_mod  # noqa: PLC0415
+    from moms import era as era_mod  # noqa: PLC0415
+    from moms import mass_stiffness, ranking, reduction  # noqa: PLC0415
+
+    cfg = ctx.cfg.identification
+    truth, truss = ctx.results["truth"], ctx.results["truss"]
+    Y, dt = ctx.results["markov_noisy"], ctx.results["dt_s"]
+    n_u = truss.B_force.shape[1]
+    collocated = np.arange(n_u)  # the truss lists each actuator's collocated sensor first
+    blocks = dict(n_block_rows=cfg.hankel_block_rows or None, n_block_cols=cfg.hankel_block_cols or None)
+    orders = list(range(cfg.order_sweep_min, cfg.order_sweep_max + 1, cfg.order_sweep_step))
+    if cfg.order not in orders:
+        orders = sorted(set(orders) | {cfg.order})
+    reals = era_mod.era_orders(Y, dt, orders=orders, **blocks)
+    act = np.array([truss.dof_names.index(a[2:]) for a in truss.actuator_names])
+    sens = np.array([truss.dof_names.index(s[2:]) for s in truss.sensor_names])
+    kbar_true = guyan_stiffness(truth.K, act)
+    kbar6_true = guyan_stiffness(truth.K, sens)
+    norms, norms6 = [], []
+    for r in reals:
+        md = cbsi_mod.cbsi(r.continuous, collocated=collocated)
+        norms.append(np.linalg.norm(_kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2))
+        norms6.append(np.linalg.norm(_kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
+                      if md.n_modes >= len(sens) else np.nan)
+    ctx.log(f"  ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
+            f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
+    figures.plot_order_convergence(np.array(orders), np.array(norms), float(np.linalg.norm(kbar_true, 2)),
+                                   cfg.order, ctx.path("figures/order_convergence.png"))
+    diag = era_mod.stabilization_diagram(reals)
+    figures.plot_stabilization(
+        list(diag.orders), [diag.freq_hz[diag.order == o] for o in diag.orders],
+        [diag.stable[diag.order == o] for o in diag.orders], truth.omega_rad_s / (2 * np.pi),
+        ctx.path("figures/stabilization.png"))
+    real = reals[orders.index(cfg.order)]
+    modes = cbsi_mod.cbsi(real.continuous, collocated=collocated)
+    mm = mass_stiffness.build_moms(modes)
+    eim = ranking.effective_interface_mass(mm.Mc)
+    msv = real.modes.msv
+
+    # --- compare with the truth
+    f_true = truth.omega_rad_s / (2 * np.pi)
+    f_id = modes.omega_rad_s / (2 * np.pi)
+    match = _match_modes(f_id, f_true)
+    f_err = (f_id - f_true[match]) / f_true[match]
+    zeta_err = modes.zeta - truth.zeta[match]
+    phi_true = truth.C_vel @ truth.Phi[:, match]
+    sign = np.sign(np.sum(phi_true * modes.phi_sensors, axis=0))
+    shape_err = np.linalg.norm(modes.phi_sensors * sign - phi_true, axis=0) / np.linalg.norm(phi_true, axis=0)
+    missed = sorted(set(range(len(f_true))) - set(match.tolist()))
+    kbar_err = float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2))
+    truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
+    sc = reduction.static_completeness(reduction.full_order_model(modes).system, truth_ss)
+    summary = {
+        "order": cfg.order, "n_modes_identified": modes.n_modes, "n_rejected_poles": len(real.rejected),
+        "rejected": [f"{p.reason} (f = {abs(p.lambda_c) / (2 * np.pi):.2f} Hz)" for p in real.rejected],
+        "missed_truth_modes": [int(i) + 1 for i in missed],
+        "max_abs_freq_err_percent": float(100 * np.abs(f_err).max()),
+        "median_abs_freq_err_percent": float(100 * np.median(np.abs(f_err))),
+        "max_abs_zeta_err": float(np.abs(zeta_err).max()), "median_abs_zeta_err": float(np.median(np.abs(zeta_err))),
+        "Kbar_rel_err_percent": 100 * kbar_err,
+        "static_completeness_percent_norm_difference": sc.percent_norm_difference,
+        "static_completeness_percent_error_norm": sc.percent_error_norm,
+        "hankel_block_rows": real.n_block_rows, "hankel_block_cols": real.n_block_cols,
+    }
+    ctx.notes["identify"] = summary
+    ctx.log(f"  order {cfg.order}: {modes.n_modes} modes (missed truth modes {summary['missed_truth_modes']}), "
+            f"max |f err| {summary['max_abs_freq_err_percent']:.3f} %, Kbar err {100 * kbar_err:.3f} %, "
+            f"static completeness {sc.percent_norm_difference:.4f} % / {sc.percent_error_norm:.4f} %")
+
+    # --- artifacts
+    save_npz(ctx.path("era.npz"), A_d=real.discrete.a, B_d=real.discrete.b, C_d=real.discrete.c, D_d=real.discrete.d,
+             A_c=real.continuous.a, B_c=real.continuous.b, C_c=real.continuous.c, D_c=real.continuous.d,
+             dt_s=dt, hankel_sv=real.hankel_sv, order=real.order, n_block_rows=real.n_block_rows,
+             n_block_cols=real.n_block_cols, orders=np.array(orders), kbar_norm=np.array(norms),
+             kbar6_norm=np.array(norms6), kbar_true_norm=np.linalg.norm(kbar_true, 2),
+             kbar6_true_norm=np.linalg.norm(kbar6_true, 2),
+             rejected_lambda_c=np.array([p.lambda_c for p in real.rejected], dtype=complex),
+             rejected_reason=np.array([p.reason for p in real.rejected], dtype=str))
+    save_npz(ctx.path("modal.npz"), omega_rad_s=modes.omega_rad_s, freq_hz=f_id, zeta=modes.zeta,
+             phi_sensors=modes.phi_sensors, phi_inputs=modes.phi_inputs, Xi=modes.Xi, collocated=modes.collocated,
+             complexity=modes.complexity, msv=msv, emac=real.modes.emac, mpc=real.modes.mpc,
+             truth_mode=match + 1, freq_err=f_err, zeta_err=zeta_err, shape_err=shape_err,
+             sensor_names=np.array(truss.sensor_names), actuator_names=np.array(truss.actuator_names))
+    save_npz(ctx.path("moms.npz"), Kbar=mm.Kbar, Mbar=mm.Mbar, Dbar=mm.Dbar, Khat=mm.Khat, Mhat=mm.Mhat,
+             Dhat=mm.Dhat, Mc=mm.Mc, Omega_xi=mm.Omega_xi, omega_xi_rad_s=mm.omega_xi_rad_s, Sigma=eim.measure,
+             Sigma_order=eim.order, C_sensors_moms=mm.C_s, T=mm.Phi_moms, B_hat=mm.B_hat, Kbar_truth=kbar_true)
+    write_text(ctx.path("modes.csv"), _modes_csv(modes, real, match, f_true, f_err, zeta_err, shape_err))
+    figures.plot_matrix(mm.Khat, "Identified minimum-order stiffness $\\hat K$ (cf. paper Fig. 4)",
+                        ctx.path("figures/Khat.png"), n_physical=n_u)
+    figures.plot_matrix(mm.Mhat, "Identified minimum-order mass $\\hat M$ (cf. paper Fig. 5)",
+                        ctx.path("figures/Mhat.png"), n_physical=n_u)
+    ident = reduction.full_order_model(modes).system
+    g_t = figures.freq_response(truth_ss.a, truth_ss.b, truth_ss.c, FRF_GRID)
+    g_i = figures.freq_response(ident.a, ident.b, ident.c, FRF_GRID)
+    figures.plot_frf_overlay(FRF_GRID, {"identified (ERA+CBSI)": g_i}, g_t, truss.sensor_names,
+                             truss.actuator_names, ctx.path("figures/frf_identified.png"),
+                             title="Identified (5 % noise) vs truth frequency responses, 18 channels")
+    ctx.results.update(realization=real, modes=modes, moms=mm, msv=msv, identify_md=_identify_md(summary))
 
 
-#: Paper figure numbers of the sigma_y vs sigma_u plots, by (feedback, large/small ROM).
-PAPER_FIGS = {("collocated", 0): "Fig. 6", ("collocated", 1): "Fig. 7", ("noncollocated", 0): "Fig. 8",
-              ("noncollocated", 1): "Fig. 9", ("hybrid", 0): "Fig. 10", ("hybrid", 1): "Fig. 11"}
-#: Frequency grid of the ROM overlays, rad/s.
-FRF_GRID = np.logspace(np.log10(2 * np.pi * 0.5), np.log10(2 * np.pi * 400), 1500)
-LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable", "max_real_pole", "status",
-               "riccati_residual", "lyapunov_residual")
+def _modes_csv(modes, real, match, f_true, f_err, zeta_err, shape_err) -> str:
+    head = "mode,truth_mode,f_true_hz,f_id_hz,freq_err_percent,zeta_id,zeta_err,shape_err,msv,emac,mpc,complexity"
+    rows = [f"{i + 1},{match[i] + 1},{f_true[match[i]]:.6f},{modes.omega_rad_s[i] / (2 * np.pi):.6f},"
+            f"{100 * f_err[i]:.5f},{modes.zeta[i]:.6g},{zeta_err[i]:.3g},{shape_err[i]:.4g},{real.modes.msv[i]:.4f},"
+            f"{real.modes.emac[i]:.4f},{real.modes.mpc[i]:.4f},{modes.complexity[i]:.3g}" for i in range(modes.n_modes)]
+    return "\n".join([head, *rows]) + "\n"
+
+
+def _identify_md(s: dict) -> str:
+    return (f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
+            f"{s['n_modes_identified']} modes identified, {s['n_rejected_poles']} poles rejected "
+            f"({'; '.join(s['rejected']) or 'none'}); truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
+            f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
+            f"damping-ratio error max {s['max_abs_zeta_err']:.2e} (median {s['median_abs_zeta_err']:.1e}); "
+            f"identified Kbar vs truth Guyan Kbar: {s['Kbar_rel_err_percent']:.3f} % (spectral norm).\n"
+            f"Static completeness of the full identified model (Eq. 29): {s['static_completeness_percent_norm_difference']:.4f} % "
+            f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
+            f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "
+            f"stabilization.png, Khat.png (Fig. 4), Mhat.png (Fig. 5), frf_identified.png.\n")
 
 
 def _roms(ctx: RunContext, n_c: int) -> list:
@@ -171,6 +306,7 @@ def stage_control(ctx: RunContext) -> None:
     ctx.results.update(lqg_rows=rows, table2=t2d, claims=items, truth_ss=truth_ss)
     ctx.notes["control"] = {"n_designs": len(rows), "n_unstable": sum(not r["stable"] for r in rows),
                             "table2": t2d, "claims": [{"claim": a, "numbers": b, "verdict": c} for a, b, c in items]}
+    ctx.results["report_args"] = (t1, t2d, items)
     _write_report(ctx, t1, t2d, items)
 
 
@@ -179,7 +315,6 @@ def _write_report(ctx: RunContext, t1, t2d, items) -> None:
     from moms import reduction  # noqa: PLC0415
 
     cfg = ctx.cfg.control
-    ident = ctx.notes.get("identify", {})
     figs = "\n".join(f"![{fb} N_C={n_c}](figures/lqg_{fb}_nc{n_c}.png)" for fb in cfg.feedback_sets
                      for n_c in cfg.rom_sizes)
     text = f"""# Run report
@@ -188,7 +323,7 @@ Seed {ctx.cfg.seed}. Every number below was computed in this run; the paper's va
 
 ## Identification
 
-{ident.get("summary_md", "")}
+{ctx.results.get("identify_md", "")}
 
 ## Table 1: modal controllability measures (normalized to 1)
 
@@ -218,4 +353,7 @@ ROM frequency responses against the truth: {", ".join(f"figures/rom_frf_nc{n}.pn
 
 
 def stage_closed_loop(ctx: RunContext) -> None:
-    raise NotImplementedError("closed_loop stage is being built")
+    """Each configured case: sampled-data LQG against the MuJoCo truss; MCAP (+ .rrd); covariance.csv."""
+    from harness import closed_loop_stage  # noqa: PLC0415
+
+    closed_loop_stage.run_cases(ctx, ctx.cfg.closed_loop.cases)

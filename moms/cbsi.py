@@ -1,0 +1,165 @@
+"""CBSI: identified continuous state-space model -> mass-normalized real normal modes.
+
+Step 2 of the seed paper (Sec. II): transform the realization (Eq. 1) to the normal-mode
+form of the second-order equations (seed Eq. 4 in modal coordinates)
+
+    eta'' + Xi eta' + Omega eta = phi_u^T u,    y = phi_y eta^(k)   (k = 0, 1, 2:
+                                                    displacement, velocity, acceleration),
+
+with the mass normalization fixed by driving-point (collocated force/sensor) measurements.
+
+Implementation (the "equivalent residue form" of CBSI, identical to Alvin & Park's
+per-mode 2x2 transformation for proportional damping): mode i with eigenvalue lambda_i
+contributes s^k phi_y phi_u^T / (s^2 + 2 zeta w s + w^2) to the transfer matrix, so its
+residue R_i = c_i b_i (modal C column times modal B row) satisfies
+
+    G_i := R_i (lambda_i - conj(lambda_i)) / lambda_i^k = phi_{y,i} phi_{u,i}^T    (real, rank one).
+
+Per mode: rotate G_i to the best real matrix (theta_i = arg(sum G_i^2) / 2 on the
+principal branch, which keeps the sign of a nearly real G_i), take the collocated block
+(rows = collocated sensors, columns = their inputs, = phi_u phi_u^T), its dominant
+eigenpair gives phi_u, and a least-squares fit over the collocated columns gives phi_y.
+Inputs without a collocated sensor get phi_u by least squares over all sensors.
+For non-proportional damping this is the proportional approximation of basic CBSI; the
+imaginary remainder is reported as ``complexity``.
+
+References
+----------
+K. F. Alvin and K. C. Park, "Second-order structural identification procedure via
+state-space-based system identification", AIAA J. 32(2):397-406, 1994.
+The seed paper, Sec. II ("Mass orthonormalization of the eigenvectors is determined
+through driving-point measurements").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from moms.types import NormalModes, StateSpace
+
+#: Marker in ``collocated`` for an input without a collocated sensor.
+NO_COLLOCATED_SENSOR = -1
+#: Output derivative order of each sensor type (displacement, velocity, acceleration).
+SENSOR_DERIVATIVE = {"displacement": 0, "velocity": 1, "acceleration": 2}
+#: Largest admissible share of negative driving-point residue of a collocated pair,
+#: sum_i max(-g_i, 0) / sum_i |g_i| over modes i. A physical collocated pair has g_i =
+#: phi_u,i^2 >= 0 for every mode; noise only makes nodal (g_i ~ 0) modes slightly
+#: negative (measured <= 8e-5 at 5 % noise on the truss, 3 seeds); a sign-flipped sensor
+#: gives 1, two swapped collocated sensors give 0.5.
+MAX_NEGATIVE_DRIVING_POINT_FRACTION = 0.05
+
+
+def cbsi(ss: StateSpace, *, collocated, sensor_type: str = "velocity") -> NormalModes:
+    """Mass-normalized real normal modes of an identified continuous model (seed Step 2).
+
+    Parameters
+    ----------
+    ss : continuous ``StateSpace`` (``dt_s is None``) whose poles are all stable complex
+        pairs, e.g. ``Realization.continuous`` from ``moms.era`` (unstable and real
+        poles already removed there). Inputs are forces in N; outputs are sensor
+        signals of type ``sensor_type``.
+    collocated : (n_u,) ints, the sensor row of the collocated sensor of each input, or
+        ``NO_COLLOCATED_SENSOR`` (-1) for an input without one; at least one pair.
+    sensor_type : ``"displacement"`` (m), ``"velocity"`` (m/s) or ``"acceleration"``
+        (m/s^2), the same for all sensors.
+
+    Returns
+    -------
+    ``NormalModes`` with N = n_states / 2 modes in ascending frequency (for
+    ``Realization.continuous`` the order of ``Realization.modes``, so MSV, EMAC and MPC
+    of that table apply mode by mode):
+    ``phi_sensors`` (n_y, N) and ``phi_inputs`` (n_u, N) in 1/sqrt(kg), the largest
+    |phi_inputs| entry of each mode positive; ``Xi`` = diag(2 zeta omega) in 1/s;
+    ``complexity`` = ||Im(G_i e^{-i theta_i})||_F / ||G_i||_F.
+
+    Raises
+    ------
+    ValueError
+        If ``collocated`` names no pair, an invalid or repeated sensor row, if a pole is
+        unstable or real, or if a collocated pair's driving-point residues are negative
+        (not a physical collocated pair).
+    """
+    if ss.dt_s is not None:
+        raise ValueError(f"cbsi needs a continuous model; got dt_s = {ss.dt_s} (use Realization.continuous)")
+    if sensor_type not in SENSOR_DERIVATIVE:
+        raise ValueError(f"sensor_type = {sensor_type!r}: must be one of {tuple(SENSOR_DERIVATIVE)}")
+    n_y, n_u = ss.n_outputs, ss.n_inputs
+    coll = _check_collocated(collocated, n_y, n_u)
+    lam, b_m, c_m = _complex_modes(ss)
+
+    k = SENSOR_DERIVATIVE[sensor_type]
+    g = np.einsum("pi,ir->ipr", c_m, b_m) * ((lam - lam.conj()) / lam**k)[:, None, None]  # phi_y phi_u^T
+    theta = 0.5 * np.angle(np.sum(g * g, axis=(1, 2)))
+    rot = g * np.exp(-1j * theta)[:, None, None]
+    g_re = rot.real
+    complexity = np.linalg.norm(rot.imag, axis=(1, 2)) / np.linalg.norm(g, axis=(1, 2))
+
+    j_in = np.flatnonzero(coll != NO_COLLOCATED_SENSOR)
+    j_out = coll[j_in]
+    drive = g_re[:, j_out, j_in]                                  # (N, n_pairs): phi_u,j^2
+    neg = np.sum(np.clip(-drive, 0.0, None), axis=0) / np.sum(np.abs(drive), axis=0)
+    bad = np.flatnonzero(neg > MAX_NEGATIVE_DRIVING_POINT_FRACTION)
+    if bad.size:
+        pairs = ", ".join(f"input {j_in[q]} / sensor {j_out[q]}: {100 * neg[q]:.1f} %" for q in bad)
+        raise ValueError(f"negative driving-point residue ({pairs}; allowed <= "
+                         f"{100 * MAX_NEGATIVE_DRIVING_POINT_FRACTION:.0f} % of sum |residue| over modes): "
+                         f"not a physical collocated pair (wrong sensor row or sign)")
+
+    block = g_re[:, j_out][:, :, j_in]                            # (N, m, m) ~ phi_u phi_u^T
+    mu, vec = np.linalg.eigh(0.5 * (block + block.transpose(0, 2, 1)))
+    mu_top, v_top = mu[:, -1], vec[:, :, -1]
+    bad = np.flatnonzero(mu_top <= 0)
+    if bad.size:
+        raise ValueError(f"modes {bad.tolist()} (omega = {np.abs(lam[bad]).round(3).tolist()} rad/s) have no "
+                         f"positive driving-point residue at the collocated pairs; they cannot be mass-normalized")
+    phi_u = np.zeros((lam.size, n_u))
+    phi_u[:, j_in] = np.sqrt(mu_top)[:, None] * v_top             # Phi^T M Phi = I, seed Eq. (4)
+    phi_y = np.einsum("ipj,ij->ip", g_re[:, :, j_in], phi_u[:, j_in]) / np.sum(phi_u[:, j_in] ** 2, axis=1)[:, None]
+    rest = np.flatnonzero(coll == NO_COLLOCATED_SENSOR)
+    if rest.size:  # least squares over all sensors: G[:, k] = phi_y phi_u,k
+        phi_u[:, rest] = np.einsum("ipk,ip->ik", g_re[:, :, rest], phi_y) / np.sum(phi_y**2, axis=1)[:, None]
+    big = np.argmax(np.abs(phi_u), axis=1)
+    sign = np.sign(phi_u[np.arange(lam.size), big])
+    phi_u *= sign[:, None]
+    phi_y *= sign[:, None]
+
+    omega = np.abs(lam)
+    zeta = -lam.real / omega
+    order = np.argsort(omega, kind="stable")
+    omega, zeta = omega[order], zeta[order]
+    return NormalModes(omega_rad_s=omega, zeta=zeta, phi_sensors=phi_y[order].T.copy(),
+                       phi_inputs=phi_u[order].T.copy(), Xi=np.diag(2.0 * zeta * omega),  # Eq. (4)
+                       collocated=coll, complexity=complexity[order])
+
+
+def _check_collocated(collocated, n_y: int, n_u: int) -> np.ndarray:
+    coll = np.asarray(collocated)
+    if coll.ndim != 1 or coll.size != n_u or not np.issubdtype(coll.dtype, np.integer):
+        raise ValueError(f"collocated = {collocated!r}: must be {n_u} integers (one sensor row per input, "
+                         f"{NO_COLLOCATED_SENSOR} for none)")
+    coll = coll.astype(int)
+    pairs = coll[coll != NO_COLLOCATED_SENSOR]
+    if pairs.size == 0:
+        raise ValueError(f"collocated = {coll.tolist()}: no collocated force/sensor pair; mass normalization "
+                         f"needs at least one driving-point measurement")
+    if np.any((pairs < 0) | (pairs >= n_y)):
+        raise ValueError(f"collocated = {coll.tolist()}: sensor rows must be in [0, {n_y - 1}] "
+                         f"or {NO_COLLOCATED_SENSOR}")
+    if np.unique(pairs).size != pairs.size:
+        raise ValueError(f"collocated = {coll.tolist()}: a sensor is paired with two inputs")
+    return coll
+
+
+def _complex_modes(ss: StateSpace):
+    """Eigenvalues with Im > 0 and their modal B rows / C columns; checks stability and pairing."""
+    lam_all, psi = np.linalg.eig(ss.a)
+    real = lam_all.imag == 0
+    if np.any(real):
+        raise ValueError(f"real (non-oscillatory) poles {lam_all[real].real.tolist()} rad/s: CBSI needs "
+                         f"complex-conjugate pairs (moms.era lists such poles in Realization.rejected)")
+    if np.any(lam_all.real >= 0):
+        bad = lam_all[(lam_all.real >= 0) & (lam_all.imag > 0)]
+        raise ValueError(f"unstable poles {bad.tolist()} rad/s (Re >= 0): CBSI needs stable modes")
+    pos = np.flatnonzero(lam_all.imag > 0)
+    b_all = np.linalg.solve(psi, ss.b)
+    return lam_all[pos], b_all[pos], ss.c @ psi[:, pos]
