@@ -63,6 +63,57 @@ def cmd_generate_models(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Closed-loop cases against the MuJoCo truss, using the identified model of an earlier run."""
+    import datetime  # noqa: PLC0415
+
+    from harness import closed_loop_stage, stages  # noqa: PLC0415
+    from harness.config import load_config, validate  # noqa: PLC0415
+    from harness.experiment import RunContext, write_manifest, write_text  # noqa: PLC0415
+    from harness.config import to_toml  # noqa: PLC0415
+
+    run = Path(args.run)
+    for need in ("config.toml", "modal.npz"):
+        if not (run / need).is_file():
+            raise ConfigError(f"--run {str(run)!r}: no {need} there; give a run directory that finished the "
+                              "'identify' stage (harness run)")
+    cfg = load_config(run / "config.toml")
+    over = {}
+    if args.case:
+        over["cases"] = tuple(args.case)
+    for key in ("rho", "duration_s", "rerun"):
+        if getattr(args, key) is not None:
+            over[key] = getattr(args, key)
+    cfg = dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop, **over))
+    validate(cfg)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = run / "simulations" / stamp
+    k = 1
+    while out.exists():
+        out = run / "simulations" / f"{stamp}-{k}"
+        k += 1
+    out.mkdir(parents=True)
+    ctx = RunContext(cfg=cfg, run_dir=out, log=print)
+    write_text(out / "config.toml", to_toml(cfg))
+    truss, _, plant, truth = stages.build_plant(cfg)
+    ctx.results.update(truss=truss, plant=plant, truth=truth)
+    stages.load_identified(ctx, run)
+    try:
+        closed_loop_stage.run_cases(ctx, cfg.closed_loop.cases)
+    except KeyboardInterrupt:
+        write_manifest(ctx, status="incomplete", done=[], error="interrupted")
+        raise
+    write_manifest(ctx, status="complete", done=["closed_loop"])
+    print(f"simulations written to {out}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from harness.view import replay_main  # noqa: PLC0415
+
+    return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="harness", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -76,6 +127,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dir", default="models")
     g.add_argument("--check", action="store_true", help="only check that the files are up to date")
     g.set_defaults(func=cmd_generate_models)
+    s = sub.add_parser("simulate", help="closed-loop cases in MuJoCo from the identified model of a run")
+    s.add_argument("--run", required=True, help="a run directory that has finished 'identify'")
+    s.add_argument("--case", action="append", help="<method>:<n_c>:<feedback>, e.g. MOMS:24:hybrid (repeatable)")
+    s.add_argument("--rho", type=float)
+    s.add_argument("--duration-s", dest="duration_s", type=float, help="simulated time after burn-in (0: auto)")
+    s.add_argument("--rerun", choices=("none", "save", "spawn", "serve"))
+    s.set_defaults(func=cmd_simulate)
+    rp = sub.add_parser("replay", help="rebuild the Rerun view of a recorded MCAP file")
+    rp.add_argument("file")
+    grp = rp.add_mutually_exclusive_group()
+    grp.add_argument("--save", metavar="OUT.rrd")
+    grp.add_argument("--spawn", action="store_true")
+    grp.add_argument("--serve", action="store_true")
+    rp.set_defaults(func=cmd_replay)
     return p
 
 

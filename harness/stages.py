@@ -20,13 +20,30 @@ LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable
                "riccati_residual", "lyapunov_residual")
 
 
-def stage_plant(ctx: RunContext) -> None:
-    """MuJoCo truss -> truth.npz (exact linear model), figures/truss.png, frequencies.csv."""
-    cfg = ctx.cfg
+def build_plant(cfg):
+    """(truss, mjcf, plant, truth) of a config: the MuJoCo model and its exact linear model."""
     truss, mjcf = model_path(cfg)
     plant = load_plant(mjcf, truss, zeta=cfg.physics.zeta, timestep_s=cfg.physics.timestep_s,
                        integrator=cfg.physics.integrator)
-    truth = linearize(plant)
+    return truss, mjcf, plant, linearize(plant)
+
+
+def load_identified(ctx: RunContext, run_dir) -> None:
+    """Put the identified modes of an earlier run (its modal.npz) into ``ctx.results``."""
+    from moms import mass_stiffness  # noqa: PLC0415
+    from moms.types import NormalModes  # noqa: PLC0415
+
+    with np.load(run_dir / "modal.npz") as f:
+        modes = NormalModes(omega_rad_s=f["omega_rad_s"], zeta=f["zeta"], phi_sensors=f["phi_sensors"],
+                            phi_inputs=f["phi_inputs"], Xi=f["Xi"], collocated=f["collocated"],
+                            complexity=f["complexity"])
+        msv = f["msv"]
+    ctx.results.update(modes=modes, msv=msv, moms=mass_stiffness.build_moms(modes))
+
+
+def stage_plant(ctx: RunContext) -> None:
+    """MuJoCo truss -> truth.npz (exact linear model), figures/truss.png, frequencies.csv."""
+    truss, mjcf, plant, truth = build_plant(ctx.cfg)
     k_err = float(np.linalg.norm(truth.K - truss.K) / np.linalg.norm(truss.K))
     m_err = float(np.linalg.norm(truth.M - truss.M) / np.linalg.norm(truss.M))
     ctx.notes["plant"] = {"n_dof": truss.n_dof, "K_rel_err_vs_hand": k_err, "M_rel_err_vs_hand": m_err,
