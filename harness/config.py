@@ -84,11 +84,17 @@ class ImpulseConfig:
 
 @dataclass(frozen=True)
 class IdentificationConfig:
-    """ERA / CBSI settings. ``order``: realization order (first-order states; paper: 70)."""
+    """ERA / CBSI settings. ``order``: realization order (first-order states; paper: 70).
+
+    Hankel size in blocks (0: ``moms.era`` defaults, 200 x 2000). 400 x 4000 uses 4.4 s of
+    the 10 s record: over 4 noise seeds it halved the static-completeness error of the
+    identified model (mean 0.08 % vs 0.18 %) at equal frequency accuracy (<= 0.03 %),
+    for ~4 s of ERA instead of ~0.6 s.
+    """
 
     order: int = 70
-    hankel_block_rows: int = 0  # 0: automatic
-    hankel_block_cols: int = 0  # 0: automatic
+    hankel_block_rows: int = 400
+    hankel_block_cols: int = 4000
     order_sweep_min: int = 40
     order_sweep_max: int = 80
     order_sweep_step: int = 2

@@ -16,6 +16,8 @@ PAPER_FIGS = {("collocated", 0): "Fig. 6", ("collocated", 1): "Fig. 7", ("noncol
               ("noncollocated", 1): "Fig. 9", ("hybrid", 0): "Fig. 10", ("hybrid", 1): "Fig. 11"}
 #: Frequency grid of the ROM overlays, rad/s.
 FRF_GRID = np.logspace(np.log10(2 * np.pi * 0.5), np.log10(2 * np.pi * 400), 1500)
+#: ||Kbar|| is "converged" from the first order after which it stays within this of the last order's.
+KBAR_CONVERGED_RTOL = 1e-3
 LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable", "max_real_pole", "status",
                "riccati_residual", "lyapunov_residual")
 
@@ -180,8 +182,11 @@ def stage_identify(ctx: RunContext) -> None:
     kbar_err = float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2))
     truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
     sc = reduction.static_completeness(reduction.full_order_model(modes).system, truth_ss)
+    last = norms[-1]
+    converged = next(o for k, o in enumerate(orders)
+                     if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:]))
     summary = {
-        "order": cfg.order, "n_modes_identified": modes.n_modes, "n_rejected_poles": len(real.rejected),
+        "order": cfg.order, "kbar_converged_order": converged, "n_modes_identified": modes.n_modes, "n_rejected_poles": len(real.rejected),
         "rejected": [f"{p.reason} (f = {abs(p.lambda_c) / (2 * np.pi):.2f} Hz)" for p in real.rejected],
         "missed_truth_modes": [int(i) + 1 for i in missed],
         "max_abs_freq_err_percent": float(100 * np.abs(f_err).max()),
@@ -237,7 +242,9 @@ def _modes_csv(modes, real, match, f_true, f_err, zeta_err, shape_err) -> str:
 
 
 def _identify_md(s: dict) -> str:
-    return (f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
+    return (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s['kbar_converged_order']} on "
+            f"(figures/order_convergence.png, cf. Fig. 3). "
+            f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
             f"{s['n_modes_identified']} modes identified, {s['n_rejected_poles']} poles rejected "
             f"({'; '.join(s['rejected']) or 'none'}); truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
             f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
