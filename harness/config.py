@@ -10,6 +10,7 @@ work starts.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import tomllib
 import typing
@@ -364,9 +365,9 @@ def rng_for(cfg: Config, stream: str) -> np.random.Generator:
     """Independent Generator per named stream, all derived from ``cfg.seed``.
 
     Streams are keyed by name (not by call order), so adding a stage never
-    changes the draws of another.
+    changes the draws of another. The name enters the SeedSequence through its
+    SHA-256 digest (eight 32-bit words), so every character of it counts.
     """
-    key = [int.from_bytes(stream.encode(), "little") % (2**63)]
-    return np.random.default_rng(np.random.SeedSequence([cfg.seed, *key]))
-
-
+    digest = hashlib.sha256(stream.encode()).digest()
+    words = [int.from_bytes(digest[i:i + 4], "little") for i in range(0, 32, 4)]
+    return np.random.default_rng(np.random.SeedSequence([cfg.seed, *words]))

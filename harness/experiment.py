@@ -46,13 +46,21 @@ def versions() -> dict[str, str]:
 def save_npz(path: Path, **arrays: object) -> None:
     """``np.savez`` to a temporary file, then rename (atomic on POSIX)."""
     tmp = path.with_name(path.name + ".partial.npz")
-    np.savez(tmp, **arrays)
+    try:
+        np.savez(tmp, **arrays)
+    except BaseException:  # KeyboardInterrupt included: never leave the temporary behind
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
 
 
 def write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
+    try:
+        tmp.write_text(text)
+    except BaseException:  # as in save_npz
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
 
 
@@ -85,12 +93,17 @@ def new_run_dir(out: Path | None, *, force: bool, seed: int) -> Path:
         while out.exists():
             out = DEFAULT_RECORDINGS / f"run-{stamp}-seed{seed}-{k}"
             k += 1
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is an existing file, not a directory; choose another --out")
     if out.exists() and any(out.iterdir()):
         if not force:
             raise ConfigError(f"output directory {str(out)!r} already holds a run; choose another --out or pass "
                               "--force to replace it")
         shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {str(out)!r}: cannot create the run directory ({exc.strerror})") from None
     return out
 
 

@@ -65,3 +65,7 @@ def test_rng_streams_are_independent_and_reproducible():
     b = rng_for(cfg, "impulse-noise").standard_normal(4)
     c = rng_for(cfg, "closed-loop").standard_normal(4)
     assert (a == b).all() and not (a == c).any()
+    # names sharing a long common prefix (the closed-loop cases) must still get independent streams
+    d = rng_for(cfg, "closed-loop/MOMS_nc24_collocated").standard_normal(4)
+    e = rng_for(cfg, "closed-loop/MOMS_nc12_collocated").standard_normal(4)
+    assert not (d == e).any()
