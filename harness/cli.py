@@ -31,13 +31,11 @@ def _sigterm_to_interrupt(signum: int, frame: object) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from harness.config import load_config, validate  # noqa: PLC0415
+    from harness.config import load_config  # noqa: PLC0415
     from harness.experiment import run_experiment  # noqa: PLC0415
 
-    cfg = load_config(args.config)
-    if args.stages:
-        cfg = dataclasses.replace(cfg, stages=tuple(args.stages.split(",")))
-        validate(cfg)
+    # "" is an error (no stage), not "all stages"
+    cfg = load_config(args.config, stages=None if args.stages is None else tuple(args.stages.split(",")))
     run_dir = run_experiment(cfg, out=Path(args.out) if args.out else None, force=args.force)
     print(f"run complete: {run_dir}")
     return 0

@@ -196,17 +196,23 @@ def _build(cls: type, data: dict, prefix: str) -> object:
     return cls(**kwargs)
 
 
-def config_from_dict(data: dict) -> Config:
-    """Build and validate a Config from a (TOML-shaped) dict; missing keys take defaults."""
+def config_from_dict(data: dict, *, stages: tuple[str, ...] | None = None) -> Config:
+    """Build and validate a Config from a (TOML-shaped) dict; missing keys take defaults.
+
+    ``stages`` replaces the configured stages before validation (``harness run --stages``),
+    since what is valid depends on the stages that will run.
+    """
     cfg = _build(Config, data, "")
+    if stages is not None:
+        cfg = dataclasses.replace(cfg, stages=tuple(stages))
     validate(cfg)
     return cfg
 
 
-def load_config(path: str | Path | None) -> Config:
-    """Load a TOML config file (``None``: the built-in default experiment)."""
+def load_config(path: str | Path | None, *, stages: tuple[str, ...] | None = None) -> Config:
+    """Load a TOML config file (``None``: the built-in default experiment); see ``config_from_dict``."""
     if path is None:
-        return config_from_dict({})
+        return config_from_dict({}, stages=stages)
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"config file {str(p)!r} does not exist")
@@ -214,7 +220,7 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
-    return config_from_dict(data)
+    return config_from_dict(data, stages=stages)
 
 
 def _positive(key: str, v: float) -> None:
@@ -278,6 +284,14 @@ def validate(cfg: Config) -> None:
         raise ConfigError("identification.hankel_block_rows/cols must be >= 0 (0: automatic)")
     if not (2 <= idc.order_sweep_min <= idc.order_sweep_max) or idc.order_sweep_step < 2 or idc.order_sweep_step % 2:
         raise ConfigError("identification.order_sweep_min/max/step: need 2 <= min <= max and an even step >= 2")
+    rows, cols = idc.hankel_block_rows, idc.hankel_block_cols
+    if "identify" in cfg.stages and (rows or cols):
+        n_avail = round(n_t)  # H(1) reaches Y[rows + cols]; Y has n_avail + 1 samples
+        need = rows + cols + (0 if rows and cols else 1)
+        if need > n_avail:
+            raise ConfigError(f"identification.hankel_block_rows/cols = {rows}/{cols}: the Hankel matrix needs "
+                              f"{need + 1} samples but impulse.duration_s = {imp.duration_s:g} gives {n_avail + 1}; "
+                              "use fewer blocks (0: automatic) or a longer record")
     ctl = cfg.control
     n_u = len(cfg.truss.actuators)
     for n_c in ctl.rom_sizes:

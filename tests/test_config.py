@@ -16,9 +16,9 @@ def test_resolved_toml_round_trips_to_the_same_config():
 
 def test_override_a_subset(tmp_path):
     p = tmp_path / "c.toml"
-    p.write_text("seed = 5\n[impulse]\nduration_s = 2.0\n")
+    p.write_text("seed = 5\n[impulse]\nduration_s = 6.0\n")
     cfg = load_config(p)
-    assert cfg.seed == 5 and cfg.impulse.duration_s == 2.0 and cfg.impulse.sample_rate_hz == 1000.0
+    assert cfg.seed == 5 and cfg.impulse.duration_s == 6.0 and cfg.impulse.sample_rate_hz == 1000.0
 
 
 @pytest.mark.parametrize(("data", "match"), [
@@ -39,6 +39,7 @@ def test_override_a_subset(tmp_path):
     ({"closed_loop": {"cases": ["MOMS:24"]}}, "closed-loop case"),
     ({"stages": ["plant", "identify"]}, "prefix"),
     ({"seed": True}, "seed"),
+    ({"impulse": {"duration_s": 2.0}}, "hankel_block_rows/cols"),
     ({"impulse": 3}, "table"),
 ])
 def test_bad_values_name_the_key(data, match):

@@ -41,6 +41,9 @@ seed = 11
 [impulse]
 duration_s = 4.0
 [identification]
+# the era module's default size; the config default (400 x 4000) needs a 4.4 s record
+hankel_block_rows = 200
+hankel_block_cols = 2000
 order_sweep_min = 60
 order_sweep_max = 70
 [control]
@@ -137,7 +140,7 @@ def test_manifest_versions_timings_and_artifacts(short):
 @pytest.mark.mujoco
 def test_config_toml_round_trips(short):
     written = load_config(short.out / "config.toml")
-    asked = dataclasses.replace(load_config(short.config_file), stages=tuple(SHORT_STAGES.split(",")))
+    asked = load_config(short.config_file, stages=tuple(SHORT_STAGES.split(",")))
     assert written == asked
     assert written.seed == SEED and written.impulse.duration_s == 2.0
 
@@ -205,9 +208,11 @@ def test_markov_npz_shapes_and_exact_zoh(short):
         x = a_d @ x
     rms = np.sqrt(np.mean(exact**2, axis=0))
     np.testing.assert_allclose(mk["Y_exact_zoh"], exact, rtol=0, atol=1e-8 * rms.max())
-    # MuJoCo (RK4, h = 1e-4 s) vs exact: 1e-3 of each channel's rms (bound derived in test_impulse.py)
+    # the manifest's MuJoCo-vs-exact summary is this comparison (its bound is tested in test_impulse.py)
     err = np.sqrt(np.mean((mk["Y_clean"] - exact) ** 2, axis=0)) / rms
-    assert err.max() < 1e-3, err.max()
+    summary = manifest(short.out)["summary"]["impulse"]
+    assert summary["mujoco_vs_exact_zoh_max_rel_rms_err"] == pytest.approx(err.max(), rel=1e-6)
+    assert summary["n_t"] == n_t and summary["dt_s"] == dt
 
 
 @pytest.mark.mujoco
