@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import matplotlib
@@ -16,6 +17,17 @@ from harness.truss import Truss  # noqa: E402
 DPI = 130
 #: Arrow length for actuators/sensors in the truss drawing, as a fraction of the bay length.
 ARROW_FRACTION = 0.45
+
+
+def _save(fig: plt.Figure, path: Path) -> None:
+    """Write a PNG atomically (temporary name, then rename), then close the figure."""
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        fig.savefig(tmp, dpi=DPI, format="png")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        plt.close(fig)
 
 
 def _direction(d: str) -> np.ndarray:
@@ -65,8 +77,7 @@ def draw_truss(truss: Truss, path: Path) -> None:
     ax.set_title(f"{truss.n_dof}-DOF planar truss: bold red = force input with collocated velocity sensor, "
                  "dashed blue = noncollocated velocity sensor", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sensor_names: tuple[str, ...],
@@ -89,8 +100,7 @@ def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sens
         ax.set_xlabel("t, s", fontsize=7)
     fig.suptitle("Impulse responses (unit-sample 1 N pulse): noise-free (blue) and with noise (grey)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def freq_response(a: np.ndarray, b: np.ndarray, c: np.ndarray, omega_rad_s: np.ndarray) -> np.ndarray:
@@ -114,8 +124,7 @@ def plot_order_convergence(orders: np.ndarray, kbar_norm: np.ndarray, kbar_true_
     ax.legend(fontsize=8)
     ax.set_title("Convergence of the reduced stiffness (cf. paper Fig. 3)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_stabilization(orders: list[int], freqs_hz: list[np.ndarray], stable: list[np.ndarray],
@@ -132,8 +141,7 @@ def plot_stabilization(orders: list[int], freqs_hz: list[np.ndarray], stable: li
     ax.set_ylabel("realization order")
     ax.set_title("Stabilization diagram (filled: stable in f, zeta and shape vs the previous order)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_matrix(mat: np.ndarray, title: str, path: Path, *, n_physical: int) -> None:
@@ -148,8 +156,7 @@ def plot_matrix(mat: np.ndarray, title: str, path: Path, *, n_physical: int) -> 
     ax.set_title(title, fontsize=9)
     ax.set_xlabel(f"coordinate (first {n_physical}: q_m; then residual modes by frequency)", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_frf_overlay(omega: np.ndarray, curves: dict[str, np.ndarray], truth: np.ndarray,
@@ -173,8 +180,7 @@ def plot_frf_overlay(omega: np.ndarray, curves: dict[str, np.ndarray], truth: np
     axes.flat[0].legend(fontsize=6)
     fig.suptitle(title or "Frequency-response magnitude, m/s per N", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
@@ -202,8 +208,7 @@ def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
     ax.legend(fontsize=7)
     ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row_y: dict, row_u: dict,
@@ -222,5 +227,4 @@ def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row
         ax.legend(fontsize=7)
     fig.suptitle(f"Running covariance estimates: {title}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)

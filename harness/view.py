@@ -634,8 +634,9 @@ class Viewer:
     def close(self) -> None:
         """Flush and disconnect (finalizes a .rrd footer); ends a ``serve`` server."""
         try:
-            self.rec.flush()
-            self.rec.disconnect()
+            if self.mode != "none":  # a disabled stream has nothing to flush (Rerun warns on disconnect)
+                self.rec.flush()
+                self.rec.disconnect()
         finally:
             if self.server is not None and self.server.poll() is None:
                 self.server.terminate()
