@@ -22,7 +22,10 @@ so memory stays bounded for long runs.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import mujoco
@@ -78,9 +81,11 @@ class LoopBlock:
 class NoiseSource:
     """Sampled white noise for the loop, drawn block by block from one Generator.
 
-    w_k ~ N(0, W / T_c) (n_u,), v_k ~ N(0, V / T_c) (n_z,). The draw order is
-    fixed (per block: all w, then all v), so a linear reference simulation fed
-    by an identical ``NoiseSource`` sees the same sequences.
+    w_k ~ N(0, W / T_c) (n_u,), v_k ~ N(0, V / T_c) (n_z,). Tick k takes row k
+    of one standard-normal stream of width n_u + n_z (w first), so the sequences
+    do not depend on how the ticks are split into blocks (burn-in boundary,
+    block size): a linear reference simulation fed by an identical
+    ``NoiseSource`` sees the same w and v.
     """
 
     def __init__(self, *, W: np.ndarray, V: np.ndarray, dt_s: float, rng: np.random.Generator):
@@ -89,9 +94,36 @@ class NoiseSource:
         self._rng = rng
 
     def draw(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        w = self._rng.standard_normal((n, self._lw.shape[0])) @ self._lw.T
-        v = self._rng.standard_normal((n, self._lv.shape[0])) @ self._lv.T
-        return w, v
+        n_w = self._lw.shape[0]
+        e = self._rng.standard_normal((n, n_w + self._lv.shape[0]))
+        return e[:, :n_w] @ self._lw.T, e[:, n_w:] @ self._lv.T
+
+
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM back while a block is handed over, then deliver them.
+
+    An interrupt inside ``on_block`` would otherwise leave a block recorded on
+    some topics and not others (MCAP, Rerun). Main thread only (elsewhere
+    Python cannot set handlers and signals are not delivered anyway).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(sig)
+        if handler is not None:  # None: installed from C, cannot be restored
+            old[sig] = handler
+            signal.signal(sig, lambda signum, _frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if pending:
+            signal.raise_signal(pending[0])  # now to the restored handler
 
 
 def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *, n_ticks: int,
@@ -102,7 +134,8 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
 
     Returns the number of ticks completed (equal to the request unless
     interrupted, in which case KeyboardInterrupt propagates after the partial
-    block has been handed to ``on_block``).
+    block has been handed to ``on_block``). Each ``on_block`` call runs with
+    SIGINT/SIGTERM held back, so a block is handed over whole or not at all.
     """
     m = plant.model
     d = mujoco.MjData(m)
@@ -139,10 +172,12 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
                 k = n
             finally:
                 if k < n and on_block is not None and k > 0:  # interrupted mid-block: keep what was simulated
-                    on_block(LoopBlock(t[:k], u[:k], w[:k], v[:k], z[:k], y[:k], xs[:k], q[:k],
-                                       burn_in=done < burn_in_ticks))
+                    with _interrupts_held():
+                        on_block(LoopBlock(t[:k], u[:k], w[:k], v[:k], z[:k], y[:k], xs[:k], q[:k],
+                                           burn_in=done < burn_in_ticks))
             if on_block is not None:
-                on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
+                with _interrupts_held():
+                    on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
             done += n
             if progress is not None:
                 progress(done, total)

@@ -150,8 +150,9 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
     if not design.ok:
         ctx.log(f"  {name}: design failed ({design.failure}); not simulated")
         return {"rows": [], "summary": {**label, "status": "design_failed", "failure": design.failure}}
-    cont = lqg.evaluate_closed_loop(truth_ss, design.continuous)
-    samp = lqg.evaluate_sampled_loop(truth_ss, design)
+    truth_modal = ctx.results["truth_modal"]  # Lyapunov solutions ~1e-11 accurate there, ~1e-7 in [q; q']
+    cont = lqg.evaluate_closed_loop(truth_modal, design.continuous)
+    samp = lqg.evaluate_sampled_loop(truth_modal, design)
     if not samp.stable:
         ctx.log(f"  {name}: sampled loop unstable (spectral radius {samp.spectral_radius:.6f}); not simulated")
         return {"rows": [], "summary": {**label, "status": "unstable", "spectral_radius": samp.spectral_radius}}

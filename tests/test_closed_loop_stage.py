@@ -1,0 +1,366 @@
+"""Tests of the closed-loop stage (``harness.closed_loop_stage``) and of interrupting it.
+
+Oracles:
+* covariance.csv: its numbers are recomputed independently from the MCAP
+  record (MCAP is the record): time averages of |y|^2, |u|^2 after the burn-in,
+  batch means, the 3-SE criterion as an equation; the analytic columns from an
+  independent design and evaluation of the same case.
+* MCAP: ``rerun mcap check`` (an independent reader), message counts per
+  channel from the MCAP summary against counts derived from the tick grid (one
+  SignalBlock per <= 100 ticks per signal topic, the 30 Hz frame grid).
+* Rerun: ``rerun rrd verify``; rows per entity from ``rerun.chunk.RrdReader``
+  against the tick and frame grids; a replay from the MCAP alone gives the same
+  entities and row counts as the live .rrd.
+* An unstable case (a 2-state ROM with noncollocated feedback at rho = 1e-3:
+  spectral radius 1.000023, growth rate 0.023 1/s, in the sampled and the
+  continuous analysis alike) is reported unstable and not simulated.
+* Interrupt: a real ``harness simulate`` subprocess gets SIGINT mid-run; it exits
+  130, its manifest says incomplete, and the MCAP and .rrd are finalized and hold
+  the data simulated up to the signal.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import queue
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from harness import closed_loop_stage, record, stages, view
+from harness.config import config_from_dict, to_toml
+from harness.experiment import RunContext
+from moms import lqg, mass_stiffness, reduction, statistics
+from moms.types import NormalModes
+
+pytestmark = pytest.mark.mujoco
+
+RERUN = shutil.which("rerun")
+PERIOD_S = 1e-3
+BLOCK_TICKS = 100
+FRAME_RATE_HZ = record.DEFAULT_FRAME_RATE_HZ
+COV_RATE_HZ = view.DEFAULT_COVARIANCE_RATE_HZ
+#: Stage settings: burn-in 0.45 s is not a multiple of the 0.1 s block, so the
+#: burn-in boundary splits a block (the counts below must account for it).
+RHO = 1e-3
+BURN_IN_S = 0.45
+DURATION_S = 2.0
+N_BATCHES = 10
+STABLE_CASE = "MOMS:12:hybrid"
+UNSTABLE_CASE = "MT-MSM:2:noncollocated"
+SIGNAL_TOPICS = (record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT)
+#: Small identification run for ``harness simulate`` (plant, 4 s impulse tests, ERA):
+#: ~13 s. The Hankel size is explicit because the automatic one needs a longer record.
+IDENTIFY_TOML = """\
+stages = ["plant", "impulse", "identify"]
+[impulse]
+duration_s = 4.0
+[identification]
+hankel_block_rows = 200
+hankel_block_cols = 1000
+order_sweep_min = 66
+order_sweep_max = 70
+"""
+#: Seconds to wait for the subprocesses (generous: this 2-core machine is shared).
+SUBPROCESS_TIMEOUT_S = 180.0
+
+
+def exact_modes(truth) -> NormalModes:
+    n = truth.omega_rad_s.size
+    return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
+                       phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
+                       collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))
+
+
+def frame_indices(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Independent oracle of the decimation: the first sample at or after each k / rate."""
+    ticks = np.arange(0, int(np.floor(t_s[-1] * rate_hz + 1e-9)) + 1) / rate_hz
+    return np.unique(np.searchsorted(t_s, ticks - 1e-12, side="left"))
+
+
+def block_starts(burn_in: int, n: int) -> list[tuple[int, int]]:
+    """(start, length) of the blocks: <= 100 ticks, split at the burn-in boundary."""
+    out = []
+    for a, b in ((0, burn_in), (burn_in, burn_in + n)):
+        out += [(s, min(BLOCK_TICKS, b - s)) for s in range(a, b, BLOCK_TICKS)]
+    return out
+
+
+def rrd_rows(path: Path) -> dict[tuple[str, bool], int]:
+    rows: dict[tuple[str, bool], int] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        key = (chunk.entity_path, chunk.is_static)
+        rows[key] = rows.get(key, 0) + chunk.num_rows
+    return rows
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([RERUN, *args], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "RERUN_ANALYTICS": "0"})
+
+
+@pytest.fixture(scope="session")
+def rerun_cli():
+    if RERUN is None:
+        pytest.skip("rerun CLI not on PATH")
+    subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
+    return RERUN
+
+
+# --------------------------------------------------------------------------- run_cases in process
+
+
+@pytest.fixture(scope="module")
+def stage_run(tmp_path_factory):
+    """run_cases on one stable and one unstable case, built like ``harness simulate`` builds its context."""
+    out = tmp_path_factory.mktemp("closed_loop_stage")
+    cfg = config_from_dict({"seed": 31337, "closed_loop": {
+        "cases": [STABLE_CASE, UNSTABLE_CASE], "rho": RHO, "duration_s": DURATION_S, "burn_in_s": BURN_IN_S,
+        "n_batches": N_BATCHES, "rerun": "save"}})
+    log: list[str] = []
+    ctx = RunContext(cfg=cfg, run_dir=out, log=log.append)
+    (out / "config.toml").write_text(to_toml(cfg))
+    truss, _, plant, truth = stages.build_plant(cfg)
+    modes = exact_modes(truth)
+    # msv = None: only MOMS and MT-MSM cases here; an MT-MSV case would fail loudly
+    ctx.results.update(truss=truss, plant=plant, truth=truth, modes=modes, msv=None,
+                       moms=mass_stiffness.build_moms(modes))
+    closed_loop_stage.run_cases(ctx, cfg.closed_loop.cases)
+    truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
+    rom = reduction.moms_rom(ctx.results["moms"], 12).system
+    design = lqg.design_sampled_lqg(rom, feedback="hybrid", rho=RHO, period_s=PERIOD_S)
+    with open(out / "closed_loop" / "covariance.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        header, rows = reader.fieldnames, list(reader)
+    name = "MOMS_nc12_hybrid"
+    return {"dir": out, "ctx": ctx, "log": log, "truss": truss, "truth_ss": truth_ss, "design": design,
+            "header": header, "rows": rows, "mcap": out / "closed_loop" / f"{name}.mcap",
+            "rrd": out / "closed_loop" / f"{name}.rrd",
+            "recording": record.read_recording(out / "closed_loop" / f"{name}.mcap"),
+            "burn": round(BURN_IN_S / PERIOD_S), "n": round(DURATION_S / PERIOD_S)}
+
+
+def test_covariance_csv_columns_and_rows(stage_run):
+    """Exactly the documented columns; 2 trace rows + one per sensor and actuator for the simulated
+    case; none for the unstable one."""
+    assert tuple(stage_run["header"]) == ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous",
+                                          "analytic_sampled", "simulated", "std_error", "within_3se",
+                                          "predicted_std_error")
+    truss = stage_run["truss"]
+    rows = stage_run["rows"]
+    assert [r["quantity"] for r in rows] == ["sigma_y", "sigma_u", *truss.sensor_names, *truss.actuator_names]
+    assert {(r["method"], r["n_c"], r["feedback"], float(r["rho"])) for r in rows} == {
+        (closed_loop_stage.CASE_METHODS["MOMS"], "12", "hybrid", RHO)}
+
+
+def test_unstable_case_reported_not_simulated(stage_run):
+    """The 2-state noncollocated design destabilizes the truth: status unstable, spectral radius > 1,
+    no recording. Independent check: the continuous loop (Eq. 38's A_C) is unstable too."""
+    summary = {s["method"]: s for s in stage_run["ctx"].notes["closed_loop"]}
+    bad = summary[closed_loop_stage.CASE_METHODS["MT-MSM"]]
+    assert bad["status"] == "unstable" and bad["spectral_radius"] > 1
+    assert summary[closed_loop_stage.CASE_METHODS["MOMS"]]["status"] == "simulated"
+    assert not list((stage_run["dir"] / "closed_loop").glob("MT-MSM_nc2_*"))
+    modes = stage_run["ctx"].results["modes"]
+    design = lqg.design_sampled_lqg(reduction.mt_msm_rom(modes, 2).system, feedback="noncollocated", rho=RHO,
+                                    period_s=PERIOD_S)
+    cont = lqg.evaluate_closed_loop(lqg.to_modal_coordinates(stage_run["truth_ss"]), design.continuous)
+    assert cont.status == lqg.UNSTABLE and cont.max_real_pole > 0
+    # the growth rates agree: ln(radius) / T_c vs max Re(pole), 1 % (O(T_c) sampling effect)
+    assert math.log(bad["spectral_radius"]) / PERIOD_S == pytest.approx(cont.max_real_pole, rel=0.01)
+
+
+def test_csv_numbers_recomputed_from_mcap(stage_run):
+    """simulated / std_error / within_3se from the MCAP's y and u alone; analytic columns from an
+    independent design + evaluation; predicted SE from moms.statistics.
+
+    Tolerances: 1e-12 relative for sums of the same samples in another order;
+    analytic values are the same deterministic computation (1e-12).
+    """
+    rec = stage_run["recording"]
+    burn, n = stage_run["burn"], stage_run["n"]
+    rows = {r["quantity"]: r for r in stage_run["rows"]}
+    truth_m = lqg.to_modal_coordinates(stage_run["truth_ss"])
+    design = stage_run["design"]
+    cont = lqg.evaluate_closed_loop(truth_m, design.continuous)
+    samp = lqg.evaluate_sampled_loop(truth_m, design)
+    loop = lqg.assemble_sampled_loop(truth_m, design)
+    e = np.diag(np.r_[np.full(3, lqg.W_INTENSITY), np.full(6, lqg.V_INTENSITY)]) / PERIOD_S
+    per_batch = n // N_BATCHES
+    for q, topic, analytic_c, analytic_s, sl in (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6)),
+                                                 ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u,
+                                                  slice(6, None))):
+        x = rec.signals[topic].values[burn:]
+        assert x.shape[0] == n
+        sq = np.sum(x**2, axis=1)
+        batches = sq.reshape(N_BATCHES, per_batch).mean(axis=1)
+        r = rows[q]
+        np.testing.assert_allclose(float(r["simulated"]), sq.mean(), rtol=1e-12)
+        np.testing.assert_allclose(float(r["std_error"]), batches.std(ddof=1) / np.sqrt(N_BATCHES), rtol=1e-10)
+        assert (r["within_3se"] == "True") == (abs(float(r["simulated"]) - float(r["analytic_sampled"]))
+                                               <= 3 * float(r["std_error"]))
+        np.testing.assert_allclose(float(r["analytic_sampled"]), analytic_s, rtol=1e-12)
+        np.testing.assert_allclose(float(r["analytic_continuous"]), analytic_c, rtol=1e-12)
+        pred = statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
+        np.testing.assert_allclose(float(r["predicted_std_error"]), pred.standard_error(n), rtol=1e-10)
+    truss = stage_run["truss"]
+    for i, ch in enumerate(truss.sensor_names):
+        np.testing.assert_allclose(float(rows[ch]["simulated"]),
+                                   np.mean(rec.signals[record.TOPIC_Y].values[burn:, i] ** 2), rtol=1e-12)
+        np.testing.assert_allclose(float(rows[ch]["analytic_sampled"]), samp.y_var[i], rtol=1e-12)
+
+
+def test_mcap_structure_and_message_counts(stage_run, rerun_cli):
+    """``rerun mcap check`` passes; per-channel counts from the MCAP summary equal the tick-grid counts."""
+    out = run_cli("mcap", "check", str(stage_run["mcap"]))
+    assert out.returncode == 0, out.stdout + out.stderr
+    burn, n = stage_run["burn"], stage_run["n"]
+    blocks = block_starts(burn, n)
+    assert len(blocks) == math.ceil(burn / BLOCK_TICKS) + math.ceil(n / BLOCK_TICKS)  # 5 + 20
+    t = np.arange(burn + n) * PERIOD_S
+    frames = frame_indices(t, FRAME_RATE_HZ)
+    blocks_with_frames = sum(np.any((frames >= s) & (frames < s + m)) for s, m in blocks)
+    with open(stage_run["mcap"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    counts = {summary.channels[cid].topic: c for cid, c in summary.statistics.channel_message_counts.items()}
+    expected = {topic: len(blocks) for topic in SIGNAL_TOPICS}
+    expected.update({record.TOPIC_GEOMETRY: 1, record.TOPIC_FRAMES_Q: blocks_with_frames,
+                     record.TOPIC_NODES: len(frames), record.TOPIC_SCENE: len(frames)})
+    assert counts == expected
+    rec = stage_run["recording"]
+    for topic in SIGNAL_TOPICS:
+        np.testing.assert_allclose(rec.signals[topic].t_s, t, rtol=0, atol=1e-12)
+        assert rec.signals[topic].n_blocks == len(blocks)
+    np.testing.assert_allclose(rec.frames.t_s, t[frames], rtol=0, atol=1e-12)
+    assert rec.frames.frame_rate_hz == FRAME_RATE_HZ
+    assert rec.metadata["case"]["method"] == "MOMS" and float(rec.metadata["case"]["rho"]) == RHO
+    assert float(rec.metadata["analytic"]["sigma_y_sampled"]) == float(stage_run["rows"][0]["analytic_sampled"])
+    assert view.VIEW_METADATA in rec.metadata
+    assert rec.attachments["config.toml"] == (stage_run["dir"] / "config.toml").read_bytes()
+
+
+def test_recorded_controller_is_the_design(stage_run):
+    """The controller.npz attachment holds the matrices of the case's design (same deterministic
+    computation: rtol 1e-12) and its period."""
+    with np.load(io.BytesIO(stage_run["recording"].attachments["controller.npz"])) as f:
+        k = stage_run["design"].controller
+        for key, mat in (("A", k.a), ("B", k.b), ("C", k.c), ("D", k.d)):
+            np.testing.assert_allclose(f[key], mat, rtol=1e-12, atol=1e-12 * np.abs(mat).max())
+        assert float(f["dt_s"]) == PERIOD_S
+        np.testing.assert_array_equal(f["feedback_rows"], lqg.FEEDBACK_SETS["hybrid"])
+
+
+def test_rrd_verifies_and_replay_matches_live(stage_run, rerun_cli, tmp_path):
+    """The live .rrd passes ``rerun rrd verify``; rows per entity equal the grids (every tick for the
+    signals, 30 Hz frames for the truss, 100 Hz for the running RMS); a replay of the MCAP alone
+    has the same entities and row counts."""
+    live = stage_run["rrd"]
+    assert run_cli("rrd", "verify", str(live)).returncode == 0
+    rows = rrd_rows(live)
+    burn, n = stage_run["burn"], stage_run["n"]
+    t = np.arange(burn + n) * PERIOD_S
+    n_frames = len(frame_indices(t, FRAME_RATE_HZ))
+    n_cov = len(frame_indices(t, COV_RATE_HZ))
+    expected = {**{(topic, False): burn + n for topic in SIGNAL_TOPICS},
+                (view.ENTITY_BARS, False): n_frames, (view.ENTITY_NODES, False): n_frames,
+                (view.ENTITY_FORCES, False): n_frames,
+                (view.covariance_entity(record.TOPIC_Y), False): n_cov,
+                (view.covariance_entity(record.TOPIC_U), False): n_cov}
+    assert {k: rows.get(k) for k in expected} == expected
+    replayed = tmp_path / "replay.rrd"
+    view.replay(stage_run["mcap"], mode="save", rrd_path=replayed, recording_id=stage_run["mcap"].stem)
+    assert run_cli("rrd", "verify", str(replayed)).returncode == 0
+    assert rrd_rows(replayed) == rows
+
+
+# --------------------------------------------------------------------------- interrupt (real subprocess)
+
+
+@pytest.fixture(scope="module")
+def identified_run(tmp_path_factory):
+    """A run directory that finished 'identify' (``harness run`` with a small config, ~13 s)."""
+    base = tmp_path_factory.mktemp("identified")
+    (base / "small.toml").write_text(IDENTIFY_TOML)
+    run = base / "run"
+    out = subprocess.run([sys.executable, "-m", "harness", "run", "--config", str(base / "small.toml"), "--out",
+                          str(run)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (run / "modal.npz").is_file()
+    return run
+
+
+def _pump(stream, q: queue.Queue) -> None:
+    for line in iter(stream.readline, ""):
+        q.put(line)
+    q.put(None)
+
+
+@pytest.mark.slow
+def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
+    """SIGINT during ``harness simulate``: exit 130, manifest incomplete, MCAP and .rrd finalized with
+    every tick simulated up to the signal (at least as far as the last progress line reported)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+    # SIG_DFL in the child: a shell's background job inherits SIGINT ignored, and Python keeps it so
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "harness", "simulate", "--run", str(identified_run), "--case", "MOMS:12:collocated",
+         "--duration-s", "60", "--rerun", "save"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+    progress = re.compile(r"MOMS_nc12_collocated: ([0-9.]+)/([0-9.]+) s simulated")
+    deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
+    reported_s, mcap, size0 = None, None, None
+    try:
+        while time.monotonic() < deadline:
+            try:
+                line = lines.get(timeout=0.2)
+            except queue.Empty:
+                line = ""
+            assert line is not None, f"harness simulate ended early: {proc.stderr.read()[-2000:]}"
+            if m := progress.search(line):
+                reported_s = float(m.group(1))
+            found = list(identified_run.glob("simulations/*/closed_loop/MOMS_nc12_collocated.mcap"))
+            if found and size0 is None:
+                mcap, size0 = found[0], found[0].stat().st_size
+            if reported_s and mcap is not None and mcap.stat().st_size > size0:
+                break
+        else:
+            pytest.fail("no progress line / growing MCAP before the timeout")
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=SUBPROCESS_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stderr = proc.stderr.read()
+    assert rc == 130, stderr[-2000:]
+    assert "harness: interrupted" in stderr
+    sim_dir = mcap.parent.parent
+    manifest = json.loads((sim_dir / "manifest.json").read_text())
+    assert manifest["status"] == "incomplete" and manifest["error"] == "interrupted"
+    assert not (sim_dir / "closed_loop" / "covariance.csv").exists()  # the case did not finish
+    check = run_cli("mcap", "check", str(mcap))
+    assert check.returncode == 0, check.stdout + check.stderr
+    rec = record.read_recording(mcap)
+    t = rec.signals[record.TOPIC_Y].t_s
+    np.testing.assert_allclose(t, np.arange(t.size) * PERIOD_S, rtol=0, atol=1e-9)  # contiguous from 0
+    for topic in SIGNAL_TOPICS:
+        np.testing.assert_array_equal(rec.signals[topic].t_s, t)
+    assert reported_s - PERIOD_S <= t[-1] < 62.0  # everything reported before the signal; stopped early
+    np.testing.assert_allclose(rec.frames.t_s, t[frame_indices(t, FRAME_RATE_HZ)], rtol=0, atol=1e-9)
+    assert view.VIEW_METADATA in rec.metadata  # the finally block ran
+    assert run_cli("rrd", "verify", str(mcap.with_suffix(".rrd"))).returncode == 0

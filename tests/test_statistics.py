@@ -1,0 +1,190 @@
+"""Tests of ``moms.statistics``: the predicted variance of a time-averaged |s_k|^2.
+
+Oracles (no Lyapunov solver shared with the code under test unless stated):
+* closed forms: white s (Var(s^2) = 2 sigma^4 per component pair, Isserlis) and
+  the scalar AR(1) process, whose lag sum is a geometric series;
+* a brute-force sum over lags of the autocovariance R_l = E[s_{k+l} s_k^T],
+  built by matrix powers;
+* the empirical variance of S_N over many independent seeded simulations of a
+  3-state discrete system, against the exact finite-N variance (lag sum with
+  the Bartlett weights 1 - l/N), within 3 standard errors of a sample variance;
+* similarity invariance (the statistics of s do not depend on the state basis).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from moms.statistics import trace_estimator_variance
+
+#: Lags in the brute-force sums: the slowest pole used here has |lambda| = 0.9,
+#: so the truncated tail is below 0.9^(2 * 2000) ~ 1e-183 of the first term.
+N_LAGS = 2000
+
+
+def random_system(seed: int, *, n: int = 3, n_e: int = 2, n_s: int = 2):
+    """(phi, gamma, h, j, e): a stable oscillatory pole pair (|lambda| = 0.9) plus real poles
+    in [-0.7, 0.9), in a random basis; random input/output maps; an SPD noise covariance."""
+    rng = np.random.default_rng(seed)
+    r, th = 0.9, 0.6
+    blocks = [r * np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])]
+    blocks += [np.array([[x]]) for x in np.linspace(-0.7, 0.85, n - 2)]
+    t = rng.standard_normal((n, n)) + 2 * np.eye(n)
+    phi = np.linalg.solve(t, scipy.linalg.block_diag(*blocks) @ t)
+    a = rng.standard_normal((n_e, n_e))
+    return (phi, rng.standard_normal((n, n_e)), rng.standard_normal((n_s, n)), rng.standard_normal((n_s, n_e)),
+            a @ a.T + 0.5 * np.eye(n_e))
+
+
+def lag_covariances(phi, gamma, h, j, e, n_lags: int) -> np.ndarray:
+    """R_0 .. R_{n_lags-1}, R_l = E[s_{k+l} s_k^T], from X = sum_m phi^m Q phi^mT by matrix powers."""
+    q = gamma @ e @ gamma.T
+    x, term = np.zeros_like(phi), q.copy()
+    for _ in range(10 * N_LAGS):  # X by its series, until the terms underflow (|lambda| <= 0.9)
+        x += term
+        term = phi @ term @ phi.T
+        if np.max(np.abs(term)) < 1e-300:
+            break
+    out = [h @ x @ h.T + j @ e @ j.T]
+    g = phi @ x @ h.T + gamma @ e @ j.T
+    p = g
+    for _ in range(1, n_lags):
+        out.append(h @ p)
+        p = phi @ p
+    return np.array(out)
+
+
+def brute_force(phi, gamma, h, j, e, n_samples: int | None = None) -> tuple[float, float]:
+    """(tr R_0, N Var(S_N)) by the lag sum; asymptotic if ``n_samples`` is None, else exact finite N."""
+    r = lag_covariances(phi, gamma, h, j, e, N_LAGS if n_samples is None else min(n_samples, N_LAGS))
+    sq = np.sum(r**2, axis=(1, 2))
+    lags = np.arange(len(sq))
+    weight = np.ones_like(sq) if n_samples is None else 1.0 - lags / n_samples  # Bartlett: pairs at lag l
+    return float(np.trace(r[0])), float(2 * sq[0] + 4 * np.sum(weight[1:] * sq[1:]))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_lyapunov_route_equals_lag_sum(seed):
+    """The code's two discrete Lyapunov solves equal the explicit sum over lags.
+
+    Tolerance 1e-10 relative: both are exact up to rounding (the lag sum is
+    truncated at 1e-183 of its first term; the Lyapunov solves of 3x3 systems
+    with |lambda| <= 0.9 are accurate to ~1e-13).
+    """
+    sysm = random_system(seed)
+    mean, var = brute_force(*sysm)
+    got = trace_estimator_variance(*sysm)
+    np.testing.assert_allclose(got.mean, mean, rtol=1e-10)
+    np.testing.assert_allclose(got.variance_per_sample, var, rtol=1e-10)
+    r0 = lag_covariances(*sysm, 1)[0]
+    np.testing.assert_allclose(got.correlation_samples, var / (2 * np.sum(r0**2)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_similarity_invariance(seed):
+    """x -> T x changes nothing observable: phi' = T^-1 phi T, gamma' = T^-1 gamma, h' = h T.
+
+    Tolerance 1e-9 relative: rounding amplified by cond(T) ~ 1e2.
+    """
+    phi, gamma, h, j, e = random_system(seed)
+    t = np.random.default_rng(seed + 100).standard_normal(phi.shape) + 3 * np.eye(phi.shape[0])
+    a = trace_estimator_variance(phi, gamma, h, j, e)
+    b = trace_estimator_variance(np.linalg.solve(t, phi @ t), np.linalg.solve(t, gamma), h @ t, j, e)
+    for f in ("mean", "variance_per_sample", "correlation_samples"):
+        np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=1e-9)
+
+
+def test_white_noise_has_one_sample_per_sample():
+    """s_k = J e_k (h = 0): no lag correlation, so N Var = 2 ||J E J^T||_F^2 and correlation_samples = 1.
+
+    For scalar s ~ N(0, sigma^2), Var(s^2) = 2 sigma^4 (Isserlis). Exact: the tail
+    term is tr(0 P 0^T) = 0, so equality holds to rounding (rtol 1e-14).
+    """
+    phi, gamma, _, j, e = random_system(7)
+    got = trace_estimator_variance(phi, gamma, np.zeros((2, 3)), j, e)
+    r0 = j @ e @ j.T
+    np.testing.assert_allclose(got.mean, np.trace(r0), rtol=1e-14)
+    np.testing.assert_allclose(got.variance_per_sample, 2 * np.sum(r0**2), rtol=1e-14)
+    assert got.correlation_samples == pytest.approx(1.0, rel=1e-14)
+    sigma2 = 0.37
+    scalar = trace_estimator_variance(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.ones((1, 1)),
+                                      np.array([[sigma2]]))
+    np.testing.assert_allclose(scalar.variance_per_sample, 2 * sigma2**2, rtol=1e-14)
+
+
+@pytest.mark.parametrize("a", [-0.8, 0.3, 0.9, 0.99])
+def test_ar1_closed_form(a):
+    """x_{k+1} = a x_k + e_k, s = x, E = sigma^2: R_l = a^|l| X, X = sigma^2 / (1 - a^2), so
+
+    N Var(S_N) -> 2 X^2 (1 + a^2) / (1 - a^2) and correlation_samples = (1 + a^2) / (1 - a^2).
+    Closed form; tolerance 1e-11 relative (1/(1 - a^2) = 50 amplifies rounding at a = 0.99).
+    """
+    sigma2 = 2.5
+    x = sigma2 / (1 - a**2)
+    got = trace_estimator_variance(np.array([[a]]), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)),
+                                   np.array([[sigma2]]))
+    np.testing.assert_allclose(got.mean, x, rtol=1e-11)
+    np.testing.assert_allclose(got.variance_per_sample, 2 * x**2 * (1 + a**2) / (1 - a**2), rtol=1e-11)
+    np.testing.assert_allclose(got.correlation_samples, (1 + a**2) / (1 - a**2), rtol=1e-11)
+
+
+def test_monte_carlo_variance_of_time_average():
+    """Empirical Var(S_N) over M independent stationary runs equals the prediction.
+
+    Setup: the 3-state system of ``random_system(11)`` (correlation time ~10
+    samples), M = 20000 runs of N = 1000 samples, each started in the stationary
+    distribution x_0 ~ N(0, X) so no transient enters. The oracle is the exact
+    finite-N variance (lag sum with Bartlett weights, ``brute_force``), which is
+    below the asymptotic N Var by O(tau / N) ~ 1 %; the asymptotic prediction of
+    the code must be within that correction of it.
+
+    Tolerances: the sample variance of M values has relative standard error
+    sqrt((2 + kappa) / (M - 1)), kappa the excess kurtosis of S_N. S_N is close
+    to a chi-square with k = N / correlation_samples degrees of freedom (exact
+    for white s), whose excess kurtosis is 12 / k; here k ~ 260, so the relative
+    SE is ~1.0 %; we allow 3 of them. The mean of S_N has standard error
+    sqrt(Var(S_N) / M); 3 of them.
+    """
+    phi, gamma, h, j, e = random_system(11)
+    n_runs, n_samples = 20_000, 1000
+    pred = trace_estimator_variance(phi, gamma, h, j, e)
+    mean, var_finite = brute_force(phi, gamma, h, j, e, n_samples=n_samples)
+    _, var_inf = brute_force(phi, gamma, h, j, e)
+    rng = np.random.default_rng(20260101)
+    x_cov = scipy.linalg.solve_discrete_lyapunov(phi, gamma @ e @ gamma.T)
+    lx, le = np.linalg.cholesky(x_cov), np.linalg.cholesky(e)
+    x = rng.standard_normal((n_runs, 3)) @ lx.T
+    acc = np.zeros(n_runs)
+    for _ in range(n_samples):
+        ek = rng.standard_normal((n_runs, 2)) @ le.T
+        s = x @ h.T + ek @ j.T
+        acc += np.sum(s**2, axis=1)
+        x = x @ phi.T + ek @ gamma.T
+    s_n = acc / n_samples
+    emp_var = np.var(s_n, ddof=1) * n_samples
+    rel_se = np.sqrt((2 + 12 * pred.correlation_samples / n_samples) / (n_runs - 1))
+    assert abs(emp_var / var_finite - 1) <= 3 * rel_se, (emp_var, var_finite)
+    assert abs(s_n.mean() - mean) <= 3 * np.sqrt(var_finite / n_samples / n_runs)
+    # finite-N correction: 0 < 1 - var_finite / var_inf < 5 tau_int / N (tau_int = correlation samples)
+    assert 0 < 1 - var_finite / var_inf < 5 * pred.correlation_samples / n_samples
+    np.testing.assert_allclose(pred.variance_per_sample, var_inf, rtol=1e-10)
+
+
+def test_samples_for_is_consistent_with_standard_error():
+    """n = samples_for(r) is the smallest n with standard_error(n) <= r * mean (exact inversion)."""
+    pred = trace_estimator_variance(*random_system(12))
+    for rel in (0.5, 0.1, 0.025, 0.003):
+        n = pred.samples_for(rel)
+        assert pred.standard_error(n) <= rel * pred.mean * (1 + 1e-12)
+        assert n == 1 or pred.standard_error(n - 1) > rel * pred.mean
+    assert pred.standard_error(400) == pytest.approx(pred.standard_error(100) / 2, rel=1e-15)  # 1/sqrt(N)
+
+
+def test_invalid_inputs():
+    phi, gamma, h, j, e = random_system(13)
+    with pytest.raises(ValueError, match="rel_se"):
+        trace_estimator_variance(phi, gamma, h, j, e).samples_for(0.0)
+    with pytest.raises(ValueError, match="Schur stable"):
+        trace_estimator_variance(np.array([[1.0]]), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), np.eye(1))
