@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from harness import closed_loop, record, view
+    from harness.closed_loop_stage import record_block, signal_names
     from harness.plant import linearize, load_plant, modal_damping
     from harness.truss import TrussSpec, build_truss, to_mjcf
     from moms import lqg, mass_stiffness, reduction
@@ -87,11 +88,7 @@ def main(argv=None) -> int:
     n_steps = n_ticks * n_sub
     geometry = record.TrussGeometry.from_truss(truss)
     topics = [record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT]
-    z_names = [truss.sensor_names[i] for i in ctrl.feedback_rows]
-    names = {record.TOPIC_Y: (list(truss.sensor_names), "m/s"), record.TOPIC_U: (list(truss.actuator_names), "N"),
-             record.TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
-             record.TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), record.TOPIC_Z: (z_names, "m/s"),
-             record.TOPIC_XHAT: ([f"xi{i}" for i in range(k.a.shape[0])], "1")}
+    names = signal_names(truss, ctrl)
     tmp = Path(tempfile.mkdtemp(prefix="bench_closed_loop_"))
 
     def noise(rep):
@@ -122,16 +119,8 @@ def main(argv=None) -> int:
                                   blueprint=view.default_blueprint(geometry, topics))
         with record.McapRecorder(stem.with_suffix(".mcap"), geometry=geometry) as rec, \
                 view.RunView(viewer.rec, geometry) as rv:
-            def on_block(b):
-                for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
-                                    (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
-                    n, unit = names[topic]
-                    rec.add_signal_block(topic, b.t_s, data, names=n, units=unit)
-                    rv.log_signal(topic, b.t_s, data, names=n, units=unit)
-                rec.add_truss_frames(b.t_s, b.q)
-                rv.log_truss(b.t_s, b.q, u=b.u)
-
-            closed_loop.simulate(plant, ctrl, noise(rep), n_ticks=n_ticks, on_block=on_block)
+            closed_loop.simulate(plant, ctrl, noise(rep), n_ticks=n_ticks,
+                                 on_block=lambda b: record_block(rec, rv, b, names))
             rv.flush()
             rec.add_metadata(view.VIEW_METADATA, rv.view_metadata())
         viewer.close()

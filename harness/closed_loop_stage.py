@@ -15,7 +15,6 @@ the sampling effect (held disturbance, discrete controller), O(T_c^2).
 from __future__ import annotations
 
 import io
-import json
 import time
 from dataclasses import dataclass
 
@@ -94,6 +93,27 @@ def build_rom(ctx: RunContext, method: str, n_c: int) -> reduction.ReducedModel:
     if method == "BR":
         return reduction.balanced_rom(modes, n_c)
     return reduction.full_order_model(modes)
+
+
+def signal_names(truss, controller: closed_loop.DiscreteController) -> dict[str, tuple[list[str], str]]:
+    """Recorded signal topics -> (column names, unit)."""
+    z_names = [truss.sensor_names[i] for i in controller.feedback_rows]
+    return {record.TOPIC_Y: (list(truss.sensor_names), "m/s"), record.TOPIC_U: (list(truss.actuator_names), "N"),
+            record.TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
+            record.TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), record.TOPIC_Z: (z_names, "m/s"),
+            record.TOPIC_XHAT: ([f"xi{i}" for i in range(controller.a.shape[0])], "1")}
+
+
+def record_block(rec: record.McapRecorder, rv: view.RunView, b: closed_loop.LoopBlock,
+                 names: dict[str, tuple[list[str], str]]) -> None:
+    """One block of the loop into the MCAP record and the Rerun view (the same data to both)."""
+    for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
+                        (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
+        n, unit = names[topic]
+        rec.add_signal_block(topic, b.t_s, data, names=n, units=unit)
+        rv.log_signal(topic, b.t_s, data, names=n, units=unit)
+    rec.add_truss_frames(b.t_s, b.q)
+    rv.log_truss(b.t_s, b.q, u=b.u)
 
 
 def _case_name(method: str, n_c: int, fb: str) -> str:
@@ -179,11 +199,7 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
     topics = [record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT]
     viewer = view.open_viewer(cfg.rerun, rrd_path=ctx.path(f"closed_loop/{name}.rrd") if cfg.rerun == "save" else None,
                               recording_id=name, blueprint=view.default_blueprint(geometry, topics))
-    z_names = [truss.sensor_names[i] for i in controller.feedback_rows]
-    names = {record.TOPIC_Y: (list(truss.sensor_names), "m/s"), record.TOPIC_U: (list(truss.actuator_names), "N"),
-             record.TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
-             record.TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), record.TOPIC_Z: (z_names, "m/s"),
-             record.TOPIC_XHAT: ([f"xi{i}" for i in range(ctrl.a.shape[0])], "1")}
+    names = signal_names(truss, controller)
     meta = {"case": {"method": method, "n_c": str(rom.system.n_states), "feedback": feedback, "rho": repr(rho),
                      "controller_period_s": repr(period), "burn_in_s": repr(cfg.burn_in_s),
                      "duration_s": repr(n_ticks * period), "seed": str(ctx.cfg.seed),
@@ -212,13 +228,7 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
         rec.add_attachment("config.toml", (ctx.run_dir / "config.toml").read_bytes(), "application/toml")
 
         def on_block(b: closed_loop.LoopBlock) -> None:
-            for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
-                                (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
-                n, unit = names[topic]
-                rec.add_signal_block(topic, b.t_s, data, names=n, units=unit)
-                rv.log_signal(topic, b.t_s, data, names=n, units=unit)
-            rec.add_truss_frames(b.t_s, b.q)
-            rv.log_truss(b.t_s, b.q, u=b.u)
+            record_block(rec, rv, b, names)
             if not b.burn_in:
                 stats.add(b.t_s, b.y, b.u)
 
@@ -260,5 +270,4 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
                "simulated_s": n_ticks * period,
                "within_3se": bool(sy["within_3se"] and su["within_3se"]),
                "batch_lag1_corr": float(est["batch_lag1_corr"][0]), "mcap": str(mcap_path.relative_to(ctx.run_dir))}
-    json.dumps(summary)
     return {"rows": rows, "summary": summary}

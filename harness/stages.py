@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from harness import figures
-from harness.experiment import RunContext, model_path, save_npz, write_text
+from harness.experiment import RunContext, model_path, save_npz, versions, write_text
 from harness.impulse import add_noise, simulate_impulses
 from harness.plant import linearize, load_plant
 from moms.sampling import discretize_zoh, markov_parameters
@@ -97,18 +97,13 @@ def _record_impulse(ctx: RunContext, t: np.ndarray, Y: np.ndarray, Yn: np.ndarra
     meta = {"seed": str(ctx.cfg.seed), "dt_s": repr(float(t[1] - t[0])),
             "noise_rms_fraction": repr(ctx.cfg.impulse.noise_rms_fraction),
             "convention": "unit-sample ZOH force pulse, 1 N over [0, dt) on one input; outputs sampled at k dt"}
-    with record.McapRecorder(ctx.path("impulse.mcap"), metadata={"run": meta, "versions": _versions()},
+    with record.McapRecorder(ctx.path("impulse.mcap"), metadata={"run": meta, "versions": versions()},
                              geometry=record.TrussGeometry.from_truss(truss)) as rec:
         rec.add_attachment("config.toml", (ctx.run_dir / "config.toml").read_bytes(), "application/toml")
         for j, a in enumerate(truss.actuator_names):
             for kind, data in (("y_noisy", Yn), ("y_clean", Y)):
                 rec.add_signal_block(f"/impulse/{a}/{kind}", t, data[:, :, j], names=list(truss.sensor_names),
                                      units="m/s", timeline="impulse_time")
-
-
-def _versions() -> dict[str, str]:
-    from harness.experiment import versions  # noqa: PLC0415
-    return versions()
 
 
 def guyan_stiffness(K: np.ndarray, retained: np.ndarray) -> np.ndarray:
