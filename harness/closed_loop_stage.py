@@ -25,6 +25,8 @@ from harness.config import parse_case
 from harness.experiment import RunContext, versions, write_text
 from moms import lqg, reduction, statistics
 
+#: Burn-in of at least this many slowest closed-loop time constants (see ``run_case``).
+BURN_IN_TIME_CONSTANTS = 3.0
 #: Pass criterion: simulated within this many standard errors of the sampled analytic value.
 N_SE = 3.0
 COVARIANCE_COLUMNS = ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous", "analytic_sampled",
@@ -144,7 +146,10 @@ def run_cases(ctx: RunContext, cases: tuple[str, ...]) -> None:
     ctx.notes["closed_loop"] = summary
     ctx.notes["closed_loop_md"] = ("Sampled-data LQG (current estimator, T_c = "
                                    f"{1e3 / cfg.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
-                                   f"rho = {cfg.rho:g}, {cfg.duration_s:g} s after a {cfg.burn_in_s:g} s burn-in; "
+                                   f"rho = {cfg.rho:g}, simulated long enough for a predicted relative standard error of "
+                                   f"{100 * cfg.target_rel_se:g} % (at most {cfg.max_duration_s:g} s) after a burn-in of "
+                                   f"at least {cfg.burn_in_s:g} s and {BURN_IN_TIME_CONSTANTS:g} slowest closed-loop "
+                                   "time constants; "
                                    f"standard errors by batch means over {cfg.n_batches} batches. (a) is the paper's "
                                    "continuous Eq. 38; (b) the discrete Lyapunov solution of the loop as implemented; "
                                    "(c) MuJoCo.\n\n" + "\n".join(md) + "\n")
@@ -191,7 +196,12 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
         n_req = min(max(p.samples_for(cfg.target_rel_se) for p in pred.values()),
                     int(round(cfg.max_duration_s / period)))
     n_ticks = max(n_req // cfg.n_batches, 1) * cfg.n_batches
-    burn = int(round(cfg.burn_in_s / period))
+    # The loop starts at rest: its covariance approaches the stationary one as exp(-2 t / tau) for the
+    # slowest closed-loop pole. BURN_IN_TIME_CONSTANTS tau leaves a deficit of e^-6 = 0.25 %, i.e. a bias
+    # of the time average below 0.25 % * (tau / 2) / T, negligible against the standard error.
+    tau_slowest = -1.0 / samp.max_real_pole
+    burn_s = max(cfg.burn_in_s, BURN_IN_TIME_CONSTANTS * tau_slowest)
+    burn = int(round(burn_s / period))
     stats = BatchStats(cfg.n_batches, n_ticks // cfg.n_batches, truss.C_vel.shape[0], truss.B_force.shape[1])
     geometry = record.TrussGeometry.from_truss(truss)
     mcap_path = ctx.path(f"closed_loop/{name}.mcap")
@@ -201,7 +211,7 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
                               recording_id=name, blueprint=view.default_blueprint(geometry, topics))
     names = signal_names(truss, controller)
     meta = {"case": {"method": method, "n_c": str(rom.system.n_states), "feedback": feedback, "rho": repr(rho),
-                     "controller_period_s": repr(period), "burn_in_s": repr(cfg.burn_in_s),
+                     "controller_period_s": repr(period), "burn_in_s": repr(burn * period),
                      "duration_s": repr(n_ticks * period), "seed": str(ctx.cfg.seed),
                      "timing": "z_k read at t_k after mj_forward; u_k = C xi_k + D z_k applied with w_k over [t_k, t_k+T_c)"},
             "analytic": {"sigma_y_continuous": repr(cont.sigma_y), "sigma_u_continuous": repr(cont.sigma_u),
@@ -267,7 +277,7 @@ def run_case(ctx: RunContext, truth_ss, *, method: str, n_c: int, feedback: str,
                "rel_se_sigma_y": sy["std_error"] / sy["simulated"], "rel_se_sigma_u": su["std_error"] / su["simulated"],
                "predicted_rel_se_sigma_y": sy["predicted_std_error"] / sy["analytic_sampled"],
                "predicted_rel_se_sigma_u": su["predicted_std_error"] / su["analytic_sampled"],
-               "simulated_s": n_ticks * period,
+               "simulated_s": n_ticks * period, "burn_in_s": burn * period, "slowest_time_constant_s": tau_slowest,
                "within_3se": bool(sy["within_3se"] and su["within_3se"]),
                "batch_lag1_corr": float(est["batch_lag1_corr"][0]), "mcap": str(mcap_path.relative_to(ctx.run_dir))}
     return {"rows": rows, "summary": summary}

@@ -122,6 +122,7 @@ class ClosedLoopConfig:
     standard error (``moms.statistics``) so that sigma_y and sigma_u reach
     ``target_rel_se``, capped at ``max_duration_s``; a positive value fixes it.
     ``rho = 0.1`` is mid-range: sigma_y is half-way down its transition (Figs. 6-7).
+    ``burn_in_s`` is a minimum: the burn-in also covers three slowest closed-loop time constants.
     """
 
     cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")

@@ -147,11 +147,15 @@ def stage_run(tmp_path_factory):
         reader = csv.DictReader(f)
         header, rows = reader.fieldnames, list(reader)
     name = "MOMS_nc12_hybrid"
+    recording = record.read_recording(out / "closed_loop" / f"{name}.mcap")
+    # the stage extends the burn-in to 3 slowest closed-loop time constants when that is longer
+    burn_s = float(recording.metadata["case"]["burn_in_s"])
+    tau = -1.0 / lqg.evaluate_sampled_loop(lqg.to_modal_coordinates(truth_ss), design).max_real_pole
+    assert burn_s == pytest.approx(max(BURN_IN_S, closed_loop_stage.BURN_IN_TIME_CONSTANTS * tau), abs=PERIOD_S)
     return {"dir": out, "ctx": ctx, "log": log, "truss": truss, "truth_ss": truth_ss, "design": design,
             "header": header, "rows": rows, "mcap": out / "closed_loop" / f"{name}.mcap",
             "rrd": out / "closed_loop" / f"{name}.rrd",
-            "recording": record.read_recording(out / "closed_loop" / f"{name}.mcap"),
-            "burn": round(BURN_IN_S / PERIOD_S), "n": round(DURATION_S / PERIOD_S)}
+            "recording": recording, "burn": round(burn_s / PERIOD_S), "n": round(DURATION_S / PERIOD_S)}
 
 
 def test_covariance_csv_columns_and_rows(stage_run):
