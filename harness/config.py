@@ -130,7 +130,7 @@ class ClosedLoopConfig:
     controller_rate_hz: float = 1000.0
     burn_in_s: float = 2.0
     duration_s: float = 0.0
-    target_rel_se: float = 0.025
+    target_rel_se: float = 0.022
     max_duration_s: float = 600.0
     n_batches: int = 40
     rerun: str = "save"
