@@ -253,6 +253,11 @@ def validate(cfg: Config) -> None:
         t = truss_mod.build_truss(spec)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if not cfg.truss.fixed_nodes and "identify" in cfg.stages:
+        raise ConfigError("truss.fixed_nodes = [] (free-free) runs the stages plant and impulse only: its rigid-body "
+                          "modes are real poles that ERA/CBSI reject, and Eq. 29 needs a nonsingular A; set "
+                          "stages = [\"plant\", \"impulse\"] (the rigid-body MOMS form, Eq. 15, is in "
+                          "moms.mass_stiffness for exact modes)")
     ph = cfg.physics
     if not 0 <= ph.zeta < 1:
         raise ConfigError(f"physics.zeta = {ph.zeta}: must be in [0, 1)")

@@ -40,6 +40,7 @@ def test_override_a_subset(tmp_path):
     ({"stages": ["plant", "identify"]}, "prefix"),
     ({"seed": True}, "seed"),
     ({"impulse": {"duration_s": 2.0}}, "hankel_block_rows/cols"),
+    ({"truss": {"fixed_nodes": []}}, "free-free"),
     ({"impulse": 3}, "table"),
 ])
 def test_bad_values_name_the_key(data, match):
@@ -54,6 +55,11 @@ def test_missing_or_broken_file(tmp_path):
     p.write_text("seed = = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(p)
+
+
+def test_free_free_runs_plant_and_impulse():
+    cfg = config_from_dict({"truss": {"fixed_nodes": []}}, stages=("plant", "impulse"))
+    assert cfg.truss.fixed_nodes == ()
 
 
 def test_parse_case():
