@@ -144,7 +144,7 @@ def run_cases(ctx: RunContext, cases: tuple[str, ...]) -> None:
                           f"{'yes' if r['within_3se'] else 'NO'} |")
         write_covariance_csv(ctx.path("closed_loop/covariance.csv"), rows)
     ctx.notes["closed_loop"] = summary
-    ctx.notes["closed_loop_md"] = ("Sampled-data LQG (current estimator, T_c = "
+    ctx.results["closed_loop_md"] = ("Sampled-data LQG (current estimator, T_c = "
                                    f"{1e3 / cfg.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
                                    f"rho = {cfg.rho:g}, simulated long enough for a predicted relative standard error of "
                                    f"{100 * cfg.target_rel_se:g} % (at most {cfg.max_duration_s:g} s) after a burn-in of "

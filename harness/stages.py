@@ -366,8 +366,8 @@ full-order designs on the identified model and on the truth.
 
 ROM frequency responses against the truth: {", ".join(f"figures/rom_frf_nc{n}.png" for n in cfg.rom_sizes)}.
 """
-    if "closed_loop_md" in ctx.notes:
-        text += "\n## Closed loop in MuJoCo\n\n" + str(ctx.notes["closed_loop_md"])
+    if "closed_loop_md" in ctx.results:
+        text += "\n## Closed loop in MuJoCo\n\n" + str(ctx.results["closed_loop_md"])
     write_text(ctx.path("report.md"), text)
 
 
