@@ -40,3 +40,20 @@ def test_no_global_numpy_rng_anywhere():
             for bad in ("np.random.seed(", "np.random.rand(", "np.random.randn(", "np.random.normal(",
                         "np.random.uniform(", "np.random.random("):
                 assert bad not in text, f"{path.name} uses the global RNG ({bad})"
+
+
+def test_every_public_moms_function_and_class_has_a_docstring():
+    import importlib
+    import inspect
+
+    missing = []
+    for path in sorted((ROOT / "moms").glob("*.py")):
+        mod = importlib.import_module(f"moms.{path.stem}")
+        if not (mod.__doc__ or "").strip():
+            missing.append(f"moms.{path.stem}")
+        for name, obj in vars(mod).items():
+            if name.startswith("_") or getattr(obj, "__module__", None) != mod.__name__:
+                continue
+            if (inspect.isfunction(obj) or inspect.isclass(obj)) and not (obj.__doc__ or "").strip():
+                missing.append(f"moms.{path.stem}.{name}")
+    assert not missing, f"no docstring: {missing}"
