@@ -154,8 +154,8 @@ def run_cases(ctx: RunContext, cases: tuple[str, ...]) -> None:
                                    "continuous Eq. 38; (b) the discrete Lyapunov solution of the loop as implemented; "
                                    "(c) MuJoCo.\n\n" + "\n".join(md) + "\n")
     if "lqg_rows" in ctx.results:
-        from harness.stages import _write_report  # noqa: PLC0415  (rewrite report.md with this section)
-        _write_report(ctx, *ctx.results["report_args"])
+        from harness.stages import write_report  # noqa: PLC0415  (cyclic at import time)
+        write_report(ctx, *ctx.results["report_args"])
 
 
 def write_covariance_csv(path, rows: list[dict]) -> None:

@@ -180,7 +180,8 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
     return run_dir
 
 
-def model_path(cfg: Config) -> tuple[truss_mod.Truss, str]:
-    """The truss and its MJCF text (the committed file when the config matches one)."""
+def model_for(cfg: Config) -> tuple[truss_mod.Truss, str]:
+    """The truss of a config and its generated MJCF text (for the default truss this text is
+    byte-identical to the committed ``models/truss36.xml``; a test checks it)."""
     t = truss_mod.build_truss(cfg.truss.spec())
     return t, truss_mod.to_mjcf(t)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from harness import figures
-from harness.experiment import RunContext, model_path, save_npz, versions, write_text
+from harness.experiment import RunContext, model_for, save_npz, versions, write_text
 from harness.impulse import add_noise, simulate_impulses
 from harness.plant import linearize, load_plant
 from moms.sampling import discretize_zoh, markov_parameters
@@ -24,7 +24,7 @@ LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable
 
 def build_plant(cfg):
     """(truss, mjcf, plant, truth) of a config: the MuJoCo model and its exact linear model."""
-    truss, mjcf = model_path(cfg)
+    truss, mjcf = model_for(cfg)
     plant = load_plant(mjcf, truss, zeta=cfg.physics.zeta, timestep_s=cfg.physics.timestep_s,
                        integrator=cfg.physics.integrator)
     return truss, mjcf, plant, linearize(plant)
@@ -326,10 +326,11 @@ def stage_control(ctx: RunContext) -> None:
     ctx.notes["control"] = {"n_designs": len(rows), "n_unstable": sum(not r["stable"] for r in rows),
                             "table2": t2d, "claims": [{"claim": a, "numbers": b, "verdict": c} for a, b, c in items]}
     ctx.results["report_args"] = (t1, t2d, items)
-    _write_report(ctx, t1, t2d, items)
+    write_report(ctx, t1, t2d, items)
 
 
-def _write_report(ctx: RunContext, t1, t2d, items) -> None:
+def write_report(ctx: RunContext, t1, t2d, items) -> None:
+    """report.md: Tables 1-2 and the paper's statements with this run's numbers, figures, closed loop."""
     from harness import report  # noqa: PLC0415
     from moms import reduction  # noqa: PLC0415
 
