@@ -148,10 +148,15 @@ def modal_damping(plant: Plant) -> Iterator[None]:
         raise RuntimeError("an mjcb_passive callback is already installed; modal_damping blocks cannot nest")
     D = plant.damping_n_s_m
     buf = np.empty(D.shape[0])
+    # (data, qvel view, qfrc_passive view): building the two views costs ~1/5 of the callback,
+    # so they are kept while the same MjData is stepped (MuJoCo passes the same object each call)
+    views: list = [None, None, None]
 
     def passive(m: mujoco.MjModel, d: mujoco.MjData) -> None:
-        np.matmul(D, d.qvel, out=buf)
-        d.qfrc_passive -= buf
+        if d is not views[0]:
+            views[:] = [d, d.qvel, d.qfrc_passive]
+        np.matmul(D, views[1], out=buf)
+        np.subtract(views[2], buf, out=views[2])
 
     mujoco.set_mjcb_passive(passive)
     try:
