@@ -187,27 +187,14 @@ class TrussGeometry:
 
     @classmethod
     def from_truss(cls, truss: Any) -> TrussGeometry:
-        """Geometry of a ``harness.truss.Truss``.
-
-        Actuator ``u_<dof>`` and sensor ``v_<dof>`` act on DOF ``<dof>`` (the naming of
-        ``harness.truss.build_truss``).
-        """
+        """Geometry of a ``harness.truss.Truss`` (DOF of inputs and sensors from its B and C)."""
         dof_names = tuple(truss.dof_names)
-
-        def dofs(names: Sequence[str], prefix: str) -> np.ndarray:
-            out = []
-            for n in names:
-                if not n.startswith(prefix) or n[len(prefix):] not in dof_names:
-                    raise ValueError(f"{n!r} is not {prefix}<dof> for a DOF of the truss ({dof_names[0]}, ...)")
-                out.append(dof_names.index(n[len(prefix):]))
-            return np.array(out, dtype=np.int64)
-
         geometry = cls(
             node_names=tuple(truss.node_names), node_xy=np.array(truss.node_xy, dtype=float),
             bars=np.array(truss.bars, dtype=np.int64), dof_names=dof_names,
             dof_node=np.array(truss.dof_node, dtype=np.int64), dof_dir=np.array(truss.dof_dir, dtype=np.int64),
-            actuator_names=tuple(truss.actuator_names), actuator_dof=dofs(truss.actuator_names, "u_"),
-            sensor_names=tuple(truss.sensor_names), sensor_dof=dofs(truss.sensor_names, "v_"),
+            actuator_names=tuple(truss.actuator_names), actuator_dof=np.asarray(truss.actuator_dof, dtype=np.int64),
+            sensor_names=tuple(truss.sensor_names), sensor_dof=np.asarray(truss.sensor_dof, dtype=np.int64),
             bay_length_m=float(truss.spec.bay_length_m))
         geometry.validate()
         return geometry

@@ -139,16 +139,14 @@ def stage_identify(ctx: RunContext) -> None:
     if cfg.order not in orders:
         orders = sorted(set(orders) | {cfg.order})
     reals = era_mod.era_orders(Y, dt, orders=orders, **blocks)
-    act = np.array([truss.dof_names.index(a[2:]) for a in truss.actuator_names])
-    sens = np.array([truss.dof_names.index(s[2:]) for s in truss.sensor_names])
-    kbar_true = guyan_stiffness(truth.K, act)
-    kbar6_true = guyan_stiffness(truth.K, sens)
+    kbar_true = guyan_stiffness(truth.K, truss.actuator_dof)
+    kbar6_true = guyan_stiffness(truth.K, truss.sensor_dof)
     norms, norms6 = [], []
     for r in reals:
         md = cbsi_mod.cbsi(r.continuous, collocated=collocated)
         norms.append(np.linalg.norm(_kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2))
         norms6.append(np.linalg.norm(_kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
-                      if md.n_modes >= len(sens) else np.nan)
+                      if md.n_modes >= len(truss.sensor_dof) else np.nan)
     ctx.log(f"  ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
             f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
     figures.plot_order_convergence(np.array(orders), np.array(norms), float(np.linalg.norm(kbar_true, 2)),

@@ -156,6 +156,16 @@ class Truss:
     def n_dof(self) -> int:
         return len(self.dof_names)
 
+    @property
+    def actuator_dof(self) -> np.ndarray:
+        """(n_u,) DOF index of each force input (the nonzero row of each B_force column)."""
+        return np.argmax(np.abs(self.B_force), axis=0)
+
+    @property
+    def sensor_dof(self) -> np.ndarray:
+        """(n_y,) DOF index of each velocity sensor (the nonzero column of each C_vel row)."""
+        return np.argmax(np.abs(self.C_vel), axis=1)
+
     def dof_index(self, node: str, direction: str) -> int:
         return self.dof_names.index(f"{node}_{direction}")
 

@@ -46,3 +46,13 @@ def hand_state_space(t, zeta: float = ZETA):
     B = np.vstack([np.zeros_like(t.B_force), minv @ t.B_force])
     C = np.hstack([np.zeros_like(t.C_vel), t.C_vel])
     return A, B, C
+
+
+def exact_modes(truth):
+    """NormalModes of the exact MuJoCo truth (what a perfect identification would give)."""
+    from moms.types import NormalModes
+
+    n = truth.omega_rad_s.size
+    return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
+                       phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
+                       collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))

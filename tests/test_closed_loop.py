@@ -40,7 +40,7 @@ import scipy.linalg
 from harness import closed_loop
 from moms import lqg, mass_stiffness, reduction, statistics
 from moms.sampling import discretize_zoh
-from moms.types import NormalModes
+from conftest import exact_modes
 
 pytestmark = pytest.mark.mujoco
 
@@ -58,13 +58,6 @@ AMPLITUDE_SCALE = 1e-3
 #: deviation is linear in amplitude as the O(|q| / L) argument says).
 NONLINEAR_FACTOR = 2.0
 
-
-def exact_modes(truth) -> NormalModes:
-    """NormalModes of the exact MuJoCo truth (what a perfect identification would give)."""
-    n = truth.omega_rad_s.size
-    return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
-                       phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
-                       collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))
 
 
 def controller_of(design: lqg.SampledLqgDesign) -> closed_loop.DiscreteController:

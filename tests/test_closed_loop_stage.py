@@ -45,7 +45,7 @@ from harness import closed_loop_stage, record, stages, view
 from harness.config import config_from_dict, to_toml
 from harness.experiment import RunContext
 from moms import lqg, mass_stiffness, reduction, statistics
-from moms.types import NormalModes
+from conftest import exact_modes
 
 pytestmark = pytest.mark.mujoco
 
@@ -78,12 +78,6 @@ order_sweep_max = 70
 #: Seconds to wait for the subprocesses (generous: this 2-core machine is shared).
 SUBPROCESS_TIMEOUT_S = 180.0
 
-
-def exact_modes(truth) -> NormalModes:
-    n = truth.omega_rad_s.size
-    return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
-                       phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
-                       collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))
 
 
 def frame_indices(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
