@@ -8,10 +8,10 @@ the median of ``--repeat`` runs is reported:
 
 * ``bare``: Python loop of ``mujoco.mj_step(m, d)``, one physics step per call,
   no damping callback (MuJoCo alone).
-* ``bare + damping``: the same with ``harness.plant.modal_damping`` installed
+* ``bare + damping``: the same with ``harness.sim.plant.modal_damping`` installed
   (the passive-force callback, evaluated at every RK4 stage). The damping is
   part of the plant, so this is the fair baseline.
-* ``loop``: ``harness.closed_loop.simulate`` (mj_forward per tick, controller,
+* ``loop``: ``harness.sim.closed_loop.simulate`` (mj_forward per tick, controller,
   noise, ``mj_step(nstep=10)``), blocks discarded.
 * ``loop + record``: the same with the stage's recording per block: MCAP
   (``McapRecorder``: six signal topics + 30 Hz truss frames) and the Rerun view
@@ -64,10 +64,11 @@ def main(argv=None) -> int:
     import mujoco
     import numpy as np
 
-    from harness import closed_loop, record, view
+    from harness.io import record, view
+    from harness.sim import closed_loop
     from harness.closed_loop_stage import record_block, signal_names
-    from harness.plant import linearize, load_plant, modal_damping
-    from harness.truss import TrussSpec, build_truss, to_mjcf
+    from harness.sim.plant import linearize, load_plant, modal_damping
+    from harness.sim.truss import TrussSpec, build_truss, to_mjcf
     from moms import lqg, mass_stiffness, reduction
     from moms.types import NormalModes
 

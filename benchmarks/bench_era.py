@@ -1,6 +1,6 @@
 """Benchmark: moms.era vs python-control's ``eigensys_realization`` on the same data and Hankel size.
 
-Data: the 36-DOF truss (``harness.truss``, pure numpy), 0.1 % modal damping, velocity
+Data: the 36-DOF truss (``harness.sim.truss``, pure numpy), 0.1 % modal damping, velocity
 outputs, unit-sample ZOH pulses, 10 s at 1 kHz (10001 samples, 6 outputs x 3 inputs),
 with 5 % rms noise per channel from a seeded Generator (``--noise 0`` for exact data).
 
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     import control
     import numpy as np
 
-    from harness.truss import build_truss, modal_damping_matrix, normal_modes
+    from harness.sim.truss import build_truss, modal_damping_matrix, normal_modes
     from moms.era import era
     from moms.sampling import discretize_zoh, markov_parameters
     from moms.types import StateSpace

@@ -42,7 +42,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_generate_models(args: argparse.Namespace) -> int:
-    from harness import truss  # noqa: PLC0415
+    from harness.sim import truss  # noqa: PLC0415
 
     root = Path(args.dir)
     stale = []
@@ -65,7 +65,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """Closed-loop cases against the MuJoCo truss, using the identified model of an earlier run."""
     import datetime  # noqa: PLC0415
 
-    from harness import closed_loop_stage, stages  # noqa: PLC0415
+    from harness import closed_loop_stage, old_stages as stages  # noqa: PLC0415
     from harness.config import load_config, validate  # noqa: PLC0415
     from harness.experiment import RunContext, write_manifest, write_text  # noqa: PLC0415
     from harness.config import to_toml  # noqa: PLC0415
@@ -107,7 +107,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from harness.view import replay_main  # noqa: PLC0415
+    from harness.io.view import replay_main  # noqa: PLC0415
 
     return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve)
 

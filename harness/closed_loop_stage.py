@@ -20,7 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness import closed_loop, figures, record, view
+from harness.io import record, view
+from harness.report import figures
+from harness.sim import closed_loop
 from harness.config import parse_case
 from harness.experiment import RunContext, versions, write_text
 from moms import lqg, reduction, statistics
@@ -154,7 +156,7 @@ def run_cases(ctx: RunContext, cases: tuple[str, ...]) -> None:
                                    "continuous Eq. 38; (b) the discrete Lyapunov solution of the loop as implemented; "
                                    "(c) MuJoCo.\n\n" + "\n".join(md) + "\n")
     if "lqg_rows" in ctx.results:
-        from harness.stages import write_report  # noqa: PLC0415  (cyclic at import time)
+        from harness.old_stages import write_report  # noqa: PLC0415  (cyclic at import time)
         write_report(ctx, *ctx.results["report_args"])
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import truss as truss_mod
+from harness.sim import truss as truss_mod
 
 FEEDBACK_SETS = ("collocated", "noncollocated", "hybrid")
 ROM_METHODS = ("MOMS", "MT-MSV", "MT-MSM", "BR")
@@ -31,7 +31,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class TrussConfig:
-    """Truss geometry and I/O placement (see ``harness.truss.TrussSpec``); DOF as ``<node>_<x|z>``."""
+    """Truss geometry and I/O placement (see ``harness.sim.truss.TrussSpec``); DOF as ``<node>_<x|z>``."""
 
     n_bays: int = truss_mod.DEFAULT_N_BAYS
     bay_length_m: float = truss_mod.DEFAULT_BAY_LENGTH_M
@@ -262,7 +262,7 @@ def validate(cfg: Config) -> None:
     if not 0 <= ph.zeta < 1:
         raise ConfigError(f"physics.zeta = {ph.zeta}: must be in [0, 1)")
     _positive("physics.timestep_s", ph.timestep_s)
-    from harness.plant import INTEGRATORS  # noqa: PLC0415  (mujoco import only when validating)
+    from harness.sim.plant import INTEGRATORS  # noqa: PLC0415  (mujoco import only when validating)
     if ph.integrator not in INTEGRATORS:
         raise ConfigError(f"physics.integrator = {ph.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     imp = cfg.impulse

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import truss as truss_mod
+from harness.sim import truss as truss_mod
 from harness.config import STAGES, Config, ConfigError, rng_for, to_toml
 
 #: Packages whose versions go into every manifest.
@@ -136,7 +136,7 @@ def _json_default(o: object) -> object:
 
 
 def stage_functions() -> dict[str, Callable[[RunContext], None]]:
-    from harness import stages  # noqa: PLC0415  (heavy imports only when running)
+    from harness import old_stages as stages  # noqa: PLC0415  (heavy imports only when running)
     return {"plant": stages.stage_plant, "impulse": stages.stage_impulse, "identify": stages.stage_identify,
             "control": stages.stage_control, "closed_loop": stages.stage_closed_loop}
 

@@ -11,7 +11,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes  # noqa: E402
+from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes  # noqa: E402
 
 ZETA = 1e-3
 
@@ -23,15 +23,15 @@ def truss():
 
 @pytest.fixture(scope="session")
 def plant(truss):
-    from harness.plant import load_plant
-    from harness.truss import to_mjcf
+    from harness.sim.plant import load_plant
+    from harness.sim.truss import to_mjcf
 
     return load_plant(to_mjcf(truss), truss, zeta=ZETA, timestep_s=1e-4)
 
 
 @pytest.fixture(scope="session")
 def truth(plant):
-    from harness.plant import linearize
+    from harness.sim.plant import linearize
 
     return linearize(plant)
 

@@ -1,6 +1,6 @@
 """CBSI (moms.cbsi): mass-normalized normal modes from a continuous realization.
 
-Truth: ``harness.truss`` (pure numpy) M, K, 0.1 % modal damping; mass-normalized Phi from
+Truth: ``harness.sim.truss`` (pure numpy) M, K, 0.1 % modal damping; mass-normalized Phi from
 ``normal_modes``; sensors C_vel (3 collocated first), inputs B_force. No MuJoCo.
 """
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import ZETA, hand_state_space
-from harness.truss import modal_damping_matrix, normal_modes
+from harness.sim.truss import modal_damping_matrix, normal_modes
 from moms.cbsi import NO_COLLOCATED_SENSOR, cbsi
 from moms.era import era
 from moms.sampling import discretize_zoh, markov_parameters

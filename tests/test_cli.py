@@ -25,7 +25,7 @@ import pytest
 
 from harness import cli
 from harness.config import STAGES
-from harness.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes
+from harness.sim.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "models"

@@ -1,4 +1,4 @@
-"""Tests of ``harness.closed_loop``: the MuJoCo loop against independent linear computations.
+"""Tests of ``harness.sim.closed_loop``: the MuJoCo loop against independent linear computations.
 
 Oracles:
 * Wiring (deterministic): with the same noise sequences, the MuJoCo loop equals
@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from harness import closed_loop
+from harness.sim import closed_loop
 from moms import lqg, mass_stiffness, reduction, statistics
 from moms.sampling import discretize_zoh
 from conftest import exact_modes

@@ -41,7 +41,8 @@ import pytest
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from harness import closed_loop_stage, record, stages, view
+from harness import closed_loop_stage, old_stages as stages
+from harness.io import record, view
 from harness.config import config_from_dict, to_toml
 from harness.experiment import RunContext
 from moms import lqg, mass_stiffness, reduction, statistics

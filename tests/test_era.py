@@ -1,6 +1,6 @@
 """ERA (moms.era) against the exact modes of the hand-assembled truss, a dense SVD, and python-control.
 
-Truth: ``harness.truss`` (pure numpy) M, K with 0.1 % modal damping, velocity outputs,
+Truth: ``harness.sim.truss`` (pure numpy) M, K with 0.1 % modal damping, velocity outputs,
 discretized with ``moms.sampling`` (unit-sample ZOH pulse, 10 s at 1 kHz). No MuJoCo.
 """
 
@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import ZETA, hand_state_space
-from harness.truss import normal_modes
+from harness.sim.truss import normal_modes
 from moms.era import (
     block_hankel,
     era,
@@ -32,7 +32,7 @@ NOISE_SEED = 20_240_601
 
 
 def add_noise(y: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
-    """5 % rms per channel on every sample: the convention of ``harness.impulse.add_noise``."""
+    """5 % rms per channel on every sample: the convention of ``harness.sim.impulse.add_noise``."""
     rms = np.sqrt(np.mean(y**2, axis=0))
     return y + fraction * rms * rng.standard_normal(y.shape)
 

@@ -1,11 +1,11 @@
-"""harness.impulse: MuJoCo impulse tests vs the exact ZOH discretization; noise statistics."""
+"""harness.sim.impulse: MuJoCo impulse tests vs the exact ZOH discretization; noise statistics."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from harness.impulse import add_noise, simulate_impulses
+from harness.sim.impulse import add_noise, simulate_impulses
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 

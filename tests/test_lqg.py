@@ -20,7 +20,7 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from harness.truss import build_truss, modal_damping_matrix, normal_modes
+from harness.sim.truss import build_truss, modal_damping_matrix, normal_modes
 from moms import lqg
 from moms.types import StateSpace
 

@@ -19,7 +19,7 @@ import scipy.linalg
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.mass_stiffness import build_moms, constraint_coordinates
 from moms.types import NormalModes
 

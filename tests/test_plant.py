@@ -1,4 +1,4 @@
-"""harness.plant: MuJoCo's linearization vs the hand-assembled truss (the truth check)."""
+"""harness.sim.plant: MuJoCo's linearization vs the hand-assembled truss (the truth check)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from harness.plant import linearize, load_plant, modal_damping
-from harness.truss import TrussSpec, build_truss, to_mjcf
+from harness.sim.plant import linearize, load_plant, modal_damping
+from harness.sim.truss import TrussSpec, build_truss, to_mjcf
 
 pytestmark = pytest.mark.mujoco
 

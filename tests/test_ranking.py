@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from harness.truss import TrussSpec, build_truss, normal_modes
+from harness.sim.truss import TrussSpec, build_truss, normal_modes
 from moms.mass_stiffness import build_moms
 from moms.ranking import effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
 from moms.types import NormalModes

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from harness.record import (
+from harness.io.record import (
     FORMAT_METADATA,
     TOPIC_FRAMES_Q,
     TOPIC_GEOMETRY,
@@ -41,7 +41,7 @@ from harness.record import (
     read_recording,
     sigterm_as_keyboard_interrupt,
 )
-from harness.truss import build_truss
+from harness.sim.truss import build_truss
 
 DT_S = 1e-3
 FRAME_RATE_HZ = 30.0
@@ -350,8 +350,8 @@ def test_flipped_byte_is_detected(run, tmp_path, where):
 
 CHILD = textwrap.dedent("""
     import sys, numpy as np
-    from harness.record import McapRecorder, TrussGeometry, TOPIC_Y, sigterm_as_keyboard_interrupt
-    from harness.truss import build_truss
+    from harness.io.record import McapRecorder, TrussGeometry, TOPIC_Y, sigterm_as_keyboard_interrupt
+    from harness.sim.truss import build_truss
     truss = build_truss()
     path, n_block = sys.argv[1], int(sys.argv[2])
     rng = np.random.default_rng(99)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from harness.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.mass_stiffness import build_moms
 from moms.ranking import effective_interface_mass, mode_shape_magnitude, msv_ranking
 from moms.reduction import (

@@ -1,4 +1,4 @@
-"""harness.truss: hand assembly, validation, committed MJCF (no MuJoCo needed)."""
+"""harness.sim.truss: hand assembly, validation, committed MJCF (no MuJoCo needed)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes, to_mjcf
+from harness.sim.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes, to_mjcf
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from harness.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, read_recording
-from harness.truss import build_truss
-from harness.view import (
+from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, read_recording
+from harness.sim.truss import build_truss
+from harness.io.view import (
     AUTO_DISPLAY_FRACTION,
     DEFAULT_FLUSH_EVERY_S,
     ENTITY_BARS,
@@ -356,7 +356,7 @@ def test_serve_refuses_a_busy_port():
 
 SERVE_CHILD = textwrap.dedent("""
     import sys
-    from harness.view import replay_main
+    from harness.io.view import replay_main
     sys.exit(replay_main(sys.argv[1], serve=True, grpc_port=int(sys.argv[2]), web_port=int(sys.argv[3])))
 """)
 

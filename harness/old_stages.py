@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from harness import figures
+from harness.report import figures
 from harness.experiment import RunContext, model_for, save_npz, versions, write_text
-from harness.impulse import add_noise, simulate_impulses
-from harness.plant import linearize, load_plant
+from harness.sim.impulse import add_noise, simulate_impulses
+from harness.sim.plant import linearize, load_plant
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
@@ -91,7 +91,7 @@ def stage_impulse(ctx: RunContext) -> None:
 
 def _record_impulse(ctx: RunContext, t: np.ndarray, Y: np.ndarray, Yn: np.ndarray) -> None:
     """impulse.mcap: per input j one signal channel of the 6 noisy and 6 clean outputs."""
-    from harness import record  # noqa: PLC0415
+    from harness.io import record  # noqa: PLC0415
 
     truss = ctx.results["truss"]
     meta = {"seed": str(ctx.cfg.seed), "dt_s": repr(float(t[1] - t[0])),
@@ -272,7 +272,7 @@ def _roms(ctx: RunContext, n_c: int) -> list:
 
 def stage_control(ctx: RunContext) -> None:
     """ROMs, Tables 1-2, LQG rho sweeps against the truth (Figs. 6-11), lqg.csv, report.md."""
-    from harness import report  # noqa: PLC0415
+    from harness.report import claims as report  # noqa: PLC0415
     from moms import lqg, reduction  # noqa: PLC0415
 
     cfg = ctx.cfg.control
@@ -329,7 +329,7 @@ def stage_control(ctx: RunContext) -> None:
 
 def write_report(ctx: RunContext, t1, t2d, items) -> None:
     """report.md: Tables 1-2 and the paper's statements with this run's numbers, figures, closed loop."""
-    from harness import report  # noqa: PLC0415
+    from harness.report import claims as report  # noqa: PLC0415
     from moms import reduction  # noqa: PLC0415
 
     cfg = ctx.cfg.control

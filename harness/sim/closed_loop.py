@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from harness.config import integer_ratio
-from harness.plant import Plant, modal_damping
+from harness.sim.plant import Plant, modal_damping
 
 #: Ticks per recorded block (0.1 s at 1 kHz).
 DEFAULT_BLOCK_TICKS = 100

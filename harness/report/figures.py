@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from harness.truss import Truss  # noqa: E402
+from harness.sim.truss import Truss  # noqa: E402
 
 #: Figure resolution, dots per inch.
 DPI = 130

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from harness.truss import RIGID_OMEGA_RAD_S, Truss, modal_damping_matrix, normal_modes
+from harness.sim.truss import RIGID_OMEGA_RAD_S, Truss, modal_damping_matrix, normal_modes
 
 #: Central-difference step for K = -d(qfrc_passive)/dq, m. The passive force
 #: is linear in q up to the geometric term O(q/L); at 1e-6 m the truncation
@@ -117,7 +117,7 @@ def load_plant(mjcf: str, truss: Truss, *, zeta: float, timestep_s: float,
 
     Parameters
     ----------
-    mjcf : MJCF text from ``harness.truss.to_mjcf`` (or the committed file).
+    mjcf : MJCF text from ``harness.sim.truss.to_mjcf`` (or the committed file).
     truss : the hand-assembled truss (its M, K define the damped modes).
     zeta : modal damping ratio of every flexible mode (paper: 0.001).
     timestep_s : physics time step, s.

@@ -1,6 +1,6 @@
 """MCAP record of a harness run: schemas, channels, metadata, attachments, reading back.
 
-MCAP is the record, Rerun is a view: everything ``harness.view`` draws is rebuilt
+MCAP is the record, Rerun is a view: everything ``harness.io.view`` draws is rebuilt
 from what this module writes. Signals are stored in blocks, one protobuf message
 per block of samples (``moms_harness.SignalBlock``), because one message per
 1 kHz sample would cost as much as the simulation itself. The truss geometry is
@@ -187,7 +187,7 @@ class TrussGeometry:
 
     @classmethod
     def from_truss(cls, truss: Any) -> TrussGeometry:
-        """Geometry of a ``harness.truss.Truss`` (DOF of inputs and sensors from its B and C)."""
+        """Geometry of a ``harness.sim.truss.Truss`` (DOF of inputs and sensors from its B and C)."""
         dof_names = tuple(truss.dof_names)
         geometry = cls(
             node_names=tuple(truss.node_names), node_xy=np.array(truss.node_xy, dtype=float),

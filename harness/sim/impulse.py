@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from harness.config import integer_ratio
-from harness.plant import Plant, modal_damping
+from harness.sim.plant import Plant, modal_damping
 
 #: Pulse amplitude, N (unit-sample pulse: impulse of 1 N x dt).
 PULSE_N = 1.0

@@ -1,7 +1,7 @@
 """Rerun view of a harness run, live or replayed from its MCAP record.
 
 MCAP is the record, Rerun is a view: ``replay`` rebuilds from the MCAP file
-alone (via ``harness.record.read_recording``) the same entities, with the same
+alone (via ``harness.io.record.read_recording``) the same entities, with the same
 row counts, as live logging of the same data through ``RunView``; both go
 through the one ``RunView`` class, which is the only place entity paths are
 decided. Every logging concern is one small ``log_xxx()`` function that sends a
@@ -63,7 +63,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from harness.record import (
+from harness.io.record import (
     DEFAULT_FRAME_RATE_HZ,
     DEFAULT_TIMELINE,
     TOPIC_U,
@@ -857,7 +857,7 @@ def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = No
 
     Parameters
     ----------
-    mcap_path : a recording written by ``harness.record.McapRecorder``.
+    mcap_path : a recording written by ``harness.io.record.McapRecorder``.
     mode, rrd_path, grpc_port, web_port : as ``open_viewer``.
     recording_id : Rerun recording id; default the file's stem.
 
