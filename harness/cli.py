@@ -6,44 +6,38 @@ Expected errors (bad config, existing output, bad MCAP file) print one line
 
 from __future__ import annotations
 
-import os
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
 
-# Small dense problems (36-100 states) run 10-20x slower with OpenBLAS threads contending
-# on 2 cores (measured: the 1230-design rho sweep took 128 s threaded vs 6.4 s single-threaded).
-# Must be set before numpy is first imported; an explicit user setting wins.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import signal  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from harness.config import ConfigError  # noqa: E402
+from harness.cancel import signals_cancel
+from harness.config import RERUN_MODES, ConfigError, load_config, validate
+from harness.io.codec import CodecError
+from harness.io.rundir import CONFIG, RunDirError
+from harness.io.view import replay_main
+from harness.run import run_experiment, simulate_from_run
+from harness.sim import truss
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-
-
-def _sigterm_to_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+#: Expected errors: one line and exit 2, no traceback.
+EXPECTED_ERRORS = (ConfigError, RunDirError, CodecError)
+#: What ``harness simulate`` needs in the run it starts from.
+SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from harness.config import load_config  # noqa: PLC0415
-    from harness.experiment import run_experiment  # noqa: PLC0415
-
+    """``harness run``: the configured stages into a new run directory."""
     # "" is an error (no stage), not "all stages"
     cfg = load_config(args.config, stages=None if args.stages is None else tuple(args.stages.split(",")))
-    run_dir = run_experiment(cfg, out=Path(args.out) if args.out else None, force=args.force)
+    run_dir = run_experiment(cfg, out=Path(args.out) if args.out else None, force=args.force, cancel=args.cancel)
     print(f"run complete: {run_dir}")
     return 0
 
 
 def cmd_generate_models(args: argparse.Namespace) -> int:
-    from harness.sim import truss  # noqa: PLC0415
-
+    """``harness generate-models``: write (or ``--check``) the committed MJCF files."""
     root = Path(args.dir)
     stale = []
     for name, spec in truss.MODEL_FILES.items():
@@ -62,20 +56,13 @@ def cmd_generate_models(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    """Closed-loop cases against the MuJoCo truss, using the identified model of an earlier run."""
-    import datetime  # noqa: PLC0415
-
-    from harness import closed_loop_stage, old_stages as stages  # noqa: PLC0415
-    from harness.config import load_config, validate  # noqa: PLC0415
-    from harness.experiment import RunContext, write_manifest, write_text  # noqa: PLC0415
-    from harness.config import to_toml  # noqa: PLC0415
-
+    """``harness simulate``: closed-loop cases against the MuJoCo truss from the identified model of a run."""
     run = Path(args.run)
-    for need in ("config.toml", "modal.npz"):
+    for need in SIMULATE_NEEDS:
         if not (run / need).is_file():
             raise ConfigError(f"--run {str(run)!r}: no {need} there; give a run directory that finished the "
                               "'identify' stage (harness run)")
-    cfg = load_config(run / "config.toml")
+    cfg = load_config(run / CONFIG)
     over = {}
     if args.case:
         over["cases"] = tuple(args.case)
@@ -84,35 +71,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             over[key] = getattr(args, key)
     cfg = dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop, **over))
     validate(cfg)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = run / "simulations" / stamp
-    k = 1
-    while out.exists():
-        out = run / "simulations" / f"{stamp}-{k}"
-        k += 1
-    out.mkdir(parents=True)
-    ctx = RunContext(cfg=cfg, run_dir=out, log=print)
-    write_text(out / "config.toml", to_toml(cfg))
-    truss, _, plant, truth = stages.build_plant(cfg)
-    ctx.results.update(truss=truss, plant=plant, truth=truth)
-    stages.load_identified(ctx, run)
-    try:
-        closed_loop_stage.run_cases(ctx, cfg.closed_loop.cases)
-    except KeyboardInterrupt:
-        write_manifest(ctx, status="incomplete", done=[], error="interrupted")
-        raise
-    write_manifest(ctx, status="complete", done=["closed_loop"])
+    out = simulate_from_run(run, cfg, cancel=args.cancel)
     print(f"simulations written to {out}")
     return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from harness.io.view import replay_main  # noqa: PLC0415
-
-    return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve)
+    """``harness replay``: rebuild the Rerun view of a recorded MCAP file."""
+    return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve, cancel=args.cancel)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
     p = argparse.ArgumentParser(prog="harness", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run the whole experiment (default config unless --config)")
@@ -130,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--case", action="append", help="<method>:<n_c>:<feedback>, e.g. MOMS:24:hybrid (repeatable)")
     s.add_argument("--rho", type=float)
     s.add_argument("--duration-s", dest="duration_s", type=float, help="simulated time after burn-in (0: auto)")
-    s.add_argument("--rerun", choices=("none", "save", "spawn", "serve"))
+    s.add_argument("--rerun", choices=RERUN_MODES)
     s.set_defaults(func=cmd_simulate)
     rp = sub.add_parser("replay", help="rebuild the Rerun view of a recorded MCAP file")
     rp.add_argument("file")
@@ -143,19 +113,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv``, run the command with ``args.cancel`` set, return the exit code.
+
+    The first SIGINT/SIGTERM sets ``args.cancel`` (``harness.cancel.signals_cancel``);
+    the command's loops stop at their next check. Cancelled or interrupted: exit 130.
+
+    Parameters
+    ----------
+    argv : the arguments after ``harness``; default ``sys.argv[1:]``.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
-    old = signal.signal(signal.SIGTERM, _sigterm_to_interrupt)
     try:
-        return args.func(args)
-    except ConfigError as exc:
+        with signals_cancel() as token:
+            args.cancel = token
+            return args.func(args)
+    except EXPECTED_ERRORS as exc:
         print(f"harness: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # harness.cancel.Cancelled included
         print("harness: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":

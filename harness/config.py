@@ -20,9 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from harness.sim import truss as truss_mod
+from moms.lqg import FEEDBACK_NAMES, LqgWeights, feedback_sets
+from moms.reduction import ROM_METHODS
 
-FEEDBACK_SETS = ("collocated", "noncollocated", "hybrid")
-ROM_METHODS = ("MOMS", "MT-MSV", "MT-MSM", "BR")
+#: MuJoCo integrators by name (``harness.sim.plant.MJ_INTEGRATORS`` maps them).
+INTEGRATORS = ("RK4", "Euler", "implicitfast")
+#: Closed-loop viewer modes (``harness.io.view``).
+RERUN_MODES = ("none", "save", "spawn", "serve")
+#: A closed-loop case may also use the full identified model.
+CASE_METHODS = ROM_METHODS + ("full",)
 
 
 class ConfigError(ValueError):
@@ -103,15 +109,46 @@ class IdentificationConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """ROM sizes, methods and the LQG rho sweep (Eqs. 30-35)."""
+    """ROM sizes, methods, LQG weights and noise intensities, and the rho sweep (Eqs. 30-35).
+
+    The one source of these defaults; they travel inside every design (``moms.lqg.LqgWeights``)
+    and the closed loop takes its noise from the design.
+
+    * ``rom_sizes``: first-order ROM orders N_C (the paper's Table 2: 24 and 12);
+      ``table1_n_c``: largest order listed in Table 1 (the paper: 30, 15 second-order DOF).
+    * ``q_weight`` Q = 0.25 I per (m/s)^2 on all outputs and ``r_weight`` R = 0.01 I per N^2,
+      scaled by rho^2 (Eq. 33); ``w_intensity`` W = 1 N^2 s at the actuators and
+      ``v_intensity`` V = 0.01 (m/s)^2 s on the measurements (Eq. 35): the paper's values.
+    * rho grid: ``n_rho`` log-spaced values in [``rho_min``, ``rho_max``]. On the 36-DOF truss
+      with the exact full-order design, sigma_y at rho = 1e-3 is within 0.04 % of its value
+      at 1e-5 (the cheap-control floor) and at 1e3 within 0.07 % of open loop; the grid adds
+      one decade at each end, 5 points per decade. Below rho ~ 1e-7 the CARE fails in double
+      precision, so the paper's 1e-10 is not reachable.
+    """
 
     rom_sizes: tuple[int, ...] = (24, 12)
+    table1_n_c: int = 30
     methods: tuple[str, ...] = ROM_METHODS
     msm_equation: int = 28
-    feedback_sets: tuple[str, ...] = FEEDBACK_SETS
+    feedback_sets: tuple[str, ...] = FEEDBACK_NAMES
+    q_weight: float = 0.25
+    r_weight: float = 0.01
+    w_intensity: float = 1.0
+    v_intensity: float = 0.01
     rho_min: float = 1e-4
     rho_max: float = 1e4
     n_rho: int = 41
+
+    @property
+    def weights(self) -> LqgWeights:
+        """The LQG weights and noise intensities of Eqs. 33 and 35."""
+        return LqgWeights(q_weight=self.q_weight, r_weight=self.r_weight, w_intensity=self.w_intensity,
+                          v_intensity=self.v_intensity)
+
+    @property
+    def rhos(self) -> np.ndarray:
+        """(n_rho,) the rho grid, log-spaced from ``rho_min`` to ``rho_max``."""
+        return np.logspace(np.log10(self.rho_min), np.log10(self.rho_max), self.n_rho)
 
 
 @dataclass(frozen=True)
@@ -262,7 +299,6 @@ def validate(cfg: Config) -> None:
     if not 0 <= ph.zeta < 1:
         raise ConfigError(f"physics.zeta = {ph.zeta}: must be in [0, 1)")
     _positive("physics.timestep_s", ph.timestep_s)
-    from harness.sim.plant import INTEGRATORS  # noqa: PLC0415  (mujoco import only when validating)
     if ph.integrator not in INTEGRATORS:
         raise ConfigError(f"physics.integrator = {ph.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     imp = cfg.impulse
@@ -309,16 +345,28 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"control.methods: {mth!r} is not a method; valid: {', '.join(ROM_METHODS)}")
     if ctl.msm_equation not in (27, 28):
         raise ConfigError(f"control.msm_equation = {ctl.msm_equation}: must be 27 or 28")
+    fb_rows = feedback_sets(t.collocated_rows, t.C_vel.shape[0])
     for fb in ctl.feedback_sets:
-        if fb not in FEEDBACK_SETS:
-            raise ConfigError(f"control.feedback_sets: {fb!r} is not valid; valid: {', '.join(FEEDBACK_SETS)}")
+        if fb not in FEEDBACK_NAMES:
+            raise ConfigError(f"control.feedback_sets: {fb!r} is not valid; valid: {', '.join(FEEDBACK_NAMES)}")
+        if "control" in cfg.stages and not fb_rows[fb].rows:
+            raise ConfigError(f"control.feedback_sets: {fb!r} is empty for this truss (no sensor other than the "
+                              "collocated ones; add truss.extra_sensors or drop it)")
+    for key in ("q_weight", "r_weight", "w_intensity", "v_intensity"):
+        _positive(f"control.{key}", getattr(ctl, key))
+    if ctl.table1_n_c % 2 or ctl.table1_n_c < 2 * n_u or ctl.table1_n_c > idc.order:
+        raise ConfigError(f"control.table1_n_c = {ctl.table1_n_c}: must be even, >= {2 * n_u} and <= "
+                          f"identification.order = {idc.order}")
     if not 0 < ctl.rho_min < ctl.rho_max:
         raise ConfigError(f"control.rho_min/rho_max = {ctl.rho_min:g}/{ctl.rho_max:g}: need 0 < rho_min < rho_max")
     if ctl.n_rho < 2:
         raise ConfigError(f"control.n_rho = {ctl.n_rho}: need >= 2")
     cl = cfg.closed_loop
     for case in cl.cases:
-        parse_case(case, rom_sizes=None)
+        c = parse_case(case)
+        if "closed_loop" in cfg.stages and not fb_rows[c.feedback].rows:
+            raise ConfigError(f"closed_loop.cases: {case!r} uses feedback {c.feedback!r}, which is empty for this "
+                              "truss (no sensor other than the collocated ones)")
     _positive("closed_loop.rho", cl.rho)
     _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
     integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
@@ -331,27 +379,41 @@ def validate(cfg: Config) -> None:
     _positive("closed_loop.max_duration_s", cl.max_duration_s)
     if cl.n_batches < 2:
         raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
-    if cl.rerun not in ("none", "save", "spawn", "serve"):
-        raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of none, save, spawn, serve")
+    if cl.rerun not in RERUN_MODES:
+        raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of {', '.join(RERUN_MODES)}")
 
 
-def parse_case(case: str, *, rom_sizes: tuple[int, ...] | None) -> tuple[str, int, str]:
-    """Parse ``"<method>:<n_c>:<feedback>"`` into (method, n_c, feedback)."""
+@dataclass(frozen=True)
+class Case:
+    """A closed-loop case: ROM method (a config name, or ``"full"``), order N_C, feedback set name."""
+
+    method: str
+    n_c: int
+    feedback: str
+
+    @property
+    def name(self) -> str:
+        """File-name stem of the case, ``<method>_nc<n_c>_<feedback>``."""
+        return f"{self.method}_nc{self.n_c}_{self.feedback}"
+
+
+def parse_case(case: str) -> Case:
+    """Parse ``"<method>:<n_c>:<feedback>"`` into a ``Case``; ConfigError names what is wrong."""
     parts = case.split(":")
     if len(parts) != 3:
         raise ConfigError(f"closed-loop case {case!r}: write <method>:<n_c>:<feedback>, e.g. 'MOMS:24:collocated'")
     method, n_c_s, fb = parts
-    if method not in ROM_METHODS + ("full",):
-        raise ConfigError(f"closed-loop case {case!r}: method {method!r} must be one of {', '.join(ROM_METHODS)}, full")
+    if method not in CASE_METHODS:
+        raise ConfigError(f"closed-loop case {case!r}: method {method!r} must be one of {', '.join(CASE_METHODS)}")
     try:
         n_c = int(n_c_s)
     except ValueError:
         raise ConfigError(f"closed-loop case {case!r}: N_C {n_c_s!r} must be an integer") from None
     if n_c < 2 or n_c % 2:
         raise ConfigError(f"closed-loop case {case!r}: N_C = {n_c} must be even and >= 2")
-    if fb not in FEEDBACK_SETS:
-        raise ConfigError(f"closed-loop case {case!r}: feedback {fb!r} must be one of {', '.join(FEEDBACK_SETS)}")
-    return method, n_c, fb
+    if fb not in FEEDBACK_NAMES:
+        raise ConfigError(f"closed-loop case {case!r}: feedback {fb!r} must be one of {', '.join(FEEDBACK_NAMES)}")
+    return Case(method=method, n_c=n_c, feedback=fb)
 
 
 def _toml_value(v: object) -> str:

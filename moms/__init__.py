@@ -1,1 +1,76 @@
-"""Pure numerics of the seed paper: ERA, CBSI, MOMS, ranking, reduction, LQG (no MuJoCo, MCAP or Rerun)."""
+"""Pure numerics of the seed paper: identification, MOMS reduced-order models and LQG control.
+
+From measured pulse responses to a reduced-order LQG controller, in the order of the
+seed paper ("Consistent Model Reduction of Experimental Modal Parameters for
+Reduced-Order Control"):
+
+========================  ==============================================================
+``moms.sampling``         ZOH discretization and Markov parameters (the pulse convention)
+``moms.era``              ERA: Markov parameters -> ``Realization`` (Sec. II, Eq. 1)
+``moms.cbsi``             CBSI: realization -> mass-normalized ``NormalModes`` (Sec. II)
+``moms.mass_stiffness``   ``NormalModes`` -> ``MomsModel`` (Eqs. 13-20, 15); Guyan Kbar (Eq. 7)
+``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
+``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
+``moms.lqg``              LQG design and closed-loop covariances (Eqs. 30-40), sampled data
+``moms.statistics``       standard error of simulated covariance estimates
+``moms.scoring``          identified modes against a known truth (simulated data only)
+``moms.types``            ``StateSpace``, ``SecondOrderModel``, ``NormalModes``; axis conventions
+========================  ==============================================================
+
+Only numpy, scipy and python-control are used: ``moms`` never imports MuJoCo, MCAP,
+Rerun or ``harness``. The public classes and functions of the submodules are
+re-exported here, except ``moms.era.era`` and ``moms.cbsi.cbsi``, whose names are
+those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); constants
+are reached through their modules.
+"""
+
+from moms import cbsi, era, lqg, mass_stiffness, ranking, reduction, sampling, scoring, statistics, types
+from moms.era import (
+    HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, block_hankel, era_orders,
+    factor_hankel, realize, stabilization_diagram,
+)
+from moms.lqg import (
+    ClosedLoopCovariance, FeedbackSet, LqgDesign, LqgWeights, SampledLoopCovariance, SampledLqgDesign, SweepRow,
+    assemble_closed_loop, assemble_sampled_loop, design_lqg, design_sampled_lqg, evaluate_closed_loop,
+    evaluate_sampled_loop, feedback_sets, sampled_cost, sweep_rho, to_modal_coordinates,
+)
+from moms.mass_stiffness import MomsModel, build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
+from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
+from moms.reduction import (
+    ReducedModel, StaticCompleteness, Table1Row, Table2Row, balanced_rom, build_rom, full_order_model,
+    modal_truncation, moms_rom, mt_msm_rom, mt_msv_rom, normal_mode_state_space, static_completeness,
+    static_receptance, table1_rows, table2_rows,
+)
+from moms.sampling import discretize_zoh, markov_parameters
+from moms.scoring import ModeMatch, match_modes
+from moms.statistics import TraceEstimatorVariance, trace_estimator_variance
+from moms.types import NormalModes, SecondOrderModel, StateSpace
+
+__all__ = [
+    # submodules
+    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "sampling", "scoring", "statistics", "types",
+    # moms.types
+    "NormalModes", "SecondOrderModel", "StateSpace",
+    # moms.sampling
+    "discretize_zoh", "markov_parameters",
+    # moms.era (the function ``era`` is ``moms.era.era``)
+    "HankelFactorization", "ModeTable", "Realization", "RejectedPole", "StabilizationDiagram", "block_hankel",
+    "era_orders", "factor_hankel", "realize", "stabilization_diagram",
+    # moms.mass_stiffness
+    "MomsModel", "build_moms", "constraint_coordinates", "guyan_stiffness", "kbar_from_shapes",
+    # moms.ranking
+    "Ranking", "effective_interface_mass", "mode_shape_magnitude", "msv_ranking", "rank_by",
+    # moms.reduction
+    "ReducedModel", "StaticCompleteness", "Table1Row", "Table2Row", "balanced_rom", "build_rom", "full_order_model",
+    "modal_truncation", "moms_rom", "mt_msm_rom", "mt_msv_rom", "normal_mode_state_space", "static_completeness",
+    "static_receptance", "table1_rows", "table2_rows",
+    # moms.lqg
+    "ClosedLoopCovariance", "FeedbackSet", "LqgDesign", "LqgWeights", "SampledLoopCovariance", "SampledLqgDesign",
+    "SweepRow", "assemble_closed_loop", "assemble_sampled_loop", "design_lqg", "design_sampled_lqg",
+    "evaluate_closed_loop", "evaluate_sampled_loop", "feedback_sets", "sampled_cost", "sweep_rho",
+    "to_modal_coordinates",
+    # moms.statistics
+    "TraceEstimatorVariance", "trace_estimator_variance",
+    # moms.scoring
+    "ModeMatch", "match_modes",
+]

@@ -156,6 +156,7 @@ class ModeTable:
 
     @property
     def n_modes(self) -> int:
+        """Number of identified modes N (complex-conjugate pairs)."""
         return self.lambda_c.shape[0]
 
 

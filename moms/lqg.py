@@ -4,22 +4,36 @@ Continuous design and evaluation (seed Sec. V.C, Eqs. 30-40)
 -----------------------------------------------------------
 Truth (Eq. 30): x' = A x + B u + H w, y = C x, z = M x + v, with H = B
 (disturbances at the actuators) and M = C[feedback rows]. ROM (Eq. 31): the same
-with (A_R, B_R, H_R = B_R, C_R, M_R = C_R[feedback rows]).
+with (A_R, B_R, H_R = B_R, C_R, M_R = C_R[feedback rows]). The feedback rows are a
+``FeedbackSet``; ``feedback_sets`` builds the paper's three (collocated,
+noncollocated, hybrid) from the output rows of the collocated sensors.
 
 * Regulator (Eqs. 32-33): minimizes J = int (y^T Q y + rho^2 u^T R u) dt (the
-  paper's factors 1/2 cancel), Q = 0.25 I on the performance outputs y (all
-  outputs), R = 0.01 I, so the state weight is Q_x = C_R^T Q C_R and the control
+  paper's factors 1/2 cancel), Q = q I on the performance outputs y (all
+  outputs), R = r I, so the state weight is Q_x = C_R^T Q C_R and the control
   weight R_eff = rho^2 R. ``control.lqr`` returns K_lqr for u = -K_lqr x; the
   paper writes u = G x_R, so here **G = -K_lqr** and u = G x_hat.
 * Estimator (Eqs. 34-35): x_hat' = A_R x_hat + B_R u + K (z - M_R x_hat), the
   Kalman gain of ``control.lqe`` with process noise through H_R = B_R,
-  E[w w^T] = W delta, W = I; E[v v^T] = V delta, V = 0.01 I.
+  E[w w^T] = W delta, W = w I; E[v v^T] = V delta, V = v I.
 * Closed loop (Eqs. 36-37): x_C = [x; x_hat], w_C = [w; v], y_C = [y; u],
   A_C = [[A, B G], [K M, A_R + B_R G - K M_R]], B_C = blkdiag(H, K),
   C_C = blkdiag(C, G). If A_C is Hurwitz, X_C solves Eq. 38,
   A_C X_C + X_C A_C^T + B_C blkdiag(W, V) B_C^T = 0, and Y, U, sigma_y = tr Y,
   sigma_u = tr U follow from Eqs. 39-40. If not, the result is recorded as
   unstable with sigma = inf (no exception, no NaN).
+
+Weights (``LqgWeights``). The paper's values are q = 0.25 per (m/s)^2, r = 0.01
+per N^2, W = 1 N^2 s and V = 0.01 (m/s)^2 s. They, the rho grid and the controller
+period are not defaults here: every function takes them explicitly, and the
+defaults live in the harness configuration (``harness.config.ControlConfig``).
+The paper's rho grid is 1e-4 .. 1e4, log-spaced with 41 points (5 per decade). On
+the 36-DOF truss with the exact full-order design (ROM = truth), sigma_y at
+rho = 1e-3 is within 0.04 % of its value at rho = 1e-5 (the cheap-control floor,
+estimation-limited) and at rho = 1e3 within 0.07 % of the open-loop value
+(collocated, noncollocated and hybrid alike); that grid adds one decade at each
+end. Below rho ~ 1e-7 (R_eff ~ 1e-16) the CARE itself fails in double precision,
+so the paper's 1e-10 is not reachable.
 
 Conditioning. The truss is 0.1 % damped with K ~ 1e6 N/m: in physical
 coordinates [q; q'] the state scales differ by omega (up to 1.8e3 rad/s). All
@@ -84,7 +98,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from types import MappingProxyType
 
 import control as ct
 import numpy as np
@@ -93,33 +106,8 @@ import scipy.linalg
 from moms.sampling import discretize_zoh
 from moms.types import StateSpace
 
-#: Output weight Q = Q_WEIGHT * I on the performance outputs y, per (m/s)^2 (Eq. 33).
-Q_WEIGHT = 0.25
-#: Control weight R = R_WEIGHT * I, per N^2, scaled by rho^2 (Eq. 33).
-R_WEIGHT = 0.01
-#: Disturbance intensity W = W_INTENSITY * I at the actuators, N^2 s (Eq. 35).
-W_INTENSITY = 1.0
-#: Measurement-noise intensity V = V_INTENSITY * I, (m/s)^2 s (Eq. 35).
-V_INTENSITY = 0.01
-
-#: Feedback sets: names -> rows of the output vector used as measurements z.
-#: Output rows 0-2 are collocated with the 3 actuators, 3-5 are noncollocated.
-FEEDBACK_SETS = MappingProxyType({"collocated": (0, 1, 2), "noncollocated": (3, 4, 5),
-                                  "hybrid": (0, 1, 2, 3, 4, 5)})
-
-#: Default rho grid, log-spaced. On the 36-DOF truss with the exact full-order
-#: design (ROM = truth), sigma_y at rho = 1e-3 is within 0.04 % of its value at
-#: rho = 1e-5 (the cheap-control floor, estimation-limited) and at rho = 1e3 within
-#: 0.07 % of the open-loop value (collocated, noncollocated and hybrid alike); the
-#: grid adds one decade at each end. Below rho ~ 1e-7 (R_eff ~ 1e-16) the CARE
-#: itself fails in double precision, so the paper's 1e-10 is not reachable.
-RHO_MIN = 1e-4
-RHO_MAX = 1e4
-#: Points of the default grid: 5 per decade.
-N_RHO = 41
-
-#: Default controller period T_c, s (the time-domain loop runs at 1 kHz).
-DEFAULT_PERIOD_S = 1e-3
+#: Names of the paper's three feedback sets, the keys of ``feedback_sets``.
+FEEDBACK_NAMES = ("collocated", "noncollocated", "hybrid")
 
 #: Closed-loop status labels.
 STABLE = "stable"
@@ -136,6 +124,111 @@ class _NotStabilizing(ArithmeticError):
     """A Riccati solution was returned but its gain does not stabilize the ROM."""
 
 
+# --------------------------------------------------------------------------- knobs
+
+
+@dataclass(frozen=True)
+class FeedbackSet:
+    """A named set of output rows used as the measurements z = y[rows] + v (Eqs. 30-31).
+
+    Attributes
+    ----------
+    name : str
+        Label copied into results (``LqgDesign.feedback``, ``SweepRow.feedback``),
+        e.g. one of ``FEEDBACK_NAMES``.
+    rows : tuple of int
+        Distinct 0-based rows of the output vector y, in the order of z; M = C[rows].
+        May be empty here (``feedback_sets`` can return an empty set); every design
+        function refuses an empty set.
+    """
+
+    name: str
+    rows: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"FeedbackSet name = {self.name!r}: must be a non-empty string")
+        rows = tuple(self.rows)
+        for r in rows:
+            if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0:
+                raise ValueError(f"feedback set {self.name!r}: row {r!r} must be an integer >= 0")
+        rows = tuple(int(r) for r in rows)
+        if len(set(rows)) != len(rows):
+            raise ValueError(f"feedback set {self.name!r}: rows {rows} must be distinct")
+        object.__setattr__(self, "rows", rows)
+
+
+def feedback_sets(collocated: Sequence[int], n_y: int) -> dict[str, FeedbackSet]:
+    """The paper's collocated, noncollocated and hybrid feedback sets of an output layout.
+
+    Parameters
+    ----------
+    collocated : sequence of int
+        Output row of the collocated sensor of each actuator, in actuator order
+        (e.g. ``Truss.collocated_rows``); distinct, in [0, n_y - 1].
+    n_y : int
+        Number of outputs y, >= 1.
+
+    Returns
+    -------
+    dict of str to FeedbackSet
+        Always the three keys of ``FEEDBACK_NAMES``: ``"collocated"`` has the rows
+        ``tuple(collocated)``; ``"noncollocated"`` the other rows 0 .. n_y - 1,
+        ascending; ``"hybrid"`` the collocated rows followed by the noncollocated
+        ones. A set may be empty (no noncollocated sensor, or no actuator); the
+        design functions refuse an empty set.
+
+    Examples
+    --------
+    The default truss, collocated sensors in rows 0-2 of 6:
+
+    >>> {k: v.rows for k, v in feedback_sets((0, 1, 2), 6).items()}
+    {'collocated': (0, 1, 2), 'noncollocated': (3, 4, 5), 'hybrid': (0, 1, 2, 3, 4, 5)}
+    """
+    if isinstance(n_y, bool) or not isinstance(n_y, (int, np.integer)) or n_y < 1:
+        raise ValueError(f"n_y = {n_y!r}: must be an integer >= 1 (the number of outputs)")
+    rows = []
+    for r in collocated:
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 0 <= r < n_y:
+            raise ValueError(f"collocated row {r!r}: must be an integer in [0, {n_y - 1}] (n_y = {n_y} outputs)")
+        if int(r) in rows:
+            raise ValueError(f"collocated row {int(r)} is listed twice in {list(collocated)!r}: rows must be distinct")
+        rows.append(int(r))
+    coll = tuple(rows)
+    non = tuple(r for r in range(int(n_y)) if r not in coll)
+    return {"collocated": FeedbackSet("collocated", coll), "noncollocated": FeedbackSet("noncollocated", non),
+            "hybrid": FeedbackSet("hybrid", coll + non)}
+
+
+@dataclass(frozen=True)
+class LqgWeights:
+    """Cost weights (Eqs. 32-33) and noise intensities (Eq. 35) of an LQG design.
+
+    The paper's values are q 0.25, r 0.01, W 1.0, V 0.01; the defaults are in
+    ``harness.config.ControlConfig``.
+
+    Attributes
+    ----------
+    q_weight : float
+        Q = q_weight I on the performance outputs y, per (m/s)^2 (Eq. 33).
+    r_weight : float
+        R = r_weight I on u, per N^2, scaled by rho^2 (Eq. 33).
+    w_intensity : float
+        Disturbance intensity W = w_intensity I at the actuators, N^2 s (Eq. 35).
+    v_intensity : float
+        Measurement-noise intensity V = v_intensity I, (m/s)^2 s (Eq. 35).
+    """
+
+    q_weight: float
+    r_weight: float
+    w_intensity: float
+    v_intensity: float
+
+    def __post_init__(self) -> None:
+        for name in ("q_weight", "r_weight", "w_intensity", "v_intensity"):
+            object.__setattr__(self, name, _check_positive(getattr(self, name), name))
+
+
 # --------------------------------------------------------------------------- results
 
 
@@ -148,11 +241,11 @@ class LqgDesign:
     Attributes
     ----------
     rom : continuous ROM (A_R (n, n), B_R (n, n_u), C_R (n_y, n), D = 0); y = C_R x.
-    feedback : name of the feedback set (a key of ``FEEDBACK_SETS``) or ``"rows(...)"``.
+    feedback : name of the ``FeedbackSet``.
     feedback_rows : (n_z,) rows of y used as measurements z; M_R = C_R[feedback_rows].
     rho : control-weight parameter of Eq. 32, > 0.
-    q_weight, r_weight : Q = q_weight I, R = r_weight I (Eq. 33).
-    w_intensity, v_intensity : W = w_intensity I_{n_u}, V = v_intensity I_{n_z} (Eq. 35).
+    weights : ``LqgWeights``: Q = q_weight I, R = r_weight I (Eq. 33),
+        W = w_intensity I_{n_u}, V = v_intensity I_{n_z} (Eq. 35).
     ok : ``False`` if a Riccati equation had no stabilizing solution.
     failure : the solver's message if not ``ok``, else ``""``.
     G : (n_u, n) regulator gain, u = G x_hat (= -K_lqr), N per state unit; NaN if not ok.
@@ -167,10 +260,7 @@ class LqgDesign:
     feedback: str
     feedback_rows: tuple[int, ...]
     rho: float
-    q_weight: float
-    r_weight: float
-    w_intensity: float
-    v_intensity: float
+    weights: LqgWeights
     ok: bool
     failure: str
     G: np.ndarray
@@ -351,11 +441,13 @@ def to_modal_coordinates(ss: StateSpace) -> StateSpace:
 
     Parameters
     ----------
-    ss : continuous or discrete ``StateSpace`` with (n, n) ``a``.
+    ss : StateSpace
+        Continuous or discrete model with (n, n) ``a``.
 
     Returns
     -------
-    ``StateSpace`` (T^-1 a T, T^-1 b, c T, d, dt_s).
+    StateSpace
+        (T^-1 a T, T^-1 b, c T, d, dt_s): the same inputs, outputs and units.
     """
     t, t_inv = _modal_transform(ss.a)
     return StateSpace(a=t_inv @ ss.a @ t, b=t_inv @ ss.b, c=ss.c @ t, d=ss.d, dt_s=ss.dt_s)
@@ -364,27 +456,16 @@ def to_modal_coordinates(ss: StateSpace) -> StateSpace:
 # --------------------------------------------------------------------------- helpers
 
 
-def default_rho_grid(*, rho_min: float = RHO_MIN, rho_max: float = RHO_MAX, n: int = N_RHO) -> np.ndarray:
-    """Log-spaced rho values, (n,) array (default 1e-4 .. 1e4, 41 points; see ``RHO_MIN``)."""
-    if not (0 < rho_min < rho_max < np.inf):
-        raise ValueError(f"rho_min = {rho_min!r}, rho_max = {rho_max!r}: need 0 < rho_min < rho_max < inf")
-    if n < 2:
-        raise ValueError(f"n = {n!r}: need at least 2 rho values")
-    return np.logspace(np.log10(rho_min), np.log10(rho_max), n)
-
-
-def _feedback_rows(feedback: str | Sequence[int], n_y: int) -> tuple[str, tuple[int, ...]]:
-    if isinstance(feedback, str):
-        if feedback not in FEEDBACK_SETS:
-            raise ValueError(f"feedback = {feedback!r}: must be one of {tuple(FEEDBACK_SETS)} or a sequence of output rows")
-        rows = FEEDBACK_SETS[feedback]
-        label = feedback
-    else:
-        rows = tuple(int(r) for r in feedback)
-        label = f"rows{rows}"
-    if not rows or len(set(rows)) != len(rows) or min(rows) < 0 or max(rows) >= n_y:
-        raise ValueError(f"feedback rows {rows}: must be distinct, non-empty, within 0..{n_y - 1} (the model has {n_y} outputs)")
-    return label, rows
+def _feedback_rows(feedback: FeedbackSet, n_y: int) -> tuple[str, tuple[int, ...]]:
+    if not isinstance(feedback, FeedbackSet):
+        raise TypeError(f"feedback = {feedback!r}: must be a FeedbackSet (see feedback_sets)")
+    rows = feedback.rows
+    if not rows:
+        raise ValueError(f"feedback set {feedback.name!r} has no rows: at least one measurement is needed")
+    if max(rows) >= n_y:
+        raise ValueError(f"feedback set {feedback.name!r} rows {rows}: must be within 0..{n_y - 1} "
+                         f"(the model has {n_y} outputs)")
+    return feedback.name, rows
 
 
 def _check_continuous(ss: StateSpace, name: str) -> None:
@@ -427,39 +508,48 @@ def _nan(shape) -> np.ndarray:
 # --------------------------------------------------------------------------- continuous design
 
 
-def design_lqg(rom: StateSpace, *, feedback: str | Sequence[int], rho: float,
-               q_weight: float = Q_WEIGHT, r_weight: float = R_WEIGHT,
-               w_intensity: float = W_INTENSITY, v_intensity: float = V_INTENSITY) -> LqgDesign:
+def design_lqg(rom: StateSpace, *, feedback: FeedbackSet, rho: float, weights: LqgWeights) -> LqgDesign:
     """LQR (Eqs. 32-33) + Kalman estimator (Eqs. 34-35) on a ROM.
 
     Parameters
     ----------
-    rom : continuous ROM, A_R (n, n), B_R (n, n_u) in m/s^2 per N (per state unit),
-        C_R (n_y, n) velocity outputs y, m/s; D must be 0.
-    feedback : a key of ``FEEDBACK_SETS`` or a sequence of rows of y used as z.
-    rho : Eq. 32 parameter, > 0; R_eff = rho^2 r_weight I.
-    q_weight, r_weight : Q = q_weight I_{n_y} per (m/s)^2, R = r_weight I_{n_u} per N^2.
-    w_intensity, v_intensity : W = w_intensity I_{n_u} (N^2 s), V = v_intensity I_{n_z} ((m/s)^2 s).
+    rom : StateSpace
+        Continuous ROM: A_R (n, n), B_R (n, n_u) per N (per state unit), C_R (n_y, n)
+        to the velocity outputs y, m/s; D must be 0.
+    feedback : FeedbackSet
+        Rows of y measured as z (M_R = C_R[rows]); non-empty, within 0 .. n_y - 1.
+    rho : float
+        Control-weight parameter of Eq. 32, > 0: R_eff = rho^2 r_weight I_{n_u}.
+    weights : LqgWeights
+        Q = q_weight I_{n_y} per (m/s)^2, R = r_weight I_{n_u} per N^2 (Eq. 33),
+        W = w_intensity I_{n_u} N^2 s, V = v_intensity I_{n_z} (m/s)^2 s (Eq. 35).
 
     Returns
     -------
-    ``LqgDesign``. A Riccati equation without a stabilizing solution (e.g. at
-    extreme rho, or an unstabilizable ROM) gives ``ok = False`` and NaN gains,
-    not an exception.
+    LqgDesign
+        A Riccati equation without a stabilizing solution (e.g. at extreme rho, or
+        an unstabilizable ROM) gives ``ok = False`` and NaN gains, not an exception.
+
+    Raises
+    ------
+    ValueError
+        If ``rom`` is discrete or has D != 0, ``rho`` is not finite and > 0, or the
+        feedback set is empty or names a row >= n_y.
+    TypeError
+        If ``feedback`` is not a ``FeedbackSet`` or ``weights`` not an ``LqgWeights``.
     """
     _check_continuous(rom, "rom")
     t, t_inv = _modal_transform(rom.a)
-    return _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
-                       w_intensity=w_intensity, v_intensity=v_intensity)
+    return _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, weights=weights)
 
 
-def _design_lqg(rom, t, t_inv, *, feedback, rho, q_weight, r_weight, w_intensity, v_intensity) -> LqgDesign:
+def _design_lqg(rom, t, t_inv, *, feedback: FeedbackSet, rho: float, weights: LqgWeights) -> LqgDesign:
     label, rows = _feedback_rows(feedback, rom.n_outputs)
     rho = _check_positive(rho, "rho")
-    q_weight = _check_positive(q_weight, "q_weight")
-    r_weight = _check_positive(r_weight, "r_weight")
-    w_intensity = _check_positive(w_intensity, "w_intensity")
-    v_intensity = _check_positive(v_intensity, "v_intensity")
+    if not isinstance(weights, LqgWeights):
+        raise TypeError(f"weights = {weights!r}: must be an LqgWeights")
+    q_weight, r_weight = weights.q_weight, weights.r_weight
+    w_intensity, v_intensity = weights.w_intensity, weights.v_intensity
     n, n_u, n_z = rom.n_states, rom.n_inputs, len(rows)
     a, b, c = rom.a, rom.b, rom.c
     m_r = c[list(rows)]
@@ -469,8 +559,7 @@ def _design_lqg(rom, t, t_inv, *, feedback, rho, q_weight, r_weight, w_intensity
     q_x = q_weight * c.T @ c  # Eq. 32: Q weights y = C_R x
     # Riccati equations in modal coordinates x = T xi; gains mapped back.
     a_m, b_m, c_m = t_inv @ a @ t, t_inv @ b, c @ t
-    common = dict(rom=rom, feedback=label, feedback_rows=rows, rho=rho, q_weight=q_weight, r_weight=r_weight,
-                  w_intensity=w_intensity, v_intensity=v_intensity)
+    common = dict(rom=rom, feedback=label, feedback_rows=rows, rho=rho, weights=weights)
     try:
         k_m, s_m, e_reg = ct.lqr(a_m, b_m, q_weight * c_m.T @ c_m, r_eff)
         l_m, p_m, e_est = ct.lqe(a_m, b_m, c_m[list(rows)], w, v)  # Eq. 34, H_R = B_R
@@ -501,14 +590,17 @@ def assemble_closed_loop(truth: StateSpace, design: LqgDesign) -> StateSpace:
 
     Parameters
     ----------
-    truth : continuous full-order model (A (n, n), B (n, n_u), C (n_y, n), D = 0);
-        H = B and M = C[design.feedback_rows].
-    design : ``LqgDesign`` on a ROM with the same n_u and n_y.
+    truth : StateSpace
+        Continuous full-order model, A (n, n), B (n, n_u) per N, C (n_y, n) to m/s,
+        D = 0; H = B and M = C[design.feedback_rows].
+    design : LqgDesign
+        Compensator designed on a ROM with the same n_u and n_y.
 
     Returns
     -------
-    ``StateSpace`` with a = A_C (n + n_c, n + n_c), b = B_C (n + n_c, n_u + n_z),
-    c = C_C (n_y + n_u, n + n_c).
+    StateSpace
+        Continuous; a = A_C (n + n_c, n + n_c), b = B_C (n + n_c, n_u + n_z),
+        c = C_C (n_y + n_u, n + n_c), d = 0.
     """
     _check_continuous(truth, "truth")
     if truth.n_inputs != design.rom.n_inputs or truth.n_outputs != design.rom.n_outputs:
@@ -538,15 +630,17 @@ def evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCova
 
     Parameters
     ----------
-    truth : continuous full-order model (see ``assemble_closed_loop``). Any
-        coordinates give the same Y, U; ``to_modal_coordinates(truth)`` gives
-        ~1e-11 instead of ~1e-7 relative accuracy on a 0.1 %-damped structure.
-    design : ``LqgDesign``; its W and V drive the truth (as in Eq. 38).
+    truth : StateSpace
+        Continuous full-order model (see ``assemble_closed_loop``). Any coordinates
+        give the same Y, U; ``to_modal_coordinates(truth)`` gives ~1e-11 instead of
+        ~1e-7 relative accuracy on a 0.1 %-damped structure.
+    design : LqgDesign
+        The compensator; its W and V (``design.weights``) drive the truth (Eq. 38).
 
     Returns
     -------
-    ``ClosedLoopCovariance``: unstable loops and failed designs are recorded
-    (sigma = inf), never raised.
+    ClosedLoopCovariance
+        Unstable loops and failed designs are recorded (sigma = inf), never raised.
     """
     n_x = truth.n_states + design.rom.n_states
     n_y, n_u = truth.n_outputs, truth.n_inputs
@@ -555,7 +649,7 @@ def evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCova
         return _unstable_cov(DESIGN_FAILED, np.nan, n_x, n_y, n_u)
     loop = assemble_closed_loop(truth, design)
     n_z = len(design.feedback_rows)
-    w_c = scipy.linalg.block_diag(design.w_intensity * np.eye(n_u), design.v_intensity * np.eye(n_z))
+    w_c = scipy.linalg.block_diag(design.weights.w_intensity * np.eye(n_u), design.weights.v_intensity * np.eye(n_z))
     q_c = loop.b @ w_c @ loop.b.T
     # One real Schur form serves the Hurwitz check and the Bartels-Stewart solve.
     # In LAPACK's standardized form a 2x2 block has equal diagonal entries, so
@@ -581,37 +675,43 @@ def evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCova
                                 X_C=x_c, lyapunov_residual=lyap_res)
 
 
-def sweep_rho(rom: StateSpace, truth: StateSpace, *, method: str, feedback: str | Sequence[int],
-              rhos: Sequence[float] | np.ndarray | None = None, q_weight: float = Q_WEIGHT,
-              r_weight: float = R_WEIGHT, w_intensity: float = W_INTENSITY,
-              v_intensity: float = V_INTENSITY) -> tuple[SweepRow, ...]:
-    """Design on ``rom`` and evaluate against ``truth`` for each rho (one curve of Figs. 6-10).
+def sweep_rho(rom: StateSpace, truth: StateSpace, *, method: str, feedback: FeedbackSet,
+              rhos: Sequence[float] | np.ndarray, weights: LqgWeights) -> tuple[SweepRow, ...]:
+    """Design on ``rom`` and evaluate against ``truth`` for each rho (one curve of Figs. 6-11).
 
     Parameters
     ----------
-    rom : continuous ROM (see ``design_lqg``); n_c = rom.n_states.
-    truth : continuous full-order model; transformed once to modal coordinates.
-    method : label of the ROM method, copied into every row.
-    feedback : a key of ``FEEDBACK_SETS`` or a sequence of output rows.
-    rhos : (n_rho,) values > 0; default ``default_rho_grid()`` (1e-4 .. 1e4).
-    q_weight, r_weight, w_intensity, v_intensity : see ``design_lqg``.
+    rom : StateSpace
+        Continuous ROM (see ``design_lqg``); n_c = rom.n_states.
+    truth : StateSpace
+        Continuous full-order model with the ROM's inputs and outputs; transformed
+        once to modal coordinates (``to_modal_coordinates``).
+    method : str
+        Label of the ROM method, copied into every row.
+    feedback : FeedbackSet
+        Rows of y measured as z (see ``design_lqg``).
+    rhos : (n_rho,) array-like
+        Control-weight parameters of Eq. 32, each > 0, n_rho >= 1 (the paper's grid:
+        41 log-spaced values 1e-4 .. 1e4, ``harness.config.ControlConfig``).
+    weights : LqgWeights
+        Cost weights and noise intensities (see ``design_lqg``).
 
     Returns
     -------
-    tuple of ``SweepRow``, in the order of ``rhos``. Failed designs and unstable
-    loops are rows with sigma = inf, never exceptions.
+    tuple of SweepRow
+        In the order of ``rhos``. Failed designs and unstable loops are rows with
+        sigma = inf, never exceptions.
     """
     _check_continuous(rom, "rom")
     _check_continuous(truth, "truth")
-    rhos = default_rho_grid() if rhos is None else np.asarray(rhos, dtype=float)
+    rhos = np.asarray(rhos, dtype=float)
     if rhos.ndim != 1 or rhos.size == 0:
         raise ValueError(f"rhos has shape {rhos.shape}: must be a non-empty 1-D sequence")
     truth_m = to_modal_coordinates(truth)
     t, t_inv = _modal_transform(rom.a)
     rows = []
     for rho in rhos:
-        design = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
-                             w_intensity=w_intensity, v_intensity=v_intensity)
+        design = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, weights=weights)
         cov = evaluate_closed_loop(truth_m, design)
         rows.append(SweepRow(method=method, n_c=rom.n_states, feedback=design.feedback, rho=float(rho),
                              sigma_y=cov.sigma_y, sigma_u=cov.sigma_u, stable=cov.stable,
@@ -629,17 +729,28 @@ def sampled_cost(a: np.ndarray, b: np.ndarray, q_x: np.ndarray, r: np.ndarray, p
     """Exact sampled cost of int (x^T q_x x + u^T r u) dt over one ZOH period (Van Loan 1978).
 
     With A~ = [[a, b], [0, 0]], the period's cost is [x_k; u_k]^T S [x_k; u_k] with
-    S = int_0^T expm(A~^T s) blkdiag(q_x, 0) expm(A~ s) ds + blkdiag(0, r T).
+    S = int_0^T expm(A~^T s) blkdiag(q_x, 0) expm(A~ s) ds + blkdiag(0, r T)
+    (Eq. 32 integrated over one period under the ZOH constraint).
 
     Parameters
     ----------
-    a : (n, n), b : (n, n_u) continuous model; q_x : (n, n) and r : (n_u, n_u) weights.
-    period_s : ZOH period T, s, > 0.
+    a : (n, n) array
+        Continuous state matrix, 1/s.
+    b : (n, n_u) array
+        Continuous input matrix (per N).
+    q_x : (n, n) array
+        State weight of the integrand (C^T Q C for Eq. 32).
+    r : (n_u, n_u) array
+        Control weight of the integrand (rho^2 R for Eq. 32), per N^2.
+    period_s : float
+        ZOH period T, s, > 0.
 
     Returns
     -------
-    S : (n + n_u, n + n_u) symmetric [[Q_d, N_d], [N_d^T, R_d]], and
-    phi : (n + n_u, n + n_u) expm(A~ T) = [[A_d, B_d], [0, I]] (the ZOH model).
+    S : (n + n_u, n + n_u) array
+        Symmetric [[Q_d, N_d], [N_d^T, R_d]].
+    phi : (n + n_u, n + n_u) array
+        expm(A~ T) = [[A_d, B_d], [0, I]] (the ZOH model).
     """
     period_s = _check_positive(period_s, "period_s")
     n, n_u = b.shape
@@ -658,38 +769,45 @@ def sampled_cost(a: np.ndarray, b: np.ndarray, q_x: np.ndarray, r: np.ndarray, p
     return s, phi
 
 
-def design_sampled_lqg(rom: StateSpace, *, feedback: str | Sequence[int], rho: float,
-                       period_s: float = DEFAULT_PERIOD_S, q_weight: float = Q_WEIGHT,
-                       r_weight: float = R_WEIGHT, w_intensity: float = W_INTENSITY,
-                       v_intensity: float = V_INTENSITY) -> SampledLqgDesign:
+def design_sampled_lqg(rom: StateSpace, *, feedback: FeedbackSet, rho: float, period_s: float,
+                       weights: LqgWeights) -> SampledLqgDesign:
     """Discrete LQG for the ZOH-sampled ROM: sampled-data LQR + current Kalman filter.
 
     Parameters
     ----------
-    rom, feedback, rho, q_weight, r_weight, w_intensity, v_intensity : as in ``design_lqg``.
-    period_s : controller period T_c, s, > 0 (default 1 ms).
+    rom : StateSpace
+        Continuous ROM (see ``design_lqg``).
+    feedback : FeedbackSet
+        Rows of y measured as z (see ``design_lqg``).
+    rho : float
+        Control-weight parameter of Eq. 32, > 0.
+    period_s : float
+        Controller period T_c, s, > 0 (the time-domain loop runs at 1 kHz: 1e-3).
+    weights : LqgWeights
+        Cost weights of Eq. 32 and continuous noise intensities W, V (Eq. 35);
+        sampled as W / T_c and V / T_c (module docstring).
 
     Returns
     -------
-    ``SampledLqgDesign`` (module docstring for the timing convention and
-    equations); the continuous design with the same knobs is in ``.continuous``.
-    Riccati failures give ``ok = False`` and NaN matrices.
+    SampledLqgDesign
+        See the module docstring for the timing convention and equations; the
+        continuous design with the same knobs is ``.continuous``. Riccati failures
+        give ``ok = False`` and NaN matrices.
     """
     _check_continuous(rom, "rom")
     period_s = _check_positive(period_s, "period_s")
     t, t_inv = _modal_transform(rom.a)
-    cont = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, q_weight=q_weight, r_weight=r_weight,
-                       w_intensity=w_intensity, v_intensity=v_intensity)
+    cont = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, weights=weights)
     n, n_u, n_z = rom.n_states, rom.n_inputs, len(cont.feedback_rows)
     rows = list(cont.feedback_rows)
     rom_d = discretize_zoh(rom, period_s)
     a_m, b_m, c_m = t_inv @ rom.a @ t, t_inv @ rom.b, rom.c @ t
-    r_eff = cont.rho**2 * cont.r_weight * np.eye(n_u)
-    s_cost, phi = sampled_cost(a_m, b_m, cont.q_weight * c_m.T @ c_m, r_eff, period_s)
+    r_eff = cont.rho**2 * cont.weights.r_weight * np.eye(n_u)
+    s_cost, phi = sampled_cost(a_m, b_m, cont.weights.q_weight * c_m.T @ c_m, r_eff, period_s)
     ad_m, bd_m = phi[:n, :n], phi[:n, n:]
     q_d, n_d, r_d = s_cost[:n, :n], s_cost[:n, n:], s_cost[n:, n:]
-    w_d = cont.w_intensity / period_s * np.eye(n_u)  # w_k held over the period
-    v_d = cont.v_intensity / period_s * np.eye(n_z)  # v averaged over the period
+    w_d = cont.weights.w_intensity / period_s * np.eye(n_u)  # w_k held over the period
+    v_d = cont.weights.v_intensity / period_s * np.eye(n_z)  # v averaged over the period
     m_m = c_m[rows]
     to_rom = scipy.linalg.block_diag(t_inv, np.eye(n_u))  # [x_m; u] = to_rom [x; u]
     s_cost_rom = to_rom.T @ s_cost @ to_rom
@@ -730,13 +848,17 @@ def assemble_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> StateS
 
     Parameters
     ----------
-    truth : continuous full-order model (A (n, n), B (n, n_u), C (n_y, n), D = 0).
-    design : ``SampledLqgDesign`` on a ROM with the same n_u and n_y.
+    truth : StateSpace
+        Continuous full-order model, A (n, n), B (n, n_u) per N, C (n_y, n) to m/s, D = 0.
+    design : SampledLqgDesign
+        Controller designed on a ROM with the same n_u and n_y.
 
     Returns
     -------
-    Discrete ``StateSpace`` (a (n + n_c, n + n_c), b (., n_u + n_z), c (n_y + n_u, .),
-    d (n_y + n_u, n_u + n_z) with the feedthrough D_k of v_k into u_k), dt_s = T_c.
+    StateSpace
+        Discrete, dt_s = T_c: a (n + n_c, n + n_c), b (n + n_c, n_u + n_z),
+        c (n_y + n_u, n + n_c), d (n_y + n_u, n_u + n_z) with the feedthrough D_k of
+        v_k into u_k.
     """
     _check_continuous(truth, "truth")
     if truth.n_inputs != design.rom_d.n_inputs or truth.n_outputs != design.rom_d.n_outputs:
@@ -764,12 +886,15 @@ def evaluate_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> Sample
 
     Parameters
     ----------
-    truth : continuous full-order model; ``to_modal_coordinates(truth)`` recommended.
-    design : ``SampledLqgDesign``.
+    truth : StateSpace
+        Continuous full-order model; ``to_modal_coordinates(truth)`` recommended.
+    design : SampledLqgDesign
+        The controller; its W and V (``design.continuous.weights``) drive the truth.
 
     Returns
     -------
-    ``SampledLoopCovariance``; spectral radius >= 1 is recorded as unstable (sigma = inf).
+    SampledLoopCovariance
+        A spectral radius >= 1 is recorded as unstable (sigma = inf), never raised.
     """
     cont = design.continuous
     n_c = design.rom_d.n_states
@@ -791,7 +916,8 @@ def evaluate_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> Sample
     if not radius < 1:
         return not_stable(UNSTABLE, radius)
     n_z = len(cont.feedback_rows)
-    w_k = scipy.linalg.block_diag(cont.w_intensity * np.eye(n_u), cont.v_intensity * np.eye(n_z)) / design.period_s
+    w_k = scipy.linalg.block_diag(cont.weights.w_intensity * np.eye(n_u),
+                                  cont.weights.v_intensity * np.eye(n_z)) / design.period_s
     q = loop.b @ w_k @ loop.b.T
     x = scipy.linalg.solve_discrete_lyapunov(loop.a, q)
     x = 0.5 * (x + x.T)

@@ -203,6 +203,75 @@ def constraint_coordinates(phi_m: np.ndarray, omega_rad_s: np.ndarray, *,
     return kbar, psi_c, n_rigid
 
 
+def guyan_stiffness(K: np.ndarray, retained) -> np.ndarray:
+    """Guyan (static condensation) stiffness at the retained DOF, Eq. (7).
+
+        Kbar = K_mm - K_mi K_ii^-1 K_im
+
+    with m the retained and i the other (omitted) DOF. Kbar is the stiffness seen
+    at q_m when the omitted DOF are unloaded (K q = f with f = 0 on them); it is what
+    Eq. (13) reconstructs from the identified modes (``kbar_from_shapes``), so on a
+    simulated structure it is the truth for the identified Kbar.
+
+    Parameters
+    ----------
+    K : (n, n) array
+        Stiffness matrix, N/m; K_ii must be nonsingular (the omitted DOF restrained).
+    retained : (m,) int array-like
+        Distinct 0-based indices of the retained DOF q_m, in the order wanted for Kbar.
+
+    Returns
+    -------
+    (m, m) array
+        Kbar, N/m, in the order of ``retained``.
+    """
+    K = np.asarray(K)
+    if K.ndim != 2 or K.shape[0] != K.shape[1]:
+        raise ValueError(f"K has shape {K.shape}; must be square (n, n)")
+    keep = np.asarray(retained)
+    if keep.ndim != 1 or keep.size == 0 or not np.issubdtype(keep.dtype, np.integer):
+        raise ValueError(f"retained = {retained!r}: must be a non-empty 1-D sequence of integer DOF indices")
+    if keep.min() < 0 or keep.max() >= K.shape[0]:
+        raise ValueError(f"retained = {keep.tolist()}: indices must be in [0, {K.shape[0] - 1}]")
+    if np.unique(keep).size != keep.size:
+        raise ValueError(f"retained = {keep.tolist()}: indices must be distinct")
+    other = np.setdiff1d(np.arange(K.shape[0]), keep)
+    return K[np.ix_(keep, keep)] - K[np.ix_(keep, other)] @ np.linalg.solve(K[np.ix_(other, other)],
+                                                                             K[np.ix_(other, keep)])  # Eq. (7)
+
+
+def kbar_from_shapes(phi: np.ndarray, omega_rad_s: np.ndarray) -> np.ndarray:
+    """Reduced stiffness from mass-normalized mode shapes at a DOF set, Eq. (13).
+
+        Kbar = (phi Omega^-1 phi^T)^-1
+
+    for the DOF whose mode-shape rows are ``phi`` (any set: the actuator DOF
+    ``NormalModes.phi_inputs``, or the sensor DOF ``phi_sensors``). With all modes of
+    a structure this is the Guyan stiffness of Eq. (7) at that DOF set
+    (``guyan_stiffness``); with fewer modes it converges to it as modes are added
+    (the model-order study of the seed's Fig. 3). No rigid-body modes (Eq. 15 is
+    ``constraint_coordinates``), no conditioning check: for a diagnostic over many
+    orders, not for building the MOMS model (use ``build_moms``).
+
+    Parameters
+    ----------
+    phi : (m, N) array
+        Mass-normalized mode shapes at the m DOF, 1/sqrt(kg); rank m (N >= m).
+    omega_rad_s : (N,) array
+        Natural frequencies, rad/s, > 0.
+
+    Returns
+    -------
+    (m, m) array
+        Kbar, N/m.
+    """
+    phi = np.asarray(phi)
+    omega = np.asarray(omega_rad_s)
+    if phi.ndim != 2 or omega.shape != (phi.shape[1],):
+        raise ValueError(f"phi {phi.shape} and omega_rad_s {omega.shape} must be (m, N) and (N,)")
+    return np.linalg.inv((phi / omega**2) @ phi.T)  # Eq. (13) for any DOF set with rows phi
+
+
 def build_moms(modes: NormalModes, *, rigid_omega_rad_s: float = RIGID_OMEGA_RAD_S) -> MomsModel:
     """MOMS model from identified normal modes (seed Eqs. 13-20; Eq. 15 if rigid modes).
 

@@ -45,7 +45,18 @@ class Ranking:
     order: np.ndarray
 
     def top(self, k: int) -> np.ndarray:
-        """Indices of the ``k`` candidates with the largest measure, in rank order."""
+        """Indices of the ``k`` candidates with the largest measure, in rank order.
+
+        Parameters
+        ----------
+        k : int
+            Number of candidates, in [0, n].
+
+        Returns
+        -------
+        (k,) int array
+            ``order[:k]``.
+        """
         if not 0 <= k <= self.order.size:
             raise ValueError(f"k = {k}: must be in [0, {self.order.size}]")
         return self.order[:k]
@@ -56,8 +67,15 @@ def rank_by(name: str, measure: np.ndarray) -> Ranking:
 
     Parameters
     ----------
-    name : label of the measure.
-    measure : (n,) finite, >= 0.
+    name : str
+        Label of the measure, e.g. ``"effective interface mass (Eq. 23)"``.
+    measure : (n,) array
+        The measure of each candidate, finite and >= 0 (units depend on the measure).
+
+    Returns
+    -------
+    Ranking
+        ``normalized`` is all zeros if every measure is 0.
     """
     measure = np.asarray(measure, dtype=float)
     if measure.ndim != 1:

@@ -9,8 +9,9 @@ ROM builders (all continuous, velocity outputs of every sensor, D = 0):
 * ``balanced_rom``: square-root balanced truncation of the full identified
   normal-mode model (python-control ``balred``, SLICOT AB09AD).
 
-Static completeness (Eq. 29) and Tables 1-2 are built from these; the table
-*text* (Markdown, CSV) is produced by pure functions, no file I/O.
+``build_rom`` dispatches on the configuration's method names (``ROM_METHODS``).
+Static completeness (Eq. 29) and the rows of Tables 1-2 are built from these; the
+table *text* (Markdown, CSV) is in ``harness.report.tables``.
 
 References
 ----------
@@ -20,10 +21,9 @@ component analysis in linear systems", IEEE TAC 26(1), 1981 (balanced truncation
 
 from __future__ import annotations
 
-import csv
-import io
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+from types import MappingProxyType
 from typing import ClassVar, Sequence
 
 import control
@@ -31,7 +31,7 @@ import numpy as np
 
 from moms.mass_stiffness import MomsModel, build_moms
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
-from moms.types import NormalModes, StateSpace
+from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 #: Method labels, as in the seed's Table 2.
 METHOD_FULL = "Full order"
@@ -39,14 +39,16 @@ METHOD_MOMS = "MOMS"
 METHOD_MT_MSV = "MT-MSV"
 METHOD_BR = "Balanced Reduction"
 METHOD_MT_MSM = "MT-MSM"
-#: ROM orders of the seed's Table 2 (large and small ROM), first-order states.
-TABLE2_ORDERS = (24, 12)
-#: Largest ROM order of the seed's Table 1, first-order states (15 second-order DOF).
-TABLE1_N_C = 30
-#: Decimals printed in the Markdown tables (the seed prints 4).
-TABLE_DIGITS = 4
-#: Text for "not applicable" cells (Table 1: MOMS rows of the physical DOF).
-NOT_APPLICABLE = "N/A"
+#: ROM method names of the configuration (``harness.config.ControlConfig.methods``);
+#: ``build_rom`` also accepts ``"full"`` (the full identified model).
+ROM_METHODS = ("MOMS", "MT-MSV", "MT-MSM", "BR")
+#: Name of the full identified normal-mode model in ``build_rom``.
+FULL_MODEL = "full"
+#: Result labels (``ReducedModel.method``, Table 2) of each ``build_rom`` name.
+METHOD_LABELS = MappingProxyType({"MOMS": METHOD_MOMS, "MT-MSV": METHOD_MT_MSV, "MT-MSM": METHOD_MT_MSM,
+                                  "BR": METHOD_BR, FULL_MODEL: METHOD_FULL})
+#: Row order of the ROM methods in the seed's Table 2.
+TABLE2_METHODS = ("MOMS", "MT-MSV", "BR", "MT-MSM")
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,40 +101,6 @@ def _check_order(n_c: int, n_max: int, what: str, *, n_min: int = 2) -> None:
         raise ValueError(f"n_c = {n_c!r}: must be an even integer in [{n_min}, {n_max}] for {what}")
 
 
-def second_order_state_space(*, M: np.ndarray, D: np.ndarray, K: np.ndarray, B: np.ndarray,
-                             C_vel: np.ndarray) -> StateSpace:
-    """State space of M q'' + D q' + K q = B u with velocity outputs y = C_vel q'.
-
-        x = [q; q'],  A = [[0, I], [-M^-1 K, -M^-1 D]],  B = [0; M^-1 B],  C = [0, C_vel]
-
-    Parameters
-    ----------
-    M, D, K : (n, n) mass (kg), damping (N s/m) and stiffness (N/m).
-    B : (n, n_u) force influence; C_vel : (n_y, n) velocity output matrix.
-
-    Returns
-    -------
-    StateSpace with 2n states, D = 0.
-    """
-    n = M.shape[0]
-    for name, a in (("D", D), ("K", K)):
-        if a.shape != (n, n):
-            raise ValueError(f"{name} has shape {a.shape}; must be ({n}, {n}) like M")
-    if B.shape[0] != n or C_vel.shape[1] != n:
-        raise ValueError(f"B {B.shape} and C_vel {C_vel.shape} must be ({n}, n_u) and (n_y, {n})")
-    minv = np.linalg.solve(M, np.hstack([K, D, B]))
-    a = np.block([[np.zeros((n, n)), np.eye(n)], [-minv[:, :n], -minv[:, n:2 * n]]])
-    b = np.vstack([np.zeros((n, B.shape[1])), minv[:, 2 * n:]])
-    c = np.hstack([np.zeros((C_vel.shape[0], n)), C_vel])
-    return StateSpace(a=a, b=b, c=c, d=np.zeros((C_vel.shape[0], B.shape[1])))
-
-
-def truth_state_space(M: np.ndarray, K: np.ndarray, D: np.ndarray, B: np.ndarray,
-                      C_vel: np.ndarray) -> StateSpace:
-    """Full-order truth model from physical (M, K, D, B, C_vel); see ``second_order_state_space``."""
-    return second_order_state_space(M=M, D=D, K=K, B=B, C_vel=C_vel)
-
-
 def normal_mode_state_space(modes: NormalModes, *, mode_indices: Sequence[int] | np.ndarray | None = None
                             ) -> StateSpace:
     """State space of (a subset of) the normal-mode model.
@@ -162,7 +130,18 @@ def normal_mode_state_space(modes: NormalModes, *, mode_indices: Sequence[int] |
 
 
 def full_order_model(modes: NormalModes) -> ReducedModel:
-    """The full identified normal-mode model (all N modes, 2N states)."""
+    """The full identified normal-mode model (all N modes, 2N states): the reference of Table 2.
+
+    Parameters
+    ----------
+    modes : NormalModes
+        Identified normal modes (N modes).
+
+    Returns
+    -------
+    ReducedModel
+        Method ``METHOD_FULL``, n_c = 2N; ``retained`` = arange(N), ``measure`` all 1.
+    """
     n = modes.n_modes
     ranking = rank_by("all identified modes", np.ones(n))
     return ReducedModel(method=METHOD_FULL, n_c=2 * n, system=normal_mode_state_space(modes),
@@ -197,8 +176,8 @@ def moms_rom(moms: MomsModel, n_c: int, *, n_z: int = 0) -> ReducedModel:
     res = np.sort(ranking.top(n_r))
     idx = np.concatenate([np.arange(m), m + res])
     sel = np.ix_(idx, idx)
-    sys = second_order_state_space(M=moms.Mhat[sel], D=moms.Dhat[sel], K=moms.Khat[sel],
-                                   B=moms.B_hat[idx], C_vel=moms.C_s[:, idx])
+    sys = SecondOrderModel(M=moms.Mhat[sel], D=moms.Dhat[sel], K=moms.Khat[sel],
+                           B=moms.B_hat[idx], C_vel=moms.C_s[:, idx]).state_space()
     return ReducedModel(method=METHOD_MOMS, n_c=int(n_c), system=sys, retained=res,
                         measure=ranking.normalized[res], ranking=ranking)
 
@@ -226,11 +205,22 @@ def modal_truncation(modes: NormalModes, n_c: int, *, ranking: Ranking, method: 
 
 
 def mt_msv_rom(modes: NormalModes, n_c: int, *, msv: np.ndarray) -> ReducedModel:
-    """Modal truncation with modes ranked by modal singular value (MT-MSV).
+    """Modal truncation with modes ranked by modal singular value (MT-MSV, Sec. V.B).
 
     Parameters
     ----------
-    msv : (N,) modal singular values of the identified modes (from the ERA).
+    modes : NormalModes
+        Identified normal modes (N modes).
+    n_c : int
+        ROM order N_C, even, in [2, 2N].
+    msv : (N,) array
+        Modal singular values of the identified modes (from the ERA, Juang 1994
+        eq. 5.50), any positive scale.
+
+    Returns
+    -------
+    ReducedModel
+        Method ``METHOD_MT_MSV``; ``retained`` are mode indices, ascending.
     """
     msv = np.asarray(msv, dtype=float)
     if msv.shape != (modes.n_modes,):
@@ -239,7 +229,22 @@ def mt_msv_rom(modes: NormalModes, n_c: int, *, msv: np.ndarray) -> ReducedModel
 
 
 def mt_msm_rom(modes: NormalModes, n_c: int, *, equation: int = 28) -> ReducedModel:
-    """Modal truncation with modes ranked by mode shape magnitude, Eq. (28) (default) or (27)."""
+    """Modal truncation with modes ranked by mode shape magnitude (MT-MSM, Eqs. 26-28).
+
+    Parameters
+    ----------
+    modes : NormalModes
+        Identified normal modes (N modes); omega > 0 for Eq. (28).
+    n_c : int
+        ROM order N_C, even, in [2, 2N].
+    equation : int
+        27 (|phi_u|^2) or 28 (|phi_u|^2 / omega^2, the default).
+
+    Returns
+    -------
+    ReducedModel
+        Method ``METHOD_MT_MSM``; ``retained`` are mode indices, ascending.
+    """
     ranking = mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=equation)
     return modal_truncation(modes, n_c, ranking=ranking, method=METHOD_MT_MSM)
 
@@ -292,19 +297,57 @@ def balanced_rom(modes: NormalModes, n_c: int) -> ReducedModel:
                         measure=ranking.normalized[kept], ranking=ranking)
 
 
-def build_roms(modes: NormalModes, n_c: int, *, msv: np.ndarray, moms: MomsModel | None = None,
-               msm_equation: int = 28) -> tuple[ReducedModel, ...]:
-    """The four ROMs of the seed at order N_C: MOMS, MT-MSV, balanced, MT-MSM (Table 2 order).
+def build_rom(method: str, n_c: int, *, modes: NormalModes, msv: np.ndarray, moms: MomsModel,
+              msm_equation: int) -> ReducedModel:
+    """The ROM of one configured method at order N_C.
+
+    ========== ==========================================================
+    ``method`` ROM
+    ========== ==========================================================
+    "MOMS"     ``moms_rom(moms, n_c)`` (Eqs. 21-24)
+    "MT-MSV"   ``mt_msv_rom(modes, n_c, msv=msv)``
+    "MT-MSM"   ``mt_msm_rom(modes, n_c, equation=msm_equation)`` (Eq. 27 or 28)
+    "BR"       ``balanced_rom(modes, n_c)``
+    "full"     ``full_order_model(modes)``: all N modes, 2N states; ``n_c`` is ignored
+    ========== ==========================================================
 
     Parameters
     ----------
-    modes : identified ``NormalModes``; msv : (N,) modal singular values.
-    moms : ``MomsModel`` of ``modes`` (built here if ``None``).
-    msm_equation : 27 or 28 for MT-MSM.
+    method : str
+        One of ``ROM_METHODS`` or ``"full"``.
+    n_c : int
+        ROM order N_C (first-order states), even; see each builder for its range.
+        Ignored for ``"full"``.
+    modes : NormalModes
+        Identified normal modes (N modes).
+    msv : (N,) array
+        Modal singular values of ``modes`` (from the ERA), used by ``"MT-MSV"``.
+    moms : MomsModel
+        MOMS model of ``modes`` (``build_moms(modes)``), used by ``"MOMS"``.
+    msm_equation : int
+        27 or 28, the mode-shape-magnitude measure of ``"MT-MSM"``.
+
+    Returns
+    -------
+    ReducedModel
+        ``method`` is the label ``METHOD_LABELS[method]``.
+
+    Raises
+    ------
+    ValueError
+        If ``method`` is not a valid name, or from the builder (order out of range).
     """
-    moms = build_moms(modes) if moms is None else moms
-    return (moms_rom(moms, n_c), mt_msv_rom(modes, n_c, msv=msv), balanced_rom(modes, n_c),
-            mt_msm_rom(modes, n_c, equation=msm_equation))
+    if method == "MOMS":
+        return moms_rom(moms, n_c)
+    if method == "MT-MSV":
+        return mt_msv_rom(modes, n_c, msv=msv)
+    if method == "MT-MSM":
+        return mt_msm_rom(modes, n_c, equation=msm_equation)
+    if method == "BR":
+        return balanced_rom(modes, n_c)
+    if method == FULL_MODEL:
+        return full_order_model(modes)
+    raise ValueError(f"method = {method!r}: must be one of {ROM_METHODS + (FULL_MODEL,)}")
 
 
 def static_receptance(sys: StateSpace) -> np.ndarray:
@@ -393,7 +436,7 @@ class Table2Row:
     )
 
 
-def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: int = TABLE1_N_C,
+def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: int,
                 msm_equation: int = 28) -> tuple[Table1Row, ...]:
     """Table 1: ordered normalized measures for MOMS, MT-MSV and MT-MSM up to N_C.
 
@@ -403,10 +446,22 @@ def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: in
 
     Parameters
     ----------
-    moms : ``MomsModel`` of ``modes``; modes : ``NormalModes``.
-    msv : (N,) modal singular values.
-    n_c : largest ROM order, even, in [2 n_u, 2 N].
-    msm_equation : 27 or 28.
+    moms : MomsModel
+        MOMS model of ``modes`` (``build_moms(modes)``), n_u retained DOF.
+    modes : NormalModes
+        Identified normal modes (N modes).
+    msv : (N,) array
+        Modal singular values of the modes.
+    n_c : int
+        Largest ROM order N_C (first-order states), even, in [2 n_u, 2 N]; the table has
+        N_C / 2 rows (the seed's Table 1: N_C = 30).
+    msm_equation : int
+        27 or 28, the MT-MSM measure.
+
+    Returns
+    -------
+    tuple of Table1Row
+        N_C / 2 rows, ROM DOF 1 .. N_C / 2.
     """
     m = moms.n_retained
     _check_order(n_c, 2 * modes.n_modes, "Table 1", n_min=2 * m)
@@ -429,25 +484,40 @@ def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: in
     return tuple(rows)
 
 
-def table2_rows(modes: NormalModes, truth: StateSpace, *, msv: np.ndarray, moms: MomsModel | None = None,
-                orders: Sequence[int] = TABLE2_ORDERS, msm_equation: int = 28) -> tuple[Table2Row, ...]:
-    """Table 2: static completeness error of the full identified model and of each ROM.
+def table2_rows(modes: NormalModes, truth: StateSpace, *, msv: np.ndarray, orders: Sequence[int],
+                moms: MomsModel | None = None, msm_equation: int = 28) -> tuple[Table2Row, ...]:
+    """Table 2: static completeness error (Eq. 29) of the full identified model and of each ROM.
 
-    Rows: full order (2N), then for each method (MOMS, MT-MSV, balanced, MT-MSM) one
-    row per order in ``orders``, as in the seed.
+    Rows: full order (2N), then for each method of ``TABLE2_METHODS`` (MOMS, MT-MSV,
+    balanced, MT-MSM, the seed's order) one row per order in ``orders``.
 
     Parameters
     ----------
-    modes : identified ``NormalModes``; truth : full-order truth ``StateSpace``.
-    msv : (N,) modal singular values; moms : ``MomsModel`` (built if ``None``).
-    orders : ROM orders N_C.
-    msm_equation : 27 or 28.
+    modes : NormalModes
+        Identified normal modes (N modes).
+    truth : StateSpace
+        Continuous full-order truth with velocity outputs (e.g.
+        ``SecondOrderModel(...).state_space()``), the same inputs and outputs as ``modes``.
+    msv : (N,) array
+        Modal singular values of the modes.
+    orders : sequence of int
+        ROM orders N_C (first-order states), each even (the seed's Table 2: 24, 12).
+    moms : MomsModel or None
+        MOMS model of ``modes``; built here with ``build_moms(modes)`` if ``None``.
+    msm_equation : int
+        27 or 28, the MT-MSM measure.
+
+    Returns
+    -------
+    tuple of Table2Row
+        1 + 4 len(orders) rows, percentages of Eq. (29).
     """
     moms = build_moms(modes) if moms is None else moms
     full = full_order_model(modes)
     by_method: dict[str, list[Table2Row]] = {}
     for n_c in orders:
-        for rom in build_roms(modes, n_c, msv=msv, moms=moms, msm_equation=msm_equation):
+        for method in TABLE2_METHODS:
+            rom = build_rom(method, n_c, modes=modes, msv=msv, moms=moms, msm_equation=msm_equation)
             e = static_completeness(rom.system, truth)
             by_method.setdefault(rom.method, []).append(
                 Table2Row(rom.method, rom.n_c, e.percent_norm_difference, e.percent_error_norm))
@@ -456,44 +526,3 @@ def table2_rows(modes: NormalModes, truth: StateSpace, *, msv: np.ndarray, moms:
     for method_rows in by_method.values():
         rows.extend(method_rows)
     return tuple(rows)
-
-
-def _cell_text(value: object, digits: int) -> str:
-    if value is None:
-        return NOT_APPLICABLE
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def table_to_markdown(rows: Sequence[Table1Row] | Sequence[Table2Row], *, digits: int = TABLE_DIGITS) -> str:
-    """Markdown text of table rows (``Table1Row`` or ``Table2Row``); ``None`` prints as N/A.
-
-    Parameters
-    ----------
-    rows : non-empty sequence of rows of one type.
-    digits : decimals for floats, >= 0.
-    """
-    if not rows:
-        raise ValueError("rows is empty: nothing to format")
-    if not isinstance(digits, int) or digits < 0:
-        raise ValueError(f"digits = {digits!r}: must be an integer >= 0")
-    cols = type(rows[0]).COLUMNS
-    lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for row in rows:
-        lines.append("| " + " | ".join(_cell_text(getattr(row, f), digits) for f, _ in cols) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def table_to_csv(rows: Sequence[Table1Row] | Sequence[Table2Row]) -> str:
-    """CSV text of table rows: header = field names, floats at full precision, ``None`` empty."""
-    if not rows:
-        raise ValueError("rows is empty: nothing to format")
-    names = [f.name for f in fields(rows[0])]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    for row in rows:
-        w.writerow(["" if (v := getattr(row, n)) is None else (repr(v) if isinstance(v, float) else v)
-                    for n in names])
-    return buf.getvalue()

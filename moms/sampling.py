@@ -42,7 +42,21 @@ def discretize_zoh(ss: StateSpace, dt_s: float) -> StateSpace:
 
 
 def markov_parameters(ss: StateSpace, n_t: int) -> np.ndarray:
-    """Markov parameters of a discrete model: (n_t, n_y, n_u), Y_0 = D, Y_k = C A^(k-1) B."""
+    """Markov parameters of a discrete model: Y_0 = D, Y_k = C A^(k-1) B (k >= 1).
+
+    Parameters
+    ----------
+    ss : StateSpace
+        Discrete model (``dt_s`` set), e.g. from ``discretize_zoh``.
+    n_t : int
+        Number of samples, >= 1.
+
+    Returns
+    -------
+    (n_t, n_y, n_u) array
+        ``markov[k]`` is the output at t_k = k dt after a unit-sample pulse on each
+        input (time first, see ``moms.types``); units of the outputs per input unit.
+    """
     if ss.dt_s is None:
         raise ValueError("markov_parameters needs a discrete model (dt_s set); use discretize_zoh first")
     out = np.empty((n_t, ss.n_outputs, ss.n_inputs))

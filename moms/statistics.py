@@ -41,11 +41,33 @@ class TraceEstimatorVariance:
     correlation_samples: float
 
     def standard_error(self, n_samples: int) -> float:
-        """Standard error of S_N for N = ``n_samples`` consecutive samples."""
+        """Standard error of S_N for N consecutive samples (asymptotic in N).
+
+        Parameters
+        ----------
+        n_samples : int
+            N, number of consecutive samples averaged, >= 1.
+
+        Returns
+        -------
+        float
+            sqrt(variance_per_sample / N), units of ``mean``.
+        """
         return float(np.sqrt(self.variance_per_sample / n_samples))
 
     def samples_for(self, rel_se: float) -> int:
-        """Samples needed for a relative standard error ``rel_se`` of the mean."""
+        """Samples needed for a relative standard error of the mean.
+
+        Parameters
+        ----------
+        rel_se : float
+            Target standard error relative to ``mean``, > 0.
+
+        Returns
+        -------
+        int
+            Smallest N with standard_error(N) <= rel_se * mean.
+        """
         if not rel_se > 0:
             raise ValueError(f"rel_se = {rel_se!r}: must be > 0")
         return int(np.ceil(self.variance_per_sample / (rel_se * self.mean) ** 2))
@@ -57,9 +79,21 @@ def trace_estimator_variance(phi: np.ndarray, gamma: np.ndarray, h: np.ndarray, 
 
     Parameters
     ----------
-    phi : (n, n) Schur-stable transition matrix.
-    gamma : (n, n_e) noise input; e : (n_e, n_e) noise covariance per sample.
-    h : (n_s, n) and j : (n_s, n_e): output s_k = h x_k + j e_k.
+    phi : (n, n) array
+        Schur-stable transition matrix Phi.
+    gamma : (n, n_e) array
+        Noise input matrix Gamma.
+    h : (n_s, n) array
+        Output matrix H of s_k = H x_k + J e_k.
+    j : (n_s, n_e) array
+        Noise feedthrough J of s_k.
+    e : (n_e, n_e) array
+        Covariance E of the white noise e_k, per sample.
+
+    Returns
+    -------
+    TraceEstimatorVariance
+        Mean tr R_0 (units of |s_k|^2) and the asymptotic variance of S_N (units of |s_k|^4).
     """
     if not np.max(np.abs(np.linalg.eigvals(phi))) < 1:
         raise ValueError("phi is not Schur stable: the process has no stationary covariance")

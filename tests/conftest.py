@@ -12,8 +12,17 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes  # noqa: E402
+from moms.lqg import LqgWeights, feedback_sets  # noqa: E402
 
 ZETA = 1e-3
+#: The paper's LQG weights (Eqs. 33, 35): Q = 0.25 I per (m/s)^2, R = 0.01 I per N^2,
+#: W = 1 N^2 s, V = 0.01 (m/s)^2 s (the defaults of ``harness.config.ControlConfig``).
+PAPER_WEIGHTS = LqgWeights(q_weight=0.25, r_weight=0.01, w_intensity=1.0, v_intensity=0.01)
+#: The paper's rho range (the config's default sweep has 41 log-spaced points in it).
+PAPER_RHO_MIN = 1e-4
+PAPER_RHO_MAX = 1e4
+#: Feedback sets of the default truss: collocated sensors in output rows 0-2 of 6.
+TRUSS_FEEDBACK = feedback_sets((0, 1, 2), 6)
 
 
 @pytest.fixture(scope="session")

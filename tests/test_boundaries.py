@@ -8,10 +8,12 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FORBIDDEN = ("mujoco", "mcap", "mcap_protobuf", "rerun")
+FORBIDDEN = ("mujoco", "mcap", "mcap_protobuf", "rerun", "harness")
+#: Public functions not re-exported by ``moms/__init__.py``: their names are their modules'.
+NOT_REEXPORTED = {"moms.era.era", "moms.cbsi.cbsi"}
 
 
-def test_moms_never_imports_mujoco_mcap_or_rerun_statically():
+def test_moms_never_imports_mujoco_mcap_rerun_or_harness_statically():
     for path in sorted((ROOT / "moms").glob("*.py")):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
@@ -57,3 +59,28 @@ def test_every_public_moms_function_and_class_has_a_docstring():
             if (inspect.isfunction(obj) or inspect.isclass(obj)) and not (obj.__doc__ or "").strip():
                 missing.append(f"moms.{path.stem}.{name}")
     assert not missing, f"no docstring: {missing}"
+
+
+def test_moms_all_names_the_public_api():
+    """``moms.__all__``: the submodules and every public class and function defined in them."""
+    import importlib
+    import inspect
+
+    import moms
+
+    assert len(set(moms.__all__)) == len(moms.__all__)
+    assert all(hasattr(moms, n) for n in moms.__all__)
+    want = set()
+    for path in sorted((ROOT / "moms").glob("*.py")):
+        if path.stem == "__init__":
+            continue
+        mod = importlib.import_module(f"moms.{path.stem}")
+        want.add(path.stem)
+        assert getattr(moms, path.stem) is mod  # ``moms.era`` etc. stay the modules
+        for name, obj in vars(mod).items():
+            if (not name.startswith("_") and getattr(obj, "__module__", None) == mod.__name__
+                    and (inspect.isfunction(obj) or inspect.isclass(obj))
+                    and f"{mod.__name__}.{name}" not in NOT_REEXPORTED):
+                want.add(name)
+                assert getattr(moms, name) is obj, name
+    assert set(moms.__all__) == want

@@ -37,10 +37,12 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from harness.cancel import Cancelled, signals_cancel
 from harness.sim import closed_loop
 from moms import lqg, mass_stiffness, reduction, statistics
 from moms.sampling import discretize_zoh
-from conftest import exact_modes
+from moms.types import SecondOrderModel
+from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
 pytestmark = pytest.mark.mujoco
 
@@ -67,7 +69,8 @@ def controller_of(design: lqg.SampledLqgDesign) -> closed_loop.DiscreteControlle
 
 
 def noise_source(n_z: int, seed: int, scale: float = 1.0) -> closed_loop.NoiseSource:
-    return closed_loop.NoiseSource(W=scale**2 * lqg.W_INTENSITY * np.eye(3), V=scale**2 * lqg.V_INTENSITY * np.eye(n_z),
+    return closed_loop.NoiseSource(W=scale**2 * PAPER_WEIGHTS.w_intensity * np.eye(3),
+                                   V=scale**2 * PAPER_WEIGHTS.v_intensity * np.eye(n_z),
                                    dt_s=PERIOD_S, rng=np.random.default_rng(seed))
 
 
@@ -105,7 +108,7 @@ def rel_max(x, ref):
 
 @pytest.fixture(scope="module")
 def models(truth):
-    truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
+    truth_ss = SecondOrderModel(M=truth.M, D=truth.D, K=truth.K, B=truth.B_force, C_vel=truth.C_vel).state_space()
     modes = exact_modes(truth)
     return {"truth_ss": truth_ss, "truth_modal": lqg.to_modal_coordinates(truth_ss), "modes": modes,
             "moms": mass_stiffness.build_moms(modes), "zoh": discretize_zoh(truth_ss, PERIOD_S)}
@@ -114,8 +117,9 @@ def models(truth):
 @pytest.fixture(scope="module")
 def wiring_design(models):
     """MOMS N_C = 12, collocated, rho = 0.1 (the stage's default rho): D_k != 0, so u_k depends on z_k."""
-    design = lqg.design_sampled_lqg(reduction.moms_rom(models["moms"], 12).system, feedback="collocated", rho=0.1,
-                                    period_s=PERIOD_S)
+    design = lqg.design_sampled_lqg(reduction.moms_rom(models["moms"], 12).system,
+                                    feedback=TRUSS_FEEDBACK["collocated"], rho=0.1, period_s=PERIOD_S,
+                                    weights=PAPER_WEIGHTS)
     assert design.ok
     return design
 
@@ -206,8 +210,8 @@ def test_recorded_noise_equals_source_draws(wiring_run):
     blocking (here split at the 250-tick burn-in). Rounding only (rtol 1e-14)."""
     n = WIRING_BURN_IN + WIRING_TICKS
     e = np.random.default_rng(WIRING_SEED).standard_normal((n, 6))
-    sw = AMPLITUDE_SCALE * np.sqrt(lqg.W_INTENSITY / PERIOD_S)
-    sv = AMPLITUDE_SCALE * np.sqrt(lqg.V_INTENSITY / PERIOD_S)
+    sw = AMPLITUDE_SCALE * np.sqrt(PAPER_WEIGHTS.w_intensity / PERIOD_S)
+    sv = AMPLITUDE_SCALE * np.sqrt(PAPER_WEIGHTS.v_intensity / PERIOD_S)
     np.testing.assert_allclose(wiring_run["w"], sw * e[:, :3], rtol=1e-14)
     np.testing.assert_allclose(wiring_run["v"], sv * e[:, 3:], rtol=1e-14)
 
@@ -261,59 +265,59 @@ def test_mujoco_loop_matches_zoh_linear_loop(plant, truth, wiring_run, linear_re
     assert rel_rms(rk4["y"], zoh["y"]) > 1e-6
 
 
-def test_interrupt_hands_over_partial_block(plant, wiring_design, wiring_run):
-    """Ctrl-C (here SIGALRM raising KeyboardInterrupt) mid-block: the samples simulated so
-    far reach on_block, equal to the uninterrupted run's prefix (deterministic: same seed,
-    same code path; rtol 1e-12), then KeyboardInterrupt propagates and the damping
-    callback is removed. Retried if the alarm happens to fall between blocks."""
+def test_keyboard_interrupt_mid_block_hands_over_only_whole_blocks(plant, wiring_design, wiring_run):
+    """A KeyboardInterrupt from outside ``signals_cancel`` (here SIGALRM raising it, ~0.35 s into the 3 s
+    run) lands mid-block: it propagates, the block in progress is dropped, and every block handed over
+    before is whole and equal to the uninterrupted run's (deterministic: same seed, same code path;
+    rtol 1e-12). The damping callback is removed."""
 
     def alarm(signum, frame):
         raise KeyboardInterrupt("test alarm")
 
     ref_lengths = [len(b.t_s) for b in wiring_run["blocks"]]
+    blocks = []
     old = signal.signal(signal.SIGALRM, alarm)
     try:
-        for attempt in range(3):
-            blocks = []
-            signal.setitimer(signal.ITIMER_REAL, 0.35 + 0.1 * attempt)
-            with pytest.raises(KeyboardInterrupt):
-                closed_loop.simulate(plant, controller_of(wiring_design),
-                                     noise_source(3, WIRING_SEED, AMPLITUDE_SCALE), n_ticks=WIRING_TICKS,
-                                     burn_in_ticks=WIRING_BURN_IN, on_block=blocks.append)
-            signal.setitimer(signal.ITIMER_REAL, 0)
-            assert mujoco.get_mjcb_passive() is None
-            if blocks and len(blocks[-1].t_s) < ref_lengths[len(blocks) - 1]:
-                break
-        else:
-            pytest.fail("the alarm never fell inside a block in 3 attempts")
+        signal.setitimer(signal.ITIMER_REAL, 0.35)
+        with pytest.raises(KeyboardInterrupt, match="test alarm"):
+            closed_loop.simulate(plant, controller_of(wiring_design),
+                                 noise_source(3, WIRING_SEED, AMPLITUDE_SCALE), n_ticks=WIRING_TICKS,
+                                 burn_in_ticks=WIRING_BURN_IN, on_block=blocks.append)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
+    assert mujoco.get_mjcb_passive() is None
+    assert 0 < len(blocks) < len(ref_lengths)
+    assert [len(b.t_s) for b in blocks] == ref_lengths[:len(blocks)]
     m = sum(len(b.t_s) for b in blocks)
-    assert 0 < m < WIRING_BURN_IN + WIRING_TICKS
     for key in ("t_s", "u", "w", "v", "y", "xhat", "q"):
         np.testing.assert_allclose(concat(blocks, key), wiring_run[key][:m], rtol=1e-12, atol=0, err_msg=key)
 
 
-def test_interrupt_inside_on_block_is_held_until_the_block_is_handed_over(plant, wiring_design):
-    """A real SIGINT arriving while on_block runs (sent by on_block itself, on the 3rd block,
-    between its two "writes") is held back until on_block returns: the block reaches both
-    writes (a recorder would not be left with the block on some topics only), then
-    KeyboardInterrupt propagates and no further block is simulated."""
+def test_real_sigint_inside_on_block_stops_the_loop_after_that_block(plant, wiring_design):
+    """A real SIGINT arriving while on_block runs (sent by on_block itself, on the 3rd block, between its
+    two "writes"), inside ``signals_cancel``: nothing is raised there, so the block reaches both writes (a
+    recorder is never left with the block on some topics only); the loop then raises Cancelled before the
+    4th block; the handler is restored when the block is left."""
     first, second = [], []
 
     def on_block(b):
         first.append(len(b.t_s))
         if len(first) == 3:
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.01)  # an unheld handler would raise here (next bytecode, main thread)
+            time.sleep(0.01)  # a raising handler would raise here (next bytecode, main thread)
         second.append(len(b.t_s))
 
-    with pytest.raises(KeyboardInterrupt):
-        closed_loop.simulate(plant, controller_of(wiring_design), noise_source(3, 1, AMPLITUDE_SCALE), n_ticks=1000,
-                             on_block=on_block)
+    # known handler: pytest may have been started with SIGINT ignored, which signals_cancel respects
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(Cancelled, match="SIGINT"), signals_cancel() as token:
+            closed_loop.simulate(plant, controller_of(wiring_design), noise_source(3, 1, AMPLITUDE_SCALE),
+                                 n_ticks=1000, on_block=on_block, cancel=token)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert first == second == [100, 100, 100]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
     assert mujoco.get_mjcb_passive() is None
 
 
@@ -338,7 +342,7 @@ def loop_predictions(models, design):
     loop = lqg.assemble_sampled_loop(models["truth_modal"], design)
     samp = lqg.evaluate_sampled_loop(models["truth_modal"], design)
     n_z = len(design.continuous.feedback_rows)
-    e = np.diag(np.r_[np.full(3, lqg.W_INTENSITY), np.full(n_z, lqg.V_INTENSITY)]) / PERIOD_S
+    e = np.diag(np.r_[np.full(3, PAPER_WEIGHTS.w_intensity), np.full(n_z, PAPER_WEIGHTS.v_intensity)]) / PERIOD_S
     pred = {"sigma_y": statistics.trace_estimator_variance(loop.a, loop.b, loop.c[:6], loop.d[:6], e),
             "sigma_u": statistics.trace_estimator_variance(loop.a, loop.b, loop.c[6:], loop.d[6:], e)}
     x_inf = scipy.linalg.solve_discrete_lyapunov(loop.a, loop.b @ e @ loop.b.T)
@@ -388,8 +392,8 @@ def test_mujoco_loop_statistics_match_sampled_lyapunov(plant, models):
     sigma_y, ~1 for sigma_u, which is dominated by the white D_k v_k). Predicted
     rel. SE ~8 % on sigma_y; the ~1 % geometric nonlinearity is far below it.
     """
-    design = lqg.design_sampled_lqg(reduction.moms_rom(models["moms"], 12).system, feedback="hybrid", rho=1e-3,
-                                    period_s=PERIOD_S)
+    design = lqg.design_sampled_lqg(reduction.moms_rom(models["moms"], 12).system, feedback=TRUSS_FEEDBACK["hybrid"],
+                                    rho=1e-3, period_s=PERIOD_S, weights=PAPER_WEIGHTS)
     assert design.ok
     burn, n = 1000, 8000
     blocks = []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tomllib
 
+import numpy as np
 import pytest
 
 from harness.config import ConfigError, config_from_dict, load_config, parse_case, rng_for, to_toml
@@ -63,7 +64,36 @@ def test_free_free_runs_plant_and_impulse():
 
 
 def test_parse_case():
-    assert parse_case("BR:24:hybrid", rom_sizes=None) == ("BR", 24, "hybrid")
+    c = parse_case("BR:24:hybrid")
+    assert (c.method, c.n_c, c.feedback, c.name) == ("BR", 24, "hybrid", "BR_nc24_hybrid")
+
+
+@pytest.mark.parametrize("bad", ["BR:24", "XX:24:hybrid", "BR:x:hybrid", "BR:23:hybrid", "BR:24:other"])
+def test_parse_case_refuses(bad):
+    with pytest.raises(ConfigError, match="closed-loop case"):
+        parse_case(bad)
+
+
+def test_empty_feedback_set_refused_before_work():
+    """No extra sensors: the noncollocated set is empty; asking for it is one ConfigError naming the key."""
+    with pytest.raises(ConfigError, match="control.feedback_sets: 'noncollocated' is empty"):
+        config_from_dict({"truss": {"extra_sensors": []}}, stages=("plant", "impulse", "identify", "control"))
+    with pytest.raises(ConfigError, match="closed_loop.cases: 'MOMS:12:noncollocated'"):
+        config_from_dict({"truss": {"extra_sensors": []}, "control": {"feedback_sets": ["collocated"]},
+                          "closed_loop": {"cases": ["MOMS:12:noncollocated"]}})
+    # collocated only: accepted
+    cfg = config_from_dict({"truss": {"extra_sensors": []}, "control": {"feedback_sets": ["collocated"]},
+                            "closed_loop": {"cases": ["MOMS:12:collocated"]}})
+    assert cfg.control.feedback_sets == ("collocated",)
+
+
+def test_weights_and_rho_grid_have_one_source():
+    ctl = load_config(None).control
+    w = ctl.weights
+    assert (w.q_weight, w.r_weight, w.w_intensity, w.v_intensity) == (0.25, 0.01, 1.0, 0.01)  # the paper's (Eqs. 33, 35)
+    np.testing.assert_allclose(ctl.rhos, np.logspace(-4, 4, 41), rtol=1e-15)
+    with pytest.raises(ConfigError, match="control.v_intensity"):
+        config_from_dict({"control": {"v_intensity": 0.0}})
 
 
 def test_rng_streams_are_independent_and_reproducible():

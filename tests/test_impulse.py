@@ -7,7 +7,6 @@ import pytest
 
 from harness.sim.impulse import add_noise, simulate_impulses
 from moms.sampling import discretize_zoh, markov_parameters
-from moms.types import StateSpace
 
 #: Per-channel rms error of MuJoCo (RK4, h = 1e-4 s, damping evaluated at every stage) vs the
 #: exact ZOH Markov parameters, as a fraction of the channel rms. RK4's phase error per unit
@@ -25,8 +24,7 @@ def clean(plant):
 
 @pytest.mark.mujoco
 def test_mujoco_impulse_matches_exact_zoh(clean, truth):
-    ss = StateSpace(truth.a, truth.b, truth.c, np.zeros((6, 3)))
-    exact = markov_parameters(discretize_zoh(ss, 1 / SAMPLE_RATE_HZ), clean.shape[0])
+    exact = markov_parameters(discretize_zoh(truth.second_order.state_space(), 1 / SAMPLE_RATE_HZ), clean.shape[0])
     np.testing.assert_array_equal(clean[0], 0.0)  # Y_0 = D = 0: velocity does not jump under a force
     err = np.sqrt(np.mean((clean - exact) ** 2, axis=0)) / np.sqrt(np.mean(exact**2, axis=0))
     assert err.max() < ZOH_RTOL, f"max per-channel rms error {err.max():.2e}"

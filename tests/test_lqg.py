@@ -20,6 +20,7 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import PAPER_RHO_MAX, PAPER_RHO_MIN, PAPER_WEIGHTS, TRUSS_FEEDBACK
 from harness.sim.truss import build_truss, modal_damping_matrix, normal_modes
 from moms import lqg
 from moms.types import StateSpace
@@ -32,7 +33,8 @@ TRUSS_ZETA = 1e-3  # the paper's 0.1 % modal damping
 CHAIN_K = 100.0
 CHAIN_ZETA = 0.05
 CHAIN_INPUTS = (0, 2)
-CHAIN_FEEDBACK = (0, 2)
+CHAIN_FEEDBACK = lqg.FeedbackSet("chain collocated", (0, 2))
+W = PAPER_WEIGHTS
 
 
 def _chain(n_dof: int = 3):
@@ -115,7 +117,7 @@ def _gramian_by_quadrature(a: np.ndarray, q: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- design
 
 
-_CARE_CASES = ([("mt24", fb, rho) for fb in lqg.FEEDBACK_SETS for rho in (1e-3, 1.0, 1e3)]
+_CARE_CASES = ([("mt24", fb, rho) for fb in lqg.FEEDBACK_NAMES for rho in (1e-3, 1.0, 1e3)]
                + [("full_physical", "collocated", 1e-3), ("full_physical", "noncollocated", 1.0),
                   ("full_physical", "hybrid", 1e3)])
 
@@ -124,18 +126,19 @@ _CARE_CASES = ([("mt24", fb, rho) for fb in lqg.FEEDBACK_SETS for rho in (1e-3, 
 def test_care_residuals_and_gain_formulas(truss_models, which, feedback, rho):
     truth, _, rom_of = truss_models
     rom = rom_of(12) if which == "mt24" else truth
-    des = lqg.design_lqg(rom, feedback=feedback, rho=rho)
+    des = lqg.design_lqg(rom, feedback=TRUSS_FEEDBACK[feedback], rho=rho, weights=W)
     assert des.ok, des.failure
-    rows = list(lqg.FEEDBACK_SETS[feedback])
+    assert des.feedback == feedback and des.weights == W
+    rows = list(TRUSS_FEEDBACK[feedback].rows)
     a, b, c = rom.a, rom.b, rom.c
     m = c[rows]
-    r_eff = rho**2 * lqg.R_WEIGHT * np.eye(3)
-    v = lqg.V_INTENSITY * np.eye(len(rows))
+    r_eff = rho**2 * W.r_weight * np.eye(3)
+    v = W.v_intensity * np.eye(len(rows))
     s, p = des.regulator_riccati, des.estimator_riccati
     # Backward-stable CARE solvers leave residuals ~ eps * cond; observed <= 1e-9 (physical
     # coordinates carry the cond(T) ~ 3e6 of the modal transform), so 1e-7 has margin.
-    assert _care_res(a, b, lqg.Q_WEIGHT * c.T @ c, r_eff, s) < 1e-7  # Eqs. 32-33
-    assert _care_res(a.T, m.T, b @ b.T * lqg.W_INTENSITY, v, p) < 1e-7  # Eqs. 34-35
+    assert _care_res(a, b, W.q_weight * c.T @ c, r_eff, s) < 1e-7  # Eqs. 32-33
+    assert _care_res(a.T, m.T, b @ b.T * W.w_intensity, v, p) < 1e-7  # Eqs. 34-35
     assert des.regulator_residual < 1e-7 and des.estimator_residual < 1e-7
     # G = -R^-1 B^T S (paper's u = G x), K = P M^T V^-1; same rounding budget.
     assert _rel(des.G, -np.linalg.solve(r_eff, b.T @ s)) < 1e-6
@@ -151,47 +154,100 @@ def test_unstabilizable_rom_is_recorded_not_raised(chain):
     a = scipy.linalg.block_diag(good.a, [[1.0]])
     bad = StateSpace(a=a, b=np.vstack([good.b, np.zeros((1, 2))]), c=np.hstack([good.c, np.ones((3, 1))]),
                      d=good.d)
-    des = lqg.design_lqg(bad, feedback=CHAIN_FEEDBACK, rho=1.0)
+    des = lqg.design_lqg(bad, feedback=CHAIN_FEEDBACK, rho=1.0, weights=W)
     assert not des.ok and des.failure
     assert np.all(np.isnan(des.G)) and des.regulator_residual == np.inf
     cov = lqg.evaluate_closed_loop(truth, des)
     assert cov.status == lqg.DESIGN_FAILED and not cov.stable
     assert cov.sigma_y == np.inf and cov.sigma_u == np.inf
-    rows = lqg.sweep_rho(bad, truth, method="broken", feedback=CHAIN_FEEDBACK, rhos=[1e-2, 1.0, 1e2])
+    rows = lqg.sweep_rho(bad, truth, method="broken", feedback=CHAIN_FEEDBACK, rhos=[1e-2, 1.0, 1e2], weights=W)
     assert [r.status for r in rows] == [lqg.DESIGN_FAILED] * 3
     assert all(r.sigma_y == np.inf and r.sigma_u == np.inf for r in rows)
-    sd = lqg.design_sampled_lqg(bad, feedback=CHAIN_FEEDBACK, rho=1.0, period_s=0.01)
+    sd = lqg.design_sampled_lqg(bad, feedback=CHAIN_FEEDBACK, rho=1.0, period_s=0.01, weights=W)
     assert not sd.ok
     assert lqg.evaluate_sampled_loop(truth, sd).status == lqg.DESIGN_FAILED
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(feedback="collocated", rho=0.0), "rho"),
-    (dict(feedback="collocated", rho=np.inf), "rho"),
-    (dict(feedback="sideways", rho=1.0), "feedback"),
-    (dict(feedback=(0, 3), rho=1.0), "rows"),
-    (dict(feedback=(), rho=1.0), "rows"),
-    (dict(feedback=(0, 0), rho=1.0), "rows"),
-    (dict(feedback=(0,), rho=1.0, v_intensity=-1.0), "v_intensity"),
+    (dict(feedback=CHAIN_FEEDBACK, rho=0.0), "rho"),
+    (dict(feedback=CHAIN_FEEDBACK, rho=np.inf), "rho"),
+    (dict(feedback=lqg.FeedbackSet("too far", (0, 3)), rho=1.0), "rows"),
+    (dict(feedback=lqg.FeedbackSet("empty", ()), rho=1.0), "no rows"),
 ])
 def test_bad_knobs_raise_value_error(chain, kwargs, match):
     _, rom_of = chain
     with pytest.raises(ValueError, match=match):
-        lqg.design_lqg(rom_of(2), **kwargs)
+        lqg.design_lqg(rom_of(2), weights=W, **kwargs)
+    with pytest.raises(ValueError, match=match):
+        lqg.design_sampled_lqg(rom_of(2), weights=W, period_s=0.01, **kwargs)
+
+
+def test_feedback_must_be_a_feedback_set(chain):
+    _, rom_of = chain
+    for bad in ("collocated", (0, 2)):
+        with pytest.raises(TypeError, match="FeedbackSet"):
+            lqg.design_lqg(rom_of(2), feedback=bad, rho=1.0, weights=W)
+
+
+@pytest.mark.parametrize("field", ["q_weight", "r_weight", "w_intensity", "v_intensity"])
+@pytest.mark.parametrize("value", [0.0, -1.0, np.inf, np.nan])
+def test_weights_must_be_finite_and_positive(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(W, **{field: value})
+
+
+@pytest.mark.parametrize("rows, match", [((0, 0), "distinct"), ((-1,), "row -1"), ((0.5,), "row 0.5")])
+def test_bad_feedback_set_raises_value_error(rows, match):
+    with pytest.raises(ValueError, match=match):
+        lqg.FeedbackSet("bad", rows)
+
+
+def test_feedback_sets_of_the_default_truss():
+    sets = lqg.feedback_sets((0, 1, 2), 6)
+    assert tuple(sets) == lqg.FEEDBACK_NAMES
+    assert {k: v.rows for k, v in sets.items()} == {
+        "collocated": (0, 1, 2), "noncollocated": (3, 4, 5), "hybrid": (0, 1, 2, 3, 4, 5)}
+    assert all(sets[k].name == k for k in sets)
+    # no noncollocated sensor: an empty set is returned, and refused by the designs
+    only = lqg.feedback_sets([2, 0, 1], 3)
+    assert only["noncollocated"].rows == () and only["hybrid"].rows == (2, 0, 1)
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_feedback_sets_partition_the_outputs(data):
+    n_y = data.draw(st.integers(1, 12), label="n_y")
+    coll = data.draw(st.lists(st.integers(0, n_y - 1), unique=True, max_size=n_y), label="collocated")
+    sets = lqg.feedback_sets(coll, n_y)
+    c, nc, h = (sets[k].rows for k in lqg.FEEDBACK_NAMES)
+    assert c == tuple(coll)  # actuator order kept
+    assert list(nc) == sorted(nc) and not set(c) & set(nc)  # ascending, disjoint
+    assert sorted(c + nc) == list(range(n_y))  # together: every output exactly once
+    assert h == c + nc
+
+
+@pytest.mark.parametrize("collocated, n_y, match", [
+    ((0, 6), 6, "collocated row 6"), ((-1,), 6, "collocated row -1"), ((1, 1), 6, "listed twice"),
+    ((0.0,), 6, "collocated row 0.0"), ((0,), 0, "n_y = 0"), ((0,), 2.0, "n_y = 2.0"),
+])
+def test_feedback_sets_validate_the_layout(collocated, n_y, match):
+    with pytest.raises(ValueError, match=match):
+        lqg.feedback_sets(collocated, n_y)
 
 
 def test_bad_models_raise_value_error(chain):
     truth, rom_of = chain
     rom = rom_of(2)
+    fb = lqg.FeedbackSet("first", (0,))
     with pytest.raises(ValueError, match="d has"):
-        lqg.design_lqg(dataclasses.replace(rom, d=np.ones((3, 2))), feedback=(0,), rho=1.0)
+        lqg.design_lqg(dataclasses.replace(rom, d=np.ones((3, 2))), feedback=fb, rho=1.0, weights=W)
     with pytest.raises(ValueError, match="dt_s"):
-        lqg.design_lqg(dataclasses.replace(rom, dt_s=0.01), feedback=(0,), rho=1.0)
+        lqg.design_lqg(dataclasses.replace(rom, dt_s=0.01), feedback=fb, rho=1.0, weights=W)
     with pytest.raises(ValueError, match="period_s"):
-        lqg.design_sampled_lqg(rom, feedback=(0,), rho=1.0, period_s=0.0)
+        lqg.design_sampled_lqg(rom, feedback=fb, rho=1.0, period_s=0.0, weights=W)
     wide = StateSpace(a=rom.a, b=np.hstack([rom.b, rom.b]), c=rom.c, d=np.zeros((3, 4)))
     with pytest.raises(ValueError, match="inputs"):
-        lqg.evaluate_closed_loop(truth, lqg.design_lqg(wide, feedback=(0,), rho=1.0))
+        lqg.evaluate_closed_loop(truth, lqg.design_lqg(wide, feedback=fb, rho=1.0, weights=W))
 
 
 # --------------------------------------------------------------------------- Eqs. 36-40
@@ -199,16 +255,17 @@ def test_bad_models_raise_value_error(chain):
 
 def test_closed_loop_covariance_matches_quadrature(chain):
     truth, rom_of = chain
-    des = lqg.design_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=1.0)  # 4-state ROM vs 6-state truth
+    des = lqg.design_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=1.0, weights=W)  # 4-state ROM vs 6-state truth
     cov = lqg.evaluate_closed_loop(truth, des)
     assert cov.stable
     loop = lqg.assemble_closed_loop(truth, des)
     # Eq. 37 assembled independently here.
-    g, k, m = des.G, des.K_est, truth.c[list(CHAIN_FEEDBACK)]
-    a_c = np.block([[truth.a, truth.b @ g], [k @ m, des.rom.a + des.rom.b @ g - k @ des.rom.c[list(CHAIN_FEEDBACK)]]])
+    rows = list(CHAIN_FEEDBACK.rows)
+    g, k, m = des.G, des.K_est, truth.c[rows]
+    a_c = np.block([[truth.a, truth.b @ g], [k @ m, des.rom.a + des.rom.b @ g - k @ des.rom.c[rows]]])
     np.testing.assert_array_equal(loop.a, a_c)
     b_c = scipy.linalg.block_diag(truth.b, k)
-    w_c = scipy.linalg.block_diag(lqg.W_INTENSITY * np.eye(2), lqg.V_INTENSITY * np.eye(2))
+    w_c = scipy.linalg.block_diag(W.w_intensity * np.eye(2), W.v_intensity * np.eye(2))
     x = _gramian_by_quadrature(a_c, b_c @ w_c @ b_c.T)
     y = truth.c @ x[:6, :6] @ truth.c.T  # Eq. 39
     u = g @ x[6:, 6:] @ g.T
@@ -228,13 +285,13 @@ def test_closed_loop_covariance_matches_quadrature(chain):
 def test_full_order_design_obeys_separation_principle(truss_models, feedback, rho):
     """ROM = truth (72 states): cov(x) = P + cov(x_hat), (A + B G) X_hat + X_hat (A + B G)^T + K V K^T = 0."""
     _, truth_modal, _ = truss_models
-    des = lqg.design_lqg(truth_modal, feedback=feedback, rho=rho)
+    des = lqg.design_lqg(truth_modal, feedback=TRUSS_FEEDBACK[feedback], rho=rho, weights=W)
     cov = lqg.evaluate_closed_loop(truth_modal, des)
-    rows = list(lqg.FEEDBACK_SETS[feedback])
+    rows = list(TRUSS_FEEDBACK[feedback].rows)
     a, b, c = truth_modal.a, truth_modal.b, truth_modal.c
-    v = lqg.V_INTENSITY * np.eye(len(rows))
-    p = scipy.linalg.solve_continuous_are(a.T, c[rows].T, b @ b.T, v)  # scipy, not slycot
-    k = p @ c[rows].T / lqg.V_INTENSITY
+    v = W.v_intensity * np.eye(len(rows))
+    p = scipy.linalg.solve_continuous_are(a.T, c[rows].T, W.w_intensity * b @ b.T, v)  # scipy, not slycot
+    k = p @ c[rows].T / W.v_intensity
     x_hat = scipy.linalg.solve_continuous_lyapunov(a + b @ des.G, -k @ v @ k.T)
     # Two solvers (slycot vs scipy) on an equation with cond ~ 1/(2 zeta omega_1) ~ 3e1..1e4:
     # agreement to 1e-7 relative is the solvers' accuracy; a wrong block of Eq. 37 is O(1).
@@ -244,7 +301,7 @@ def test_full_order_design_obeys_separation_principle(truss_models, feedback, rh
 
 def test_destabilizing_gain_is_detected(chain):
     truth, rom_of = chain
-    des = lqg.design_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=0.1)
+    des = lqg.design_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=0.1, weights=W)
     flipped = dataclasses.replace(des, G=-des.G)  # positive feedback
     expected = np.linalg.eigvals(lqg.assemble_closed_loop(truth, flipped).a).real.max()
     assert expected > 0  # the construction really is unstable
@@ -253,7 +310,7 @@ def test_destabilizing_gain_is_detected(chain):
     assert cov.max_real_pole == pytest.approx(expected, rel=1e-9)
     assert cov.sigma_y == np.inf and cov.sigma_u == np.inf
     assert not np.any(np.isnan(cov.Y)) and not np.any(np.isnan(cov.U))
-    sd = lqg.design_sampled_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=0.1, period_s=0.01)
+    sd = lqg.design_sampled_lqg(rom_of(2), feedback=CHAIN_FEEDBACK, rho=0.1, period_s=0.01, weights=W)
     k = sd.controller
     bad = dataclasses.replace(sd, controller=dataclasses.replace(k, c=-k.c, d=-k.d))
     radius = np.abs(np.linalg.eigvals(lqg.assemble_sampled_loop(truth, bad).a)).max()
@@ -281,8 +338,8 @@ def test_covariances_are_invariant_to_rom_and_truth_coordinates(chain, seed, rho
     rom2 = StateSpace(a=np.linalg.solve(t_r, rom.a @ t_r), b=np.linalg.solve(t_r, rom.b), c=rom.c @ t_r, d=rom.d)
     truth2 = StateSpace(a=np.linalg.solve(t_t, truth.a @ t_t), b=np.linalg.solve(t_t, truth.b), c=truth.c @ t_t,
                         d=truth.d)
-    ref = lqg.evaluate_closed_loop(truth, lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho))
-    new = lqg.evaluate_closed_loop(truth2, lqg.design_lqg(rom2, feedback=CHAIN_FEEDBACK, rho=rho))
+    ref = lqg.evaluate_closed_loop(truth, lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho, weights=W))
+    new = lqg.evaluate_closed_loop(truth2, lqg.design_lqg(rom2, feedback=CHAIN_FEEDBACK, rho=rho, weights=W))
     # cond(T) <= 10 amplifies the ~1e-14 solver error to <= 1e-12; 1e-9 is generous.
     np.testing.assert_allclose(new.Y, ref.Y, rtol=1e-9, atol=1e-9 * np.abs(ref.Y).max())
     np.testing.assert_allclose(new.U, ref.U, rtol=1e-9, atol=1e-9 * np.abs(ref.U).max())
@@ -294,10 +351,11 @@ def test_covariances_are_invariant_to_rom_and_truth_coordinates(chain, seed, rho
 def test_full_order_sweep_is_pareto_monotone_and_saturates_on_default_range(truss_models):
     """Full-order LQG minimizes Q sigma_y + rho^2 R sigma_u over *all* controllers, so for
     rho_1 < rho_2 optimality of each design gives sigma_y(rho_1) <= sigma_y(rho_2) and
-    sigma_u(rho_1) >= sigma_u(rho_2). The default grid must reach both saturations."""
+    sigma_u(rho_1) >= sigma_u(rho_2). The paper's (default) rho range must reach both saturations."""
     truth, truth_modal, _ = truss_models
-    rhos = np.array([lqg.RHO_MIN / 10, lqg.RHO_MIN, 1.0, 1e2, lqg.RHO_MAX, lqg.RHO_MAX * 10])
-    rows = lqg.sweep_rho(truth_modal, truth, method="full", feedback="collocated", rhos=rhos)
+    rhos = np.array([PAPER_RHO_MIN / 10, PAPER_RHO_MIN, 1.0, 1e2, PAPER_RHO_MAX, PAPER_RHO_MAX * 10])
+    rows = lqg.sweep_rho(truth_modal, truth, method="full", feedback=TRUSS_FEEDBACK["collocated"], rhos=rhos,
+                         weights=W)
     assert all(r.stable and r.method == "full" and r.n_c == 72 and r.feedback == "collocated" for r in rows)
     assert [r.rho for r in rows] == list(rhos)
     sy = np.array([r.sigma_y for r in rows])
@@ -308,7 +366,7 @@ def test_full_order_sweep_is_pareto_monotone_and_saturates_on_default_range(trus
     # Open-loop sigma_y = tr C X C^T with A X + X A^T + B W B^T = 0 (G -> 0 as rho -> inf).
     x_ol = scipy.linalg.solve_continuous_lyapunov(truth_modal.a, -truth_modal.b @ truth_modal.b.T)
     sy_open = np.trace(truth_modal.c @ x_ol @ truth_modal.c.T)
-    # Saturation, as claimed at RHO_MIN / RHO_MAX: within 0.1 % of the asymptotes.
+    # Saturation, as claimed (lqg module docstring) at the paper's rho range: within 0.1 % of the asymptotes.
     assert abs(sy[-2] / sy_open - 1) < 1e-3
     assert abs(sy[1] / sy[0] - 1) < 1e-3  # one more decade down changes sigma_y by < 0.1 %
     assert sy[-1] <= sy_open * (1 + 1e-8)
@@ -317,18 +375,17 @@ def test_full_order_sweep_is_pareto_monotone_and_saturates_on_default_range(trus
 def test_sweep_rows_equal_direct_design_and_evaluation(chain):
     truth, rom_of = chain
     rom = rom_of(2)
-    rows = lqg.sweep_rho(rom, truth, method="MT", feedback=CHAIN_FEEDBACK, rhos=[0.1, 10.0])
+    rows = lqg.sweep_rho(rom, truth, method="MT", feedback=CHAIN_FEEDBACK, rhos=[0.1, 10.0], weights=W)
     for row, rho in zip(rows, [0.1, 10.0]):
-        des = lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho)
+        des = lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho, weights=W)
         cov = lqg.evaluate_closed_loop(truth, des)
-        assert (row.method, row.n_c, row.feedback, row.rho) == ("MT", 4, "rows(0, 2)", rho)
+        assert (row.method, row.n_c, row.feedback, row.rho) == ("MT", 4, CHAIN_FEEDBACK.name, rho)
         # the sweep evaluates in modal truth coordinates: same Y, U to solver accuracy
         assert row.sigma_y == pytest.approx(cov.sigma_y, rel=1e-9)
         assert row.sigma_u == pytest.approx(cov.sigma_u, rel=1e-9)
         assert row.max_real_pole == pytest.approx(cov.max_real_pole, rel=1e-9)
-    assert lqg.default_rho_grid().shape == (lqg.N_RHO,)
-    with pytest.raises(ValueError, match="rho_min"):
-        lqg.default_rho_grid(rho_min=10.0, rho_max=1.0)
+    with pytest.raises(ValueError, match="rhos"):
+        lqg.sweep_rho(rom, truth, method="MT", feedback=CHAIN_FEEDBACK, rhos=[], weights=W)
 
 
 # --------------------------------------------------------------------------- sampled data
@@ -357,7 +414,7 @@ def test_sampled_design_solves_the_discrete_riccati_equations(truss_models, rho)
     """Gains re-derived with scipy's DARE (independent of slycot) on the ZOH MT-24 ROM at 1 ms."""
     _, _, rom_of = truss_models
     rom, period = rom_of(12), 1e-3
-    sd = lqg.design_sampled_lqg(rom, feedback="collocated", rho=rho, period_s=period)
+    sd = lqg.design_sampled_lqg(rom, feedback=TRUSS_FEEDBACK["collocated"], rho=rho, period_s=period, weights=W)
     assert sd.ok, sd.failure
     assert sd.regulator_residual < 1e-8 and sd.estimator_residual < 1e-8
     a_d, b_d = sd.rom_d.a, sd.rom_d.b
@@ -366,8 +423,8 @@ def test_sampled_design_solves_the_discrete_riccati_equations(truss_models, rho)
     s = scipy.linalg.solve_discrete_are(a_d, b_d, q_d, r_d, s=n_d)
     g_ref = -np.linalg.solve(r_d + b_d.T @ s @ b_d, b_d.T @ s @ a_d + n_d.T)
     m = rom.c[[0, 1, 2]]
-    v_d = lqg.V_INTENSITY / period * np.eye(3)
-    p = scipy.linalg.solve_discrete_are(a_d.T, m.T, b_d @ b_d.T * lqg.W_INTENSITY / period, v_d)
+    v_d = W.v_intensity / period * np.eye(3)
+    p = scipy.linalg.solve_discrete_are(a_d.T, m.T, b_d @ b_d.T * W.w_intensity / period, v_d)
     mf_ref = p @ m.T @ np.linalg.inv(m @ p @ m.T + v_d)
     # Different DARE algorithms agree to ~1e-9 here (cond of the DARE ~ 1/(1-|lambda|) ~ 1e4).
     assert _rel(sd.G_d, g_ref) < 1e-6
@@ -384,11 +441,11 @@ def test_sampled_loop_converges_to_continuous_loop(chain):
     """As T_c -> 0: G_d -> G, M_f / T_c -> K, and the tick covariances -> Eq. 38's."""
     truth, rom_of = chain
     rom = rom_of(2)
-    cont = lqg.evaluate_closed_loop(truth, lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=1.0))
+    cont = lqg.evaluate_closed_loop(truth, lqg.design_lqg(rom, feedback=CHAIN_FEEDBACK, rho=1.0, weights=W))
     periods = [1e-2, 1e-3, 1e-4]  # omega_max T = 0.18 .. 1.8e-3
     gap_y, gap_u, gap_g, gap_k = [], [], [], []
     for period in periods:
-        sd = lqg.design_sampled_lqg(rom, feedback=CHAIN_FEEDBACK, rho=1.0, period_s=period)
+        sd = lqg.design_sampled_lqg(rom, feedback=CHAIN_FEEDBACK, rho=1.0, period_s=period, weights=W)
         cov = lqg.evaluate_sampled_loop(truth, sd)
         gap_y.append(abs(cov.sigma_y / cont.sigma_y - 1))
         gap_u.append(abs(cov.sigma_u / cont.sigma_u - 1))
@@ -412,7 +469,7 @@ def test_sampled_covariance_matches_seeded_simulation(chain):
     """
     truth, rom_of = chain
     rom, period, rho = rom_of(2), 0.1, 1.0
-    sd = lqg.design_sampled_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho, period_s=period)
+    sd = lqg.design_sampled_lqg(rom, feedback=CHAIN_FEEDBACK, rho=rho, period_s=period, weights=W)
     cov = lqg.evaluate_sampled_loop(truth, sd)
     cont = lqg.evaluate_closed_loop(truth, sd.continuous)
     assert cov.stable
@@ -422,12 +479,12 @@ def test_sampled_covariance_matches_seeded_simulation(chain):
     blk[:n, :n], blk[:n, n:] = truth.a, truth.b
     e = scipy.linalg.expm(blk * period)
     a_t, b_t = e[:n, :n], e[:n, n:]
-    rows = list(CHAIN_FEEDBACK)
+    rows = list(CHAIN_FEEDBACK.rows)
     m, m_r = truth.c[rows], rom.c[rows]
     a_d, b_d, g_d, m_f = sd.rom_d.a, sd.rom_d.b, sd.G_d, sd.filter_gain
     n_rep, n_burn, n_keep = 200, int(30 / (-cov.max_real_pole * period)), 4000
     rng = np.random.default_rng(20240611)
-    sw, sv = np.sqrt(lqg.W_INTENSITY / period), np.sqrt(lqg.V_INTENSITY / period)
+    sw, sv = np.sqrt(W.w_intensity / period), np.sqrt(W.v_intensity / period)
     x = np.zeros((n, n_rep))
     xi = np.zeros((rom.n_states, n_rep))  # x_hat_{k|k-1}
     acc_y = np.zeros(n_rep)

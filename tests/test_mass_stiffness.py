@@ -20,7 +20,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
-from moms.mass_stiffness import build_moms, constraint_coordinates
+from moms.mass_stiffness import build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
 from moms.types import NormalModes
 
 ZETA = 1e-3
@@ -304,3 +304,63 @@ def test_invalid_inputs_raise():
         build_moms(NormalModes(omega_rad_s=np.array([0.0, 0.0]), phi_inputs=np.ones((1, 2)), **ok))
     with pytest.raises(ValueError, match="omega_rad_s"):
         build_moms(NormalModes(omega_rad_s=np.array([-1.0, 2.0]), phi_inputs=np.ones((1, 2)), **ok))
+
+
+# --------------------------------------------------------------------------- Eq. (7) and Eq. (13) diagnostics
+
+
+def static_condensation(K, ret):
+    """Stiffness at ``ret`` by its definition: solve K x = f with f nonzero only at ``ret``.
+
+    Column j of the flexibility at ``ret`` is x[ret] for f = e_j at ret[j] (no partitioned
+    formula, no Schur complement); the reduced stiffness is its inverse.
+    """
+    ret = list(ret)
+    f = np.zeros((K.shape[0], len(ret)))
+    f[ret, np.arange(len(ret))] = 1.0
+    return np.linalg.inv(np.linalg.solve(K, f)[ret])
+
+
+def test_guyan_stiffness_is_static_condensation(cantilever):
+    t, ret, modes, mm, cb, D = cantilever
+    kbar = guyan_stiffness(t.K, ret)
+    # cond(K) ~ 1e4 on the truss: two solves agree to ~1e-12 relative.
+    assert rel(kbar, static_condensation(t.K, ret)) < RTOL_TRUSS
+    assert rel(kbar, cb["Kbar"]) < RTOL_TRUSS  # Phi_c^T K Phi_c of Eq. (6)
+    # Order follows ``retained``.
+    perm = [ret[2], ret[0], ret[1]]
+    np.testing.assert_allclose(guyan_stiffness(t.K, perm), kbar[np.ix_([2, 0, 1], [2, 0, 1])], rtol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 10), data=st.data())
+def test_guyan_stiffness_random_spd(seed, n, data):
+    rng = np.random.default_rng(seed)
+    K = _random_spd(rng, n, 100.0)
+    m = data.draw(st.integers(1, n), label="m")
+    ret = rng.choice(n, size=m, replace=False).tolist()
+    assert rel(guyan_stiffness(K, ret), static_condensation(K, ret)) < RTOL_RANDOM
+
+
+def test_kbar_from_all_shapes_is_guyan_stiffness():
+    """Eq. (13) with every mode of the hand-assembled truss = Eq. (7) of its K, at any DOF set."""
+    t = build_truss(TrussSpec())
+    omega, phi = normal_modes(t.M, t.K)
+    for dofs in (t.actuator_dof, t.sensor_dof, np.arange(t.n_dof)):
+        kbar = kbar_from_shapes(phi[dofs], omega)
+        ref = guyan_stiffness(t.K, dofs) if dofs.size < t.n_dof else t.K
+        assert rel(kbar, ref) < RTOL_TRUSS, dofs
+    # Fewer modes: their flexibility is missing, so Kbar is stiffer than the truth.
+    partial = kbar_from_shapes(phi[t.actuator_dof, :12], omega[:12])
+    assert rel(partial, guyan_stiffness(t.K, t.actuator_dof)) > 1e-4
+
+
+def test_guyan_and_kbar_validate_inputs():
+    K = np.diag([1.0, 2.0, 3.0])
+    for bad, match in (([], "non-empty"), ([0, 3], r"\[0, 2\]"), ([1, 1], "distinct"), ([0.5], "integer")):
+        with pytest.raises(ValueError, match=match):
+            guyan_stiffness(K, bad)
+    with pytest.raises(ValueError, match="square"):
+        guyan_stiffness(np.ones((2, 3)), [0])
+    with pytest.raises(ValueError, match="omega_rad_s"):
+        kbar_from_shapes(np.ones((2, 3)), np.ones(2))

@@ -24,6 +24,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
+from harness.cancel import Cancelled, CancelToken, signals_cancel
 from harness.io.record import (
     FORMAT_METADATA,
     TOPIC_FRAMES_Q,
@@ -39,7 +40,6 @@ from harness.io.record import (
     RecordingExistsError,
     TrussGeometry,
     read_recording,
-    sigterm_as_keyboard_interrupt,
 )
 from harness.sim.truss import build_truss
 
@@ -350,13 +350,14 @@ def test_flipped_byte_is_detected(run, tmp_path, where):
 
 CHILD = textwrap.dedent("""
     import sys, numpy as np
-    from harness.io.record import McapRecorder, TrussGeometry, TOPIC_Y, sigterm_as_keyboard_interrupt
+    from harness.cancel import Cancelled, signals_cancel
+    from harness.io.record import McapRecorder, TrussGeometry, TOPIC_Y
     from harness.sim.truss import build_truss
     truss = build_truss()
     path, n_block = sys.argv[1], int(sys.argv[2])
     rng = np.random.default_rng(99)
     try:
-        with sigterm_as_keyboard_interrupt(), McapRecorder(path, geometry=TrussGeometry.from_truss(truss)) as rec:
+        with signals_cancel() as token, McapRecorder(path, geometry=TrussGeometry.from_truss(truss)) as rec:
             k = 0
             while True:
                 t = (k * n_block + np.arange(n_block)) * 1e-3
@@ -365,73 +366,79 @@ CHILD = textwrap.dedent("""
                 rec.add_truss_frames(t, q)
                 k += 1
                 print(k, flush=True)
-    except KeyboardInterrupt:
+                token.check()  # between blocks, as the simulation loops do
+    except Cancelled:
         sys.exit(3)
 """)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_interrupted_run_leaves_a_finished_file(tmp_path, signum):
-    """A real child process is interrupted mid-run; its file is finished and holds every block it reported."""
+def test_cancelled_run_leaves_a_finished_file_of_whole_blocks(tmp_path, signum):
+    """A real child process recording inside ``signals_cancel`` gets a signal mid-run (most likely inside a
+    write: the blocks are big). The write is not cut: the child finishes the block, stops at its next check,
+    and its file is finished, holding exactly the blocks it reported, each with all its frames."""
     path = tmp_path / "interrupted.mcap"
     n_block = 2000  # big blocks: most of the time is spent inside writes
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(n_block)], stdout=subprocess.PIPE,
-                            text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+                            stderr=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            # a background shell's job inherits SIGINT ignored, which signals_cancel respects
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     reported = 0
     deadline = time.monotonic() + 30
     while reported < 5 and time.monotonic() < deadline:
         reported = int(proc.stdout.readline())
     proc.send_signal(signum)
-    out, _ = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=30)
     reported = max([reported] + [int(s) for s in out.split()])
-    assert proc.returncode == 3  # the with block was left by KeyboardInterrupt
+    assert proc.returncode == 3, err  # the with block was left by Cancelled
+    assert err.splitlines() == [f"harness: {signal.Signals(signum).name}: cancelling after the current block "
+                                "(signal again to abort)"]
     r = read_recording(path)
     y = r.signals[TOPIC_Y]
-    assert reported <= y.n_blocks <= reported + 1
+    assert y.n_blocks == reported  # every reported block, and none cut short
     assert np.array_equal(y.t_s, np.arange(y.n_blocks * n_block) * 1e-3)
     rng = np.random.default_rng(99)  # the child's data, regenerated
     q = np.concatenate([1e-4 * rng.standard_normal((n_block, 36)) for _ in range(y.n_blocks)])
     assert np.array_equal(y.values, q[:, :6])
-    frames = expected_frames(y.t_s, 30.0)  # the last block's frames may be cut off by the interrupt
-    n_f = r.frames.t_s.size
-    assert frames.size - expected_frames(y.t_s[:n_block], 30.0).size <= n_f <= frames.size
-    assert np.array_equal(r.frames.q, q[frames[:n_f]])
+    frames = expected_frames(y.t_s, 30.0)  # all frames of every block
+    assert np.array_equal(r.frames.t_s, y.t_s[frames])
+    assert np.array_equal(r.frames.q, q[frames])
 
 
-def test_sigterm_helper_restores_the_previous_handler():
-    def mine(signum, frame):
-        raise AssertionError("not expected")
-
-    old = signal.signal(signal.SIGTERM, mine)
-    try:
-        with pytest.raises(KeyboardInterrupt, match="SIGTERM"), sigterm_as_keyboard_interrupt():
-            assert signal.getsignal(signal.SIGTERM) is not mine
-            signal.raise_signal(signal.SIGTERM)
-        assert signal.getsignal(signal.SIGTERM) is mine
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def test_recorder_restores_signal_handlers(tmp_path, geometry):
+def test_recorder_installs_no_signal_handlers(tmp_path, geometry):
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with McapRecorder(tmp_path / "h.mcap", geometry=geometry):
-        assert signal.getsignal(signal.SIGINT) is not before[0]
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
-    with pytest.raises(KeyboardInterrupt), McapRecorder(tmp_path / "i.mcap", geometry=geometry):
-        signal.raise_signal(signal.SIGINT)  # outside a write: delivered at once
-    assert read_recording(tmp_path / "i.mcap").message_count == 1  # the geometry
 
 
-def test_signal_during_a_write_is_delivered_after_it(tmp_path, geometry):
-    """SIGINT raised while an attachment is being written: the write completes, then KeyboardInterrupt."""
+def test_cancelled_with_block_finishes_the_file(tmp_path, geometry):
+    token = CancelToken()
+    token.cancel(signal.SIGTERM)
+    with pytest.raises(Cancelled), McapRecorder(tmp_path / "c.mcap", geometry=geometry):
+        token.check()
+    assert read_recording(tmp_path / "c.mcap").message_count == 1  # the geometry
+
+
+def test_sigterm_during_a_write_inside_signals_cancel_only_sets_the_token(tmp_path, geometry, truss):
+    """A real SIGTERM sent while an attachment is being written: nothing is raised, the write completes, the
+    recorder keeps working, and the loop's next check ends the with block with a finished, valid file."""
 
     class InterruptingBytes(bytearray):
         def __bytes__(self):  # called by the recorder inside the write
-            signal.raise_signal(signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)  # the handler has run by now; an exception from it would surface here
             return b"complete"
 
     path = tmp_path / "during.mcap"
-    with pytest.raises(KeyboardInterrupt), McapRecorder(path, geometry=geometry) as rec:
+    t = np.arange(10) * DT_S
+    with pytest.raises(Cancelled, match="SIGTERM"), signals_cancel() as token, \
+            McapRecorder(path, geometry=geometry) as rec:
         rec.add_attachment("a.bin", InterruptingBytes(b"x"), "application/octet-stream")
-        raise AssertionError("the interrupt must end the with block")
-    assert read_recording(path).attachments == {"a.bin": b"complete"}
+        assert token.requested
+        rec.add_signal_block(TOPIC_Y, t, np.ones((10, 6)), names=truss.sensor_names, units="m/s")
+        token.check()
+        raise AssertionError("check() must end the with block")
+    r = read_recording(path)
+    assert r.attachments == {"a.bin": b"complete"}
+    assert np.array_equal(r.signals[TOPIC_Y].values, np.ones((10, 6)))

@@ -13,9 +13,6 @@ Oracles:
 
 from __future__ import annotations
 
-import csv
-import io
-
 import numpy as np
 import pytest
 import scipy.linalg
@@ -23,16 +20,18 @@ import scipy.linalg
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.mass_stiffness import build_moms
 from moms.ranking import effective_interface_mass, mode_shape_magnitude, msv_ranking
+from conftest import hand_state_space
 from moms.reduction import (
-    METHOD_BR, METHOD_FULL, METHOD_MOMS, METHOD_MT_MSM, METHOD_MT_MSV, Table1Row, Table2Row,
-    balanced_rom, build_roms, full_order_model, moms_rom, mt_msm_rom, mt_msv_rom,
+    METHOD_BR, METHOD_FULL, METHOD_LABELS, METHOD_MOMS, METHOD_MT_MSM, METHOD_MT_MSV, ROM_METHODS, Table1Row,
+    Table2Row, balanced_rom, build_rom, full_order_model, moms_rom, mt_msm_rom, mt_msv_rom,
     normal_mode_state_space, static_completeness, static_receptance, table1_rows, table2_rows,
-    table_to_csv, table_to_markdown, truth_state_space,
 )
-from moms.types import NormalModes, StateSpace
+from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 ZETA = 1e-3
 ORDERS = (24, 12)
+#: Largest ROM order of the seed's Table 1 (15 second-order DOF).
+TABLE1_N_C = 30
 #: Static receptance agreement: two linear solves with A (cond(A) ~ omega_max/omega_min
 #: ~ 1e2 per solve for the second-order forms); observed 1e-12, claim checked at 1e-9.
 RTOL_STATIC = 1e-9
@@ -53,7 +52,7 @@ def case():
     omega, phi = normal_modes(t.M, t.K)
     modes = _modes(t, omega, phi)
     D = modal_damping_matrix(t.M, phi, omega, modes.zeta)
-    truth = truth_state_space(t.M, t.K, D, t.B_force, t.C_vel)
+    truth = SecondOrderModel(M=t.M, D=D, K=t.K, B=t.B_force, C_vel=t.C_vel).state_space()
     # An MSV-like ranking (any positive array is a valid input): |phi_s||phi_u| / (zeta omega).
     msv = np.linalg.norm(modes.phi_sensors, axis=0) * np.linalg.norm(modes.phi_inputs, axis=0) / omega
     return t, modes, build_moms(modes), truth, msv
@@ -77,11 +76,48 @@ def tf(sys: StateSpace, s: complex) -> np.ndarray:
     return sys.c @ np.linalg.solve(s * np.eye(sys.n_states) - sys.a, sys.b) + sys.d
 
 
+def test_second_order_state_space_is_the_hand_assembly(case):
+    """``SecondOrderModel.state_space`` against an independent assembly (explicit M^-1) and the equation."""
+    t = case[0]
+    omega, phi = normal_modes(t.M, t.K)
+    D = modal_damping_matrix(t.M, phi, omega, np.full(omega.size, ZETA))
+    model = SecondOrderModel(M=t.M, D=D, K=t.K, B=t.B_force, C_vel=t.C_vel)
+    assert (model.n_dof, model.n_inputs, model.n_outputs) == (t.n_dof, 3, 6)
+    ss = model.state_space()
+    a, b, c = hand_state_space(t, ZETA)
+    # inv(M) vs solve(M, .) on a diagonal M: equal to rounding of K entries (~1e6 N/m).
+    np.testing.assert_allclose(ss.a, a, rtol=0, atol=1e-12 * np.abs(a).max())
+    np.testing.assert_allclose(ss.b, b, rtol=0, atol=1e-15 * np.abs(b).max())
+    np.testing.assert_array_equal(ss.c, c)
+    np.testing.assert_array_equal(ss.d, np.zeros((6, 3)))
+    # The equation itself: M q'' = -K q - D q' + B u for x = [q; q'].
+    rng = np.random.default_rng(3)
+    x, u = rng.standard_normal(2 * t.n_dof), rng.standard_normal(3)
+    q, qd = x[:t.n_dof], x[t.n_dof:]
+    xd = ss.a @ x + ss.b @ u
+    np.testing.assert_array_equal(xd[:t.n_dof], qd)
+    rhs = -t.K @ q - D @ qd + t.B_force @ u
+    np.testing.assert_allclose(t.M @ xd[t.n_dof:], rhs, rtol=0, atol=1e-12 * np.abs(t.K).max() * np.abs(q).max())
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(M=np.eye(3), D=np.eye(2), K=np.eye(3), B=np.ones((3, 1)), C_vel=np.ones((1, 3))), "D has shape"),
+    (dict(M=np.eye(3), D=np.eye(3), K=np.eye(3), B=np.ones((2, 1)), C_vel=np.ones((1, 3))), "B"),
+    (dict(M=np.eye(3), D=np.eye(3), K=np.eye(3), B=np.ones((3, 1)), C_vel=np.ones((1, 2))), "C_vel"),
+    (dict(M=np.ones((3, 2)), D=np.eye(3), K=np.eye(3), B=np.ones((3, 1)), C_vel=np.ones((1, 3))), "square"),
+    (dict(M=np.eye(3), D=np.eye(3), K=np.ones(3), B=np.ones((3, 1)), C_vel=np.ones((1, 3))), "K has shape"),
+])
+def test_second_order_model_checks_shapes(bad, match):
+    with pytest.raises(ValueError, match=match):
+        SecondOrderModel(**bad)
+
+
 @pytest.mark.parametrize("n_c", ORDERS)
 def test_every_rom_has_exactly_the_requested_order(case, n_c):
     t, modes, mm, truth, msv = case
-    roms = build_roms(modes, n_c, msv=msv, moms=mm)
-    assert [r.method for r in roms] == [METHOD_MOMS, METHOD_MT_MSV, METHOD_BR, METHOD_MT_MSM]
+    roms = [build_rom(m, n_c, modes=modes, msv=msv, moms=mm, msm_equation=28) for m in ROM_METHODS]
+    assert [r.method for r in roms] == [METHOD_MOMS, METHOD_MT_MSV, METHOD_MT_MSM, METHOD_BR]
+    assert [r.method for r in roms] == [METHOD_LABELS[m] for m in ROM_METHODS]
     for r in roms:
         s = r.system
         assert r.n_c == n_c and s.n_states == n_c, r.method
@@ -90,6 +126,24 @@ def test_every_rom_has_exactly_the_requested_order(case, n_c):
         assert np.all(np.linalg.eigvals(s.a).real < 0), r.method  # all ROMs of a stable model are stable
     # MOMS keeps the 3 physical DOF + n_r = N_C/2 - 3 residual coordinates (Eq. 24).
     assert roms[0].retained.size == n_c // 2 - 3
+
+
+def test_build_rom_dispatches_to_the_builders(case):
+    """Same numbers as calling each builder directly (bitwise: the same code path)."""
+    t, modes, mm, truth, msv = case
+    direct = {"MOMS": moms_rom(mm, 12), "MT-MSV": mt_msv_rom(modes, 12, msv=msv),
+              "MT-MSM": mt_msm_rom(modes, 12, equation=27), "BR": balanced_rom(modes, 12),
+              "full": full_order_model(modes)}
+    for name, ref in direct.items():
+        rom = build_rom(name, 12, modes=modes, msv=msv, moms=mm, msm_equation=27)
+        assert rom.method == ref.method == METHOD_LABELS[name]
+        for f in ("a", "b", "c", "d"):
+            np.testing.assert_array_equal(getattr(rom.system, f), getattr(ref.system, f), err_msg=f"{name} {f}")
+        np.testing.assert_array_equal(rom.retained, ref.retained)
+    assert build_rom("full", 999, modes=modes, msv=msv, moms=mm, msm_equation=28).n_c == 72  # n_c ignored
+    assert build_rom("MT-MSM", 12, modes=modes, msv=msv, moms=mm, msm_equation=27).ranking.name.endswith("(Eq. 27)")
+    with pytest.raises(ValueError, match="'MT-MSV'.*'full'"):
+        build_rom("Balanced Reduction", 12, modes=modes, msv=msv, moms=mm, msm_equation=28)
 
 
 @pytest.mark.parametrize("which", ["exact", "perturbed"])
@@ -252,7 +306,7 @@ def test_static_receptance_and_completeness_metrics(case):
 
 def test_table1_rows(case):
     t, modes, mm, truth, msv = case
-    rows = table1_rows(mm, modes, msv=msv)
+    rows = table1_rows(mm, modes, msv=msv, n_c=TABLE1_N_C)
     assert len(rows) == 15 and [r.rom_dof for r in rows] == list(range(1, 16))
     assert all(r.moms_residual_mode is None and r.moms_measure is None for r in rows[:3])  # physical DOF
     eim = effective_interface_mass(mm.Mc)
@@ -265,25 +319,21 @@ def test_table1_rows(case):
     for col in ("moms_measure", "msv_measure", "msm_measure"):
         vals = [getattr(r, col) for r in rows if getattr(r, col) is not None]
         assert np.all(np.diff(vals) <= 0), col
-    md = table_to_markdown(rows)
-    lines = md.strip().split("\n")
-    assert len(lines) == 2 + 15 and lines[2].count("N/A") == 2
-    assert lines[0].startswith("| Second-order ROM DOF")
-    parsed = list(csv.DictReader(io.StringIO(table_to_csv(rows))))
-    assert len(parsed) == 15 and parsed[0]["moms_measure"] == ""
-    assert [float(p["msm_measure"]) for p in parsed] == [r.msm_measure for r in rows]  # repr round-trips
+    assert len(table1_rows(mm, modes, msv=msv, n_c=12)) == 6
+    with pytest.raises(ValueError, match="n_c = 4"):
+        table1_rows(mm, modes, msv=msv, n_c=4)  # below 2 n_u
 
 
 def test_table2_rows(case, perturbed):
     t, modes, mm, truth, msv = case
-    rows = table2_rows(modes, truth, msv=msv, moms=mm)
+    rows = table2_rows(modes, truth, msv=msv, moms=mm, orders=ORDERS)
     assert [(r.model, r.n_c) for r in rows] == [(METHOD_FULL, 72)] + [
         (m, n) for m in (METHOD_MOMS, METHOD_MT_MSV, METHOD_BR, METHOD_MT_MSM) for n in ORDERS]
     for r in rows:
         rom_error = r.percent_error_norm
         assert r.percent_norm_difference <= rom_error + 1e-12  # | ||a|| - ||b|| | <= ||a - b||
     # Perturbed modes: MOMS rows equal the full-order row (the seed's 0.0499 = 0.0499).
-    rows_p = table2_rows(perturbed, truth, msv=msv)
+    rows_p = table2_rows(perturbed, truth, msv=msv, orders=ORDERS)
     full = rows_p[0]
     assert full.percent_error_norm > 0.1  # 1 % perturbations give a visible error
     for r in rows_p[1:3]:
@@ -291,9 +341,9 @@ def test_table2_rows(case, perturbed):
         # Both percentages are computed from receptances equal to RTOL_STATIC relative.
         assert abs(r.percent_norm_difference - full.percent_norm_difference) < 100 * RTOL_STATIC
         assert abs(r.percent_error_norm - full.percent_error_norm) < 100 * RTOL_STATIC
-    md = table_to_markdown(rows_p)
-    assert md.count("\n") == 2 + 9 and "| MOMS | 24 |" in md
     assert Table2Row.COLUMNS[0] == ("model", "Model") and Table1Row.COLUMNS[0][0] == "rom_dof"
+    # One order only: the full row, then one row per method.
+    assert [r.n_c for r in table2_rows(modes, truth, msv=msv, moms=mm, orders=(12,))] == [72, 12, 12, 12, 12]
 
 
 def test_order_validation(case):
@@ -305,5 +355,3 @@ def test_order_validation(case):
         mt_msm_rom(modes, 73)
     with pytest.raises(ValueError, match="msv has shape"):
         mt_msv_rom(modes, 24, msv=msv[:10])
-    with pytest.raises(ValueError, match="rows is empty"):
-        table_to_markdown([])

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -23,6 +25,8 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from harness.cancel import CancelToken
+from harness.io import view as view_module
 from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, read_recording
 from harness.sim.truss import build_truss
 from harness.io.view import (
@@ -366,7 +370,9 @@ def test_serve_mode_serves_the_web_viewer(run, tmp_path):
     grpc_port, web_port = _free_port(), _free_port()
     proc = subprocess.Popen([sys.executable, "-c", SERVE_CHILD, str(run["dir"] / "run.mcap"), str(grpc_port),
                              str(web_port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), "RERUN_ANALYTICS": "0"})
+                            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), "RERUN_ANALYTICS": "0"},
+                            # a background shell's job inherits SIGINT ignored, which signals_cancel respects
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         assert line.startswith(f"Rerun web viewer: http://127.0.0.1:{web_port}/?url=rerun%2Bhttp"), line
@@ -412,6 +418,67 @@ def test_serve_mode_serves_the_web_viewer(run, tmp_path):
         proc.wait(timeout=30)
         proc.stdout.close()
     assert proc.returncode == 0
+
+
+class FakeServer:
+    def __init__(self):
+        self.returncode = None
+
+    def poll(self):
+        return self.returncode
+
+
+class FakeServeViewer:
+    """What ``replay(mode="serve")`` returns, without starting a Rerun server."""
+
+    def __init__(self):
+        self.server = FakeServer()
+        self.closed = False
+
+    def close(self):
+        self.closed = True
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_serve_waits_until_a_real_signal_then_closes(monkeypatch, capsys, signum):
+    """``--serve`` waits inside ``signals_cancel``: a real SIGINT or SIGTERM (from a timer thread) ends the
+    wait within one poll, the server is stopped, the exit code is 0 and the handlers are restored."""
+    fake = FakeServeViewer()
+    monkeypatch.setattr(view_module, "replay", lambda *a, **k: fake)
+    monkeypatch.setattr(view_module, "SERVE_POLL_S", 0.01)
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # known handlers (SIGINT may be inherited ignored)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        before = {s: signal.getsignal(s) for s in saved}
+        timer = threading.Timer(0.2, os.kill, args=(os.getpid(), signum))
+        timer.start()
+        try:
+            assert replay_main("any.mcap", serve=True) == 0
+        finally:
+            timer.cancel()
+        assert {s: signal.getsignal(s) for s in saved} == before
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)
+    assert fake.closed
+    assert capsys.readouterr().out.splitlines() == ["serving; press Ctrl-C to stop"]
+
+
+def test_serve_stops_on_the_callers_token(monkeypatch):
+    """With the CLI's token (already cancelled: a signal before the wait) serving stops at once."""
+    fake = FakeServeViewer()
+    monkeypatch.setattr(view_module, "replay", lambda *a, **k: fake)
+    token = CancelToken()
+    token.cancel()
+    assert replay_main("any.mcap", serve=True, cancel=token) == 0 and fake.closed
+
+
+def test_serve_returns_when_the_server_exits(monkeypatch):
+    fake = FakeServeViewer()
+    fake.server.returncode = 1
+    monkeypatch.setattr(view_module, "replay", lambda *a, **k: fake)
+    assert replay_main("any.mcap", serve=True) == 0 and fake.closed
 
 
 def test_replay_main_rejects_bad_view_metadata(tmp_path, geometry, capsys):

@@ -17,24 +17,25 @@ message, metadata and attachment indexes. A metadata record named
 without it. Times: ``log_time`` of a block is its first sample time in ns of
 simulation time (not wall time), so a run starts near 0.
 
-Interrupt safety: every write holds SIGINT/SIGTERM back until the write is
-complete, so an interrupt never leaves a half-written record, and
-``McapRecorder.__exit__`` finishes the file when the ``with`` block exits by an
-exception (``KeyboardInterrupt`` included). ``sigterm_as_keyboard_interrupt``
-makes SIGTERM exit the ``with`` block the same way. SIGKILL cannot be handled:
-such a file has no footer and ``read_recording`` reports it as truncated.
+Interrupts: ``McapRecorder.__exit__`` finishes the file (summary, indexes,
+footer) however the ``with`` block is left, by an exception too
+(``KeyboardInterrupt`` and ``harness.cancel.Cancelled`` included). The recorder
+installs no signal handlers. Run it inside ``harness.cancel.signals_cancel``:
+there the first SIGINT/SIGTERM only sets a flag, so no write is cut in half,
+and the loop feeding the recorder stops between blocks (``CancelToken.check``),
+leaving a file that holds every block handed over. A ``KeyboardInterrupt``
+raised inside a write (a Ctrl-C outside ``signals_cancel``, or a second signal
+within it) can leave the last chunk unreadable. SIGKILL cannot be handled: such
+a file has no footer and ``read_recording`` reports it as truncated.
 """
 
 from __future__ import annotations
 
-import contextlib
 import re
-import signal
 import struct
-import threading
 import time
 import zlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -377,90 +378,6 @@ class FrameDecimator:
         return np.flatnonzero(tick > prev)
 
 
-# --------------------------------------------------------------------------- signals
-
-
-class _InterruptGate:
-    """Holds SIGINT/SIGTERM back while a write is in progress, then delivers them.
-
-    A write interrupted half-way would leave the MCAP writer's chunk and index
-    state inconsistent, and then even ``finish()`` could not produce a valid file.
-    The gate is installed once per recorder (a handler swap per write would cost
-    ~17 us); ``with gate:`` marks a write. Signals outside writes go straight to
-    the previous handler. Only the main thread can install handlers; elsewhere
-    the gate does nothing.
-    """
-
-    def __init__(self) -> None:
-        self._busy = 0
-        self._pending: list[int] = []
-        self._old: dict[int, Any] = {}
-        if threading.current_thread() is not threading.main_thread():
-            return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            handler = signal.getsignal(sig)
-            if handler is None:  # installed from C; cannot be restored from Python
-                continue
-            self._old[sig] = handler
-            signal.signal(sig, self._handle)
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self._busy:
-            self._pending.append(signum)
-        else:
-            self._deliver(signum, frame)
-
-    def _deliver(self, signum: int, frame: Any) -> None:
-        handler = self._old[signum]
-        if callable(handler):
-            handler(signum, frame)
-        elif handler == signal.SIG_DFL:
-            signal.signal(signum, signal.SIG_DFL)
-            signal.raise_signal(signum)
-
-    def __enter__(self) -> None:
-        self._busy += 1
-
-    def __exit__(self, *exc: object) -> None:
-        self._busy -= 1
-        if not self._busy and self._pending:
-            signum = self._pending[0]
-            self._pending.clear()
-            self._deliver(signum, None)
-
-    def remove(self) -> None:
-        """Restore the previous handlers (unless someone replaced the gate since).
-
-        A gate that someone else saved and reinstalls later keeps passing signals on.
-        """
-        for sig, handler in self._old.items():
-            if signal.getsignal(sig) == self._handle:
-                signal.signal(sig, handler)
-
-
-@contextlib.contextmanager
-def sigterm_as_keyboard_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into ``KeyboardInterrupt`` for the duration of a run.
-
-    SIGTERM's default action ends the process without unwinding, so an open
-    ``McapRecorder`` could not finish its file. Inside this block SIGTERM raises
-    ``KeyboardInterrupt`` like SIGINT does; the previous handler is restored after.
-    Must be used from the main thread (Python only runs signal handlers there).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        raise RuntimeError("sigterm_as_keyboard_interrupt() must be used in the main thread")
-
-    def handler(signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-    old = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
-
-
 # --------------------------------------------------------------------------- writer
 
 
@@ -562,33 +479,30 @@ class McapRecorder:
         self._attachment_names: set[str] = set()
         self._last_log_time_ns = 0
         self._message_count = 0
-        self._gate = _InterruptGate()
         try:
-            with self._gate:
-                self._writer = Writer(self._file, chunk_size=chunk_size_b, compression=CompressionType.ZSTD,
-                                      enable_crcs=True, enable_data_crcs=True)
-                self._writer.start(profile="", library=library)
-                self._schema_ids = {
-                    cls.DESCRIPTOR.full_name: self._writer.register_schema(
-                        name=cls.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
-                        data=build_file_descriptor_set(cls).SerializeToString())
-                    for cls in (SignalBlockMsg, TrussGeometryMsg, PointCloud, SceneUpdate)}
-                self._writer.add_metadata(FORMAT_METADATA, {
-                    "format": FORMAT_NAME, "version": FORMAT_VERSION,
-                    "frame_rate_hz": repr(self._decimator.rate_hz),
-                    "foxglove_magnification": repr(self._magnification)})
-                self._fixed_channels = {
-                    topic: self._register(topic, schema, {})
-                    for topic, schema in ((TOPIC_GEOMETRY, SCHEMA_GEOMETRY), (TOPIC_FRAMES_Q, SCHEMA_SIGNAL_BLOCK),
-                                          (TOPIC_NODES, SCHEMA_POINT_CLOUD), (TOPIC_SCENE, SCHEMA_SCENE_UPDATE))}
-                self._write(self._fixed_channels[TOPIC_GEOMETRY], 0, _geometry_message(geometry).SerializeToString())
-                for name, data in initial.items():
-                    self._writer.add_metadata(name, data)
-                    self._metadata_names.add(name)
+            self._writer = Writer(self._file, chunk_size=chunk_size_b, compression=CompressionType.ZSTD,
+                                  enable_crcs=True, enable_data_crcs=True)
+            self._writer.start(profile="", library=library)
+            self._schema_ids = {
+                cls.DESCRIPTOR.full_name: self._writer.register_schema(
+                    name=cls.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
+                    data=build_file_descriptor_set(cls).SerializeToString())
+                for cls in (SignalBlockMsg, TrussGeometryMsg, PointCloud, SceneUpdate)}
+            self._writer.add_metadata(FORMAT_METADATA, {
+                "format": FORMAT_NAME, "version": FORMAT_VERSION,
+                "frame_rate_hz": repr(self._decimator.rate_hz),
+                "foxglove_magnification": repr(self._magnification)})
+            self._fixed_channels = {
+                topic: self._register(topic, schema, {})
+                for topic, schema in ((TOPIC_GEOMETRY, SCHEMA_GEOMETRY), (TOPIC_FRAMES_Q, SCHEMA_SIGNAL_BLOCK),
+                                      (TOPIC_NODES, SCHEMA_POINT_CLOUD), (TOPIC_SCENE, SCHEMA_SCENE_UPDATE))}
+            self._write(self._fixed_channels[TOPIC_GEOMETRY], 0, _geometry_message(geometry).SerializeToString())
+            for name, data in initial.items():
+                self._writer.add_metadata(name, data)
+                self._metadata_names.add(name)
         except BaseException:  # nothing useful was written: leave no file behind
             self._file.close()
             self.path.unlink()
-            self._gate.remove()
             raise
 
     # -- context manager
@@ -597,6 +511,7 @@ class McapRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        """Finish the file however the ``with`` block is left (``Cancelled``, any exception)."""
         self.close()
 
     @property
@@ -614,11 +529,9 @@ class McapRecorder:
             return
         self._closed = True
         try:
-            with self._gate:
-                self._writer.finish()
+            self._writer.finish()
         finally:
             self._file.close()
-            self._gate.remove()
 
     # -- low level
 
@@ -680,12 +593,11 @@ class McapRecorder:
             return
         msg = SignalBlockMsg(t_s=t.tolist(), width=v.shape[1], values=v.ravel().tolist(), names=names, units=units)
         data = msg.SerializeToString()
-        with self._gate:
-            if channel is None:
-                cid = self._register(topic, SCHEMA_SIGNAL_BLOCK, {"timeline": timeline})
-                channel = self._channels[topic] = _SignalChannel(cid, names, units, timeline)
-            self._write(channel.channel_id, _ns(t[0]), data)
-            self._last_t[topic] = float(t[-1])
+        if channel is None:
+            cid = self._register(topic, SCHEMA_SIGNAL_BLOCK, {"timeline": timeline})
+            channel = self._channels[topic] = _SignalChannel(cid, names, units, timeline)
+        self._write(channel.channel_id, _ns(t[0]), data)
+        self._last_t[topic] = float(t[-1])
 
     def add_truss_frames(self, t_s: np.ndarray, q: np.ndarray) -> int:
         """Decimate a block of truss states to frames and write them.
@@ -737,11 +649,10 @@ class McapRecorder:
             entity.lines[0].points.extend([Point3(x=x, y=0.0, z=z) for x, z in pos[k].tolist()])
             clouds.append((t_ns, cloud.SerializeToString()))
             scenes.append((t_ns, scene.SerializeToString()))
-        with self._gate:
-            self._write(self._fixed_channels[TOPIC_FRAMES_Q], _ns(tf[0]), block)
-            for (t_ns, cloud), (_, scene) in zip(clouds, scenes):
-                self._write(self._fixed_channels[TOPIC_NODES], t_ns, cloud)
-                self._write(self._fixed_channels[TOPIC_SCENE], t_ns, scene)
+        self._write(self._fixed_channels[TOPIC_FRAMES_Q], _ns(tf[0]), block)
+        for (t_ns, cloud), (_, scene) in zip(clouds, scenes):
+            self._write(self._fixed_channels[TOPIC_NODES], t_ns, cloud)
+            self._write(self._fixed_channels[TOPIC_SCENE], t_ns, scene)
         return len(idx)
 
     def _make_scene_template(self) -> SceneUpdate:
@@ -760,9 +671,8 @@ class McapRecorder:
         if not isinstance(name, str) or not name or name == FORMAT_METADATA or name in self._metadata_names:
             raise ValueError(f"metadata name {name!r}: must be a new non-empty str other than {FORMAT_METADATA!r}")
         data = _check_str_dict(f"metadata {name!r}", data)
-        with self._gate:
-            self._writer.add_metadata(name, data)
-            self._metadata_names.add(name)
+        self._writer.add_metadata(name, data)
+        self._metadata_names.add(name)
 
     def add_attachment(self, name: str, data: bytes, media_type: str) -> None:
         """Attach a file (e.g. controller matrices as .npz, the config as TOML).
@@ -780,10 +690,9 @@ class McapRecorder:
             raise ValueError(f"attachment {name!r}: data must be bytes, got {type(data).__name__}")
         if not isinstance(media_type, str) or not media_type:
             raise ValueError(f"attachment {name!r}: media_type {media_type!r} must be a non-empty str")
-        with self._gate:
-            self._writer.add_attachment(create_time=time.time_ns(), log_time=self._last_log_time_ns,
-                                        name=name, media_type=media_type, data=bytes(data))
-            self._attachment_names.add(name)
+        self._writer.add_attachment(create_time=time.time_ns(), log_time=self._last_log_time_ns,
+                                    name=name, media_type=media_type, data=bytes(data))
+        self._attachment_names.add(name)
 
 
 def _geometry_message(g: TrussGeometry) -> Any:

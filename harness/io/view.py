@@ -45,14 +45,12 @@ recorded frames (same entities and rows, other scales). Live use::
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import urllib.parse
 from collections.abc import Mapping, Sequence
@@ -63,6 +61,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from harness.cancel import CancelToken, signals_cancel
 from harness.io.record import (
     DEFAULT_FRAME_RATE_HZ,
     DEFAULT_TIMELINE,
@@ -73,7 +72,6 @@ from harness.io.record import (
     RecordingError,
     TrussGeometry,
     read_recording,
-    sigterm_as_keyboard_interrupt,
 )
 
 APPLICATION_ID = "moms_harness"
@@ -88,7 +86,8 @@ DEFAULT_SERVER_MEMORY_LIMIT = "1GiB"
 #: ``serve``: seconds to wait for the server to listen, and for it to stop.
 SERVER_START_TIMEOUT_S = 20.0
 SERVER_STOP_TIMEOUT_S = 5.0
-#: ``replay_main --serve``: how often to check that the server is still running, s.
+#: ``replay_main --serve``: how often to check that the server is still running and
+#: whether Ctrl-C/SIGTERM asked to stop, s.
 SERVE_POLL_S = 0.5
 #: Name of the MCAP metadata record holding the view's scales and analytic values.
 VIEW_METADATA = "view"
@@ -658,7 +657,7 @@ def _rerun_binary() -> str:
     if os.environ.get("RERUN_CLI_PATH"):
         return os.environ["RERUN_CLI_PATH"]
     try:
-        import rerun_cli
+        import rerun_cli  # lazy: an optional module of rerun-sdk, only needed to serve
 
         bundled = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform == "win32" else "rerun")
         if bundled.is_file():
@@ -889,11 +888,23 @@ def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = No
 
 
 def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool = False,
-                serve: bool = False, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT) -> int:
+                serve: bool = False, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
+                cancel: CancelToken | None = None) -> int:
     """``harness replay FILE.mcap [--save OUT.rrd | --spawn | --serve]``: returns the exit code.
 
-    Expected errors print one line to stderr and return 2. ``--serve`` keeps
-    serving until Ctrl-C.
+    Exactly one of ``save``, ``spawn``, ``serve`` must be given. Expected errors
+    print one line to stderr and return 2. ``--serve`` keeps serving until SIGINT
+    (Ctrl-C) or SIGTERM (through ``signals_cancel``), or until the server exits,
+    then stops the server and returns 0.
+
+    Parameters
+    ----------
+    path : the MCAP recording.
+    save : write the view to this .rrd file.
+    spawn : open a native viewer.
+    serve : serve the view on localhost (``grpc_port``, ``web_port``) until stopped.
+    grpc_port, web_port : as ``open_viewer``.
+    cancel : the token that stops ``serve`` (the CLI's); default a new one.
     """
     chosen = [m for m, on in (("save", save is not None), ("spawn", spawn), ("serve", serve)) if on]
     if len(chosen) != 1:
@@ -908,13 +919,10 @@ def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool
         print(f"wrote {viewer.rrd_path}")
     elif chosen[0] == "serve":
         print("serving; press Ctrl-C to stop", flush=True)
-        in_main = threading.current_thread() is threading.main_thread()
         try:
-            with sigterm_as_keyboard_interrupt() if in_main else contextlib.nullcontext():
-                while viewer.server.poll() is None:
+            with signals_cancel(cancel) as token:
+                while viewer.server.poll() is None and not token.requested:
                     time.sleep(SERVE_POLL_S)
-        except KeyboardInterrupt:
-            pass
         finally:
             viewer.close()
     return 0

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
+
+from moms.lqg import SweepRow
+from moms.reduction import Table2Row
 
 #: The paper's Table 2 (percent error in static completeness), by (model, N_C).
 PAPER_TABLE2 = {("Full order", 70): 0.0499, ("MOMS", 24): 0.0499, ("MOMS", 12): 0.0499,
@@ -16,17 +20,26 @@ HIGH_EFFORT_FRACTION = 1.0 / 3.0
 N_COMPARE = 60
 
 
-def curve(rows: Sequence[dict], method: str, n_c: int | None, feedback: str) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's statements, this run's numbers for it, and the verdict."""
+
+    statement: str
+    numbers: str
+    verdict: str
+
+
+def curve(rows: Sequence[SweepRow], method: str, n_c: int | None, feedback: str) -> tuple[np.ndarray, np.ndarray]:
     """(sigma_u, sigma_y) of the stable designs of one curve, sorted by sigma_u."""
-    rs = [r for r in rows if r["method"] == method and r["feedback"] == feedback and r["stable"]
-          and (n_c is None or r["n_c"] == n_c)]
-    su = np.array([r["sigma_u"] for r in rs])
-    sy = np.array([r["sigma_y"] for r in rs])
+    rs = [r for r in rows if r.method == method and r.feedback == feedback and r.stable
+          and (n_c is None or r.n_c == n_c)]
+    su = np.array([r.sigma_u for r in rs])
+    sy = np.array([r.sigma_y for r in rs])
     k = np.argsort(su)
     return su[k], sy[k]
 
 
-def compare_curves(rows: Sequence[dict], a: str, b: str, *, n_c: int, feedback: str) -> dict | None:
+def compare_curves(rows: Sequence[SweepRow], a: str, b: str, *, n_c: int, feedback: str) -> dict | None:
     """Mean log10 ratio sigma_y(a) / sigma_y(b) at equal sigma_u, overall and at high effort.
 
     Negative means ``a`` suppresses the output better (lower curve) for the same control effort.
@@ -52,20 +65,27 @@ def _pct(lr: float) -> str:
     return f"{100 * (10**lr - 1):+.1f} %"
 
 
-def claims(rows: Sequence[dict], table2: Sequence[dict], *, sizes: Sequence[int]) -> list[tuple[str, str, str]]:
-    """(paper statement, this run's numbers, verdict) for the paper's qualitative claims."""
+def claims(rows: Sequence[SweepRow], table2: Sequence[Table2Row], *, sizes: Sequence[int]) -> tuple[Claim, ...]:
+    """The paper's qualitative claims with this run's numbers and verdicts.
+
+    Parameters
+    ----------
+    rows : LQG sweep rows of every ROM and reference design.
+    table2 : Table 2 rows (static completeness).
+    sizes : ROM orders N_C compared.
+    """
     out = []
-    full = next(r for r in table2 if r["model"] == "Full order")
-    moms_rows = [r for r in table2 if r["model"] == "MOMS"]
-    dev = max(abs(r["percent_error_norm"] - full["percent_error_norm"]) for r in moms_rows)
-    moms_txt = ", ".join(f"{r['percent_error_norm']:.4f} %" for r in moms_rows)
+    full = next(r for r in table2 if r.model == "Full order")
+    moms_rows = [r for r in table2 if r.model == "MOMS"]
+    dev = max(abs(r.percent_error_norm - full.percent_error_norm) for r in moms_rows)
+    moms_txt = ", ".join(f"{r.percent_error_norm:.4f} %" for r in moms_rows)
     out.append(("MOMS static completeness equals the full-order identified model's (Table 2)",
-                f"full {full['percent_error_norm']:.4f} %, MOMS {moms_txt} (max difference {dev:.1e} percentage points)",
+                f"full {full.percent_error_norm:.4f} %, MOMS {moms_txt} (max difference {dev:.1e} percentage points)",
                 "reproduced" if dev < 1e-6 else "not reproduced"))
-    others = [r for r in table2 if r["model"] not in ("Full order", "MOMS")]
-    worse = all(r["percent_error_norm"] >= full["percent_error_norm"] - 1e-9 for r in others)
+    others = [r for r in table2 if r.model not in ("Full order", "MOMS")]
+    worse = all(r.percent_error_norm >= full.percent_error_norm - 1e-9 for r in others)
     out.append(("The other ROMs have larger static-completeness errors than MOMS (Table 2)",
-                ", ".join(f"{r['model']} {r['n_c']}: {r['percent_error_norm']:.4f} %" for r in others),
+                ", ".join(f"{r.model} {r.n_c}: {r.percent_error_norm:.4f} %" for r in others),
                 "reproduced" if worse else "not reproduced"))
     for n_c in sizes:
         for other in ("Balanced Reduction", "MT-MSV"):
@@ -92,26 +112,30 @@ def claims(rows: Sequence[dict], table2: Sequence[dict], *, sizes: Sequence[int]
             out.append((f"Hybrid, N_C = {n_c}: MOMS shows a more pronounced improvement over the others than collocated (Figs. 10-11)",
                         f"mean sigma_y(MOMS)/sigma_y(others): collocated {_pct(gains['collocated'])}, hybrid {_pct(gains['hybrid'])}",
                         "reproduced" if gains["hybrid"] < gains["collocated"] and gains["hybrid"] < 0 else "not reproduced"))
-    n_uns = {fb: sum(1 for r in rows if r["feedback"] == fb and not r["stable"]) for fb in ("collocated", "noncollocated", "hybrid")}
-    n_all = {fb: sum(1 for r in rows if r["feedback"] == fb) for fb in n_uns}
-    out.append(("Noncollocated feedback is much less robust (Figs. 8-9)",
-                ", ".join(f"{fb}: {n_uns[fb]}/{n_all[fb]} designs unstable on the truth" for fb in n_uns),
-                "reproduced" if n_uns["noncollocated"] > n_uns["collocated"] else "not reproduced"))
-    return out
+    swept = [fb for fb in ("collocated", "noncollocated", "hybrid") if any(r.feedback == fb for r in rows)]
+    n_uns = {fb: sum(1 for r in rows if r.feedback == fb and not r.stable) for fb in swept}
+    n_all = {fb: sum(1 for r in rows if r.feedback == fb) for fb in swept}
+    if "collocated" in swept and "noncollocated" in swept:
+        out.append(("Noncollocated feedback is much less robust (Figs. 8-9)",
+                    ", ".join(f"{fb}: {n_uns[fb]}/{n_all[fb]} designs unstable on the truth" for fb in n_uns),
+                    "reproduced" if n_uns["noncollocated"] > n_uns["collocated"] else "not reproduced"))
+    return tuple(Claim(*c) for c in out)
 
 
-def claims_markdown(items: list[tuple[str, str, str]]) -> str:
+def claims_markdown(items: Sequence[Claim]) -> str:
+    """Markdown table of the claims."""
     lines = ["| paper's statement | this run | verdict |", "|---|---|---|"]
-    lines += [f"| {a} | {b} | **{c}** |" for a, b, c in items]
+    lines += [f"| {c.statement} | {c.numbers} | **{c.verdict}** |" for c in items]
     return "\n".join(lines) + "\n"
 
 
-def table2_comparison_markdown(table2: Sequence[dict]) -> str:
+def table2_comparison_markdown(table2: Sequence[Table2Row]) -> str:
+    """Markdown table of Table 2 beside the paper's values."""
     lines = ["| model | N_C | this run: difference of norms, % | this run: norm of difference, % | paper, % |",
              "|---|---|---|---|---|"]
     for r in table2:
-        key = (r["model"], 70 if r["model"] == "Full order" else r["n_c"])
+        key = (r.model, 70 if r.model == "Full order" else r.n_c)
         paper = PAPER_TABLE2.get(key)
-        lines.append(f"| {r['model']} | {r['n_c']} | {r['percent_norm_difference']:.4f} | {r['percent_error_norm']:.4f} | "
+        lines.append(f"| {r.model} | {r.n_c} | {r.percent_norm_difference:.4f} | {r.percent_error_norm:.4f} | "
                      f"{'' if paper is None else f'{paper:.4f}'} |")
     return "\n".join(lines) + "\n"

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -12,6 +14,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from harness.sim.truss import Truss  # noqa: E402
+
+if TYPE_CHECKING:  # annotations only
+    from harness.stages.closed_loop import CovarianceRow
+    from moms.lqg import SweepRow
 
 #: Figure resolution, dots per inch.
 DPI = 130
@@ -183,24 +189,24 @@ def plot_frf_overlay(omega: np.ndarray, curves: dict[str, np.ndarray], truth: np
     _save(fig, path)
 
 
-def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
-                      references: list[dict] | None = None, paper_fig: str = "") -> None:
+def plot_lqg_tradeoff(rows: Sequence[SweepRow], *, feedback: str, n_c: int, path: Path,
+                      references: Sequence[SweepRow] | None = None, paper_fig: str = "") -> None:
     """Paper Figs. 6-11: sigma_y against sigma_u (log-log), one curve per method, unstable points marked."""
     fig, ax = plt.subplots(figsize=(6.2, 4.6))
-    methods = sorted({r["method"] for r in rows if r["n_c"] == n_c and r["feedback"] == feedback})
-    groups = [(m, [r for r in rows if r["method"] == m and r["n_c"] == n_c and r["feedback"] == feedback])
+    methods = sorted({r.method for r in rows if r.n_c == n_c and r.feedback == feedback})
+    groups = [(m, [r for r in rows if r.method == m and r.n_c == n_c and r.feedback == feedback])
               for m in methods]
     if references:
-        groups += [(m, [r for r in references if r["method"] == m and r["feedback"] == feedback])
-                   for m in sorted({r["method"] for r in references})]
+        groups += [(m, [r for r in references if r.method == m and r.feedback == feedback])
+                   for m in sorted({r.method for r in references})]
     for m, rs in groups:
-        rs = sorted(rs, key=lambda r: r["rho"])
-        st = [r for r in rs if r["stable"]]
-        ax.loglog([r["sigma_u"] for r in st], [r["sigma_y"] for r in st], marker="o", ms=2.5, lw=1, label=m,
+        rs = sorted(rs, key=lambda r: r.rho)
+        st = [r for r in rs if r.stable]
+        ax.loglog([r.sigma_u for r in st], [r.sigma_y for r in st], marker="o", ms=2.5, lw=1, label=m,
                   ls="--" if m.startswith("full") else "-")
     # an unstable closed loop has no finite covariance: it is counted (with its rho range) in the title
     txt = "; ".join(f"{m}: {len(u)} (rho {min(u):.2g}..{max(u):.2g})" for m, rs in groups
-                    if (u := [r["rho"] for r in rs if not r["stable"]]))
+                    if (u := [r.rho for r in rs if not r.stable]))
     ax.set_xlabel("$\\sigma_u$ = tr U, N$^2$")
     ax.set_ylabel("$\\sigma_y$ = tr Y, (m/s)$^2$")
     ax.set_title(f"{feedback} feedback, N_C = {n_c}" + (f" (cf. paper {paper_fig})" if paper_fig else "")
@@ -211,19 +217,19 @@ def plot_lqg_tradeoff(rows: list[dict], *, feedback: str, n_c: int, path: Path,
     _save(fig, path)
 
 
-def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row_y: dict, row_u: dict,
+def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row_y: CovarianceRow, row_u: CovarianceRow,
                             path: Path, *, title: str) -> None:
     """Running estimates of sigma_y and sigma_u converging toward the analytic values."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for ax, tr, row, unit in ((axes[0], sy, row_y, "(m/s)$^2$"), (axes[1], su, row_u, "N$^2$")):
         ax.plot(t_s, tr, color="tab:blue", lw=1, label="simulated (running mean)")
-        ax.axhline(row["analytic_sampled"], color="k", lw=1, label="analytic, sampled loop (b)")
-        ax.axhline(row["analytic_continuous"], color="tab:red", ls="--", lw=1, label="analytic, continuous Eq. 38 (a)")
-        se = row["std_error"]
-        ax.axhspan(row["simulated"] - 3 * se, row["simulated"] + 3 * se, color="tab:blue", alpha=0.15,
+        ax.axhline(row.analytic_sampled, color="k", lw=1, label="analytic, sampled loop (b)")
+        ax.axhline(row.analytic_continuous, color="tab:red", ls="--", lw=1, label="analytic, continuous Eq. 38 (a)")
+        se = row.std_error
+        ax.axhspan(row.simulated - 3 * se, row.simulated + 3 * se, color="tab:blue", alpha=0.15,
                    label="final estimate ± 3 SE")
         ax.set_xlabel("t, s")
-        ax.set_ylabel(f"{row['quantity']}, {unit}")
+        ax.set_ylabel(f"{row.quantity}, {unit}")
         ax.legend(fontsize=7)
     fig.suptitle(f"Running covariance estimates: {title}", fontsize=9)
     fig.tight_layout()

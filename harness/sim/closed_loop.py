@@ -17,20 +17,19 @@ integrated effect over a period matches continuous white noise of intensity
 W (resp. V) (Eq. 35), the standard sampled-data model.
 
 Every block of ``block_ticks`` ticks is handed to ``on_block`` (MCAP, Rerun),
-so memory stays bounded for long runs.
+so memory stays bounded for long runs. Cancellation (``harness.cancel``) is
+checked between blocks, so ``on_block`` only ever receives whole blocks.
 """
 
 from __future__ import annotations
 
-import contextlib
-import signal
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from harness.cancel import CancelToken
 from harness.config import integer_ratio
 from harness.sim.plant import Plant, modal_damping
 
@@ -94,48 +93,53 @@ class NoiseSource:
         self._rng = rng
 
     def draw(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The next ``n`` ticks of noise.
+
+        Parameters
+        ----------
+        n : number of ticks.
+
+        Returns
+        -------
+        w : (n, n_u) process disturbance, N; v : (n, n_z) sensor noise, m/s.
+        """
         n_w = self._lw.shape[0]
         e = self._rng.standard_normal((n, n_w + self._lv.shape[0]))
         return e[:, :n_w] @ self._lw.T, e[:, n_w:] @ self._lv.T
 
 
-@contextlib.contextmanager
-def _interrupts_held() -> Iterator[None]:
-    """Hold SIGINT/SIGTERM back while a block is handed over, then deliver them.
-
-    An interrupt inside ``on_block`` would otherwise leave a block recorded on
-    some topics and not others (MCAP, Rerun). Main thread only (elsewhere
-    Python cannot set handlers and signals are not delivered anyway).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list[int] = []
-    old = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        handler = signal.getsignal(sig)
-        if handler is not None:  # None: installed from C, cannot be restored
-            old[sig] = handler
-            signal.signal(sig, lambda signum, _frame: pending.append(signum))
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-        if pending:
-            signal.raise_signal(pending[0])  # now to the restored handler
-
-
 def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *, n_ticks: int,
              burn_in_ticks: int = 0, block_ticks: int = DEFAULT_BLOCK_TICKS,
              on_block: Callable[[LoopBlock], None] | None = None,
-             progress: Callable[[int, int], None] | None = None) -> int:
+             progress: Callable[[int, int], None] | None = None,
+             cancel: CancelToken | None = None) -> int:
     """Run the MuJoCo closed loop from rest for ``burn_in_ticks + n_ticks`` ticks.
 
-    Returns the number of ticks completed (equal to the request unless
-    interrupted, in which case KeyboardInterrupt propagates after the partial
-    block has been handed to ``on_block``). Each ``on_block`` call runs with
-    SIGINT/SIGTERM held back, so a block is handed over whole or not at all.
+    Parameters
+    ----------
+    plant : the MuJoCo truss; its physics step must divide ``controller.dt_s``.
+    controller : the discrete controller, period ``dt_s`` s.
+    noise : the w and v source, drawn block by block.
+    n_ticks : controller ticks after burn-in.
+    burn_in_ticks : ticks from rest before them (blocks flagged ``burn_in``; a block
+        never straddles the boundary).
+    block_ticks : ticks per block handed to ``on_block``.
+    on_block : receives every block, whole, in time order.
+    progress : called after each block with (ticks done, ticks in total).
+    cancel : checked before each block, i.e. after the previous block was handed to
+        ``on_block`` and reported to ``progress``; not after the last one (the run
+        is then complete).
+
+    Returns
+    -------
+    Number of ticks simulated, ``burn_in_ticks + n_ticks``.
+
+    Raises
+    ------
+    harness.cancel.Cancelled : ``cancel`` was requested; every block simulated
+        before had been handed to ``on_block`` whole, none after.
+    KeyboardInterrupt : from outside (a Ctrl-C without ``signals_cancel``, or a
+        second signal within it), wherever it lands; the block in progress is lost.
     """
     m = plant.model
     d = mujoco.MjData(m)
@@ -149,6 +153,8 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     done = 0
     with modal_damping(plant):
         while done < total:
+            if cancel is not None:
+                cancel.check()
             n = min(block_ticks, total - done, burn_in_ticks - done if done < burn_in_ticks else total - done)
             w, v = noise.draw(n)
             t = (done + np.arange(n)) * controller.dt_s
@@ -157,27 +163,18 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             y = np.empty((n, len(sens)))
             xs = np.empty((n, ak.shape[0]))
             q = np.empty((n, m.nq))
-            k = 0
-            try:
-                for k in range(n):
-                    mujoco.mj_forward(m, d)
-                    y[k] = d.sensordata[sens]
-                    q[k] = d.qpos
-                    z[k] = y[k, rows] + v[k]
-                    xs[k] = x
-                    u[k] = ck @ x + dk @ z[k]
-                    x = ak @ x + bk @ z[k]
-                    d.ctrl[act] = u[k] + w[k]
-                    mujoco.mj_step(m, d, nstep=n_sub)
-                k = n
-            finally:
-                if k < n and on_block is not None and k > 0:  # interrupted mid-block: keep what was simulated
-                    with _interrupts_held():
-                        on_block(LoopBlock(t[:k], u[:k], w[:k], v[:k], z[:k], y[:k], xs[:k], q[:k],
-                                           burn_in=done < burn_in_ticks))
+            for k in range(n):
+                mujoco.mj_forward(m, d)
+                y[k] = d.sensordata[sens]
+                q[k] = d.qpos
+                z[k] = y[k, rows] + v[k]
+                xs[k] = x
+                u[k] = ck @ x + dk @ z[k]
+                x = ak @ x + bk @ z[k]
+                d.ctrl[act] = u[k] + w[k]
+                mujoco.mj_step(m, d, nstep=n_sub)
             if on_block is not None:
-                with _interrupts_held():
-                    on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
+                on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
             done += n
             if progress is not None:
                 progress(done, total)
@@ -185,12 +182,31 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
 
 
 def simulate_linear(a_d: np.ndarray, b_d: np.ndarray, c_y: np.ndarray, controller: DiscreteController,
-                    noise: NoiseSource, *, n_ticks: int, block_ticks: int = DEFAULT_BLOCK_TICKS
-                    ) -> dict[str, np.ndarray]:
+                    noise: NoiseSource, *, n_ticks: int, block_ticks: int = DEFAULT_BLOCK_TICKS,
+                    cancel: CancelToken | None = None) -> dict[str, np.ndarray]:
     """Reference: the same loop on the ZOH-discretized truth (x_{k+1} = a_d x_k + b_d (u_k + w_k), y_k = c_y x_k).
 
     Draws noise in the same block order as ``simulate``, so with an identically
-    seeded ``NoiseSource`` both loops see the same w and v. Returns arrays (time first).
+    seeded ``NoiseSource`` both loops see the same w and v.
+
+    Parameters
+    ----------
+    a_d : (n, n) state matrix of the ZOH-discretized truth, one controller period.
+    b_d : (n, n_u) its input matrix, per N.
+    c_y : (n_y, n) output matrix to the velocity sensors, m/s.
+    controller : the discrete controller (its period is the step of ``a_d``).
+    noise : the w and v source.
+    n_ticks : ticks to simulate from rest.
+    block_ticks : ticks per noise draw (as ``simulate``, for the same sequences).
+    cancel : checked before each block.
+
+    Returns
+    -------
+    ``{"u", "y", "z", "w", "v"}``: (n_ticks, width) arrays, time first.
+
+    Raises
+    ------
+    harness.cancel.Cancelled : ``cancel`` was requested.
     """
     rows = np.asarray(controller.feedback_rows)
     x = np.zeros(a_d.shape[0])
@@ -198,6 +214,8 @@ def simulate_linear(a_d: np.ndarray, b_d: np.ndarray, c_y: np.ndarray, controlle
     out = {k: [] for k in ("u", "y", "z", "w", "v")}
     done = 0
     while done < n_ticks:
+        if cancel is not None:
+            cancel.check()
         n = min(block_ticks, n_ticks - done)
         w, v = noise.draw(n)
         for k in range(n):

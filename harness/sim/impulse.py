@@ -17,11 +17,16 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from harness.cancel import CancelToken
 from harness.config import integer_ratio
 from harness.sim.plant import Plant, modal_damping
 
 #: Pulse amplitude, N (unit-sample pulse: impulse of 1 N x dt).
 PULSE_N = 1.0
+#: Samples between cancellation checks: 1 s of a 1 kHz test, ~0.5 s of wall time
+#: (measured 0.48 ms per sample of 10 physics steps), so a cancelled test stops
+#: within a second; the check itself costs ~0.1 us.
+CANCEL_CHECK_SAMPLES = 1000
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,7 +51,8 @@ class ImpulseData:
 
 
 def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
-                      progress: Callable[[str], None] | None = None) -> np.ndarray:
+                      progress: Callable[[str], None] | None = None,
+                      cancel: CancelToken | None = None) -> np.ndarray:
     """Noise-free impulse responses of every actuator to every sensor.
 
     Parameters
@@ -55,10 +61,15 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
     sample_rate_hz : sensor sample rate; the physics step must divide its period.
     duration_s : record length; n_t = round(duration_s * sample_rate_hz) + 1 samples.
     progress : called with a one-line message per input.
+    cancel : checked before each input and every ``CANCEL_CHECK_SAMPLES`` samples.
 
     Returns
     -------
     (n_t, n_y, n_u) array of Markov parameters, m/s.
+
+    Raises
+    ------
+    harness.cancel.Cancelled : ``cancel`` was requested (no partial result is returned).
     """
     m = plant.model
     dt = 1.0 / sample_rate_hz
@@ -71,6 +82,8 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
         for j, act in enumerate(plant.actuator_ids):
             mujoco.mj_resetData(m, d)
             for k in range(n_t):
+                if cancel is not None and k % CANCEL_CHECK_SAMPLES == 0:
+                    cancel.check()
                 mujoco.mj_forward(m, d)
                 Y[k, :, j] = d.sensordata[plant.sensor_adr]
                 d.ctrl[act] = PULSE_N if k == 0 else 0.0
@@ -87,6 +100,12 @@ def add_noise(Y_clean: np.ndarray, *, fraction: float, rng: np.random.Generator)
     The paper's "normal distribution of 5 % rms noise" (Sec. V.A), read per channel:
     each of the n_y x n_u impulse responses gets its own level. All samples,
     including t = 0, are noisy, as a measurement would be.
+
+    Parameters
+    ----------
+    Y_clean : (n_t, n_y, n_u) noise-free impulse responses, m/s.
+    fraction : noise rms per channel as a fraction of its noise-free rms, >= 0.
+    rng : the Generator that draws the noise.
 
     Returns
     -------

@@ -33,14 +33,16 @@ import mujoco
 import numpy as np
 
 from harness.sim.truss import RIGID_OMEGA_RAD_S, Truss, modal_damping_matrix, normal_modes
+from moms.types import SecondOrderModel
 
 #: Central-difference step for K = -d(qfrc_passive)/dq, m. The passive force
 #: is linear in q up to the geometric term O(q/L); at 1e-6 m the truncation
 #: error is ~1e-12 relative and rounding ~1e-10.
 FD_STEP_M = 1e-6
-INTEGRATORS = {"RK4": mujoco.mjtIntegrator.mjINT_RK4,
-               "Euler": mujoco.mjtIntegrator.mjINT_EULER,
-               "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
+#: MuJoCo integrators by the names ``harness.config.INTEGRATORS`` accepts.
+MJ_INTEGRATORS = {"RK4": mujoco.mjtIntegrator.mjINT_RK4,
+                  "Euler": mujoco.mjtIntegrator.mjINT_EULER,
+                  "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,7 +82,7 @@ class TruthModel:
     omega_rad_s : (n_dof,) natural frequencies, ascending; Phi : (n_dof, n_dof)
         mass-normalized modes (Phi^T M Phi = I, Phi^T K Phi = diag(omega^2)).
     zeta : (n_dof,) modal damping ratios.
-    a, b, c : continuous state space, x = [q; q'], (2 n_dof, 2 n_dof), (2 n_dof, n_u), (n_y, 2 n_dof).
+    The first-order state space is ``second_order.state_space()`` (the one place it is assembled).
     """
 
     M: np.ndarray
@@ -97,18 +99,9 @@ class TruthModel:
         return self.M.shape[0]
 
     @property
-    def a(self) -> np.ndarray:
-        n = self.n_dof
-        minv = np.linalg.inv(self.M)
-        return np.block([[np.zeros((n, n)), np.eye(n)], [-minv @ self.K, -minv @ self.D]])
-
-    @property
-    def b(self) -> np.ndarray:
-        return np.vstack([np.zeros_like(self.B_force), np.linalg.solve(self.M, self.B_force)])
-
-    @property
-    def c(self) -> np.ndarray:
-        return np.hstack([np.zeros_like(self.C_vel), self.C_vel])
+    def second_order(self) -> SecondOrderModel:
+        """The model as ``moms.types.SecondOrderModel`` (its ``state_space()`` is x = [q; q'])."""
+        return SecondOrderModel(M=self.M, D=self.D, K=self.K, B=self.B_force, C_vel=self.C_vel)
 
 
 def load_plant(mjcf: str, truss: Truss, *, zeta: float, timestep_s: float,
@@ -121,13 +114,13 @@ def load_plant(mjcf: str, truss: Truss, *, zeta: float, timestep_s: float,
     truss : the hand-assembled truss (its M, K define the damped modes).
     zeta : modal damping ratio of every flexible mode (paper: 0.001).
     timestep_s : physics time step, s.
-    integrator : one of ``INTEGRATORS``.
+    integrator : one of ``MJ_INTEGRATORS``.
     """
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator {integrator!r}: must be one of {sorted(INTEGRATORS)}")
+    if integrator not in MJ_INTEGRATORS:
+        raise ValueError(f"integrator {integrator!r}: must be one of {sorted(MJ_INTEGRATORS)}")
     spec = mujoco.MjSpec.from_string(mjcf)
     spec.option.timestep = timestep_s
-    spec.option.integrator = INTEGRATORS[integrator]
+    spec.option.integrator = MJ_INTEGRATORS[integrator]
     model = spec.compile()
     omega, phi = normal_modes(truss.M, truss.K)
     zetas = np.where(omega > RIGID_OMEGA_RAD_S, zeta, 0.0)

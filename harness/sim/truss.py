@@ -166,6 +166,16 @@ class Truss:
         """(n_y,) DOF index of each velocity sensor (the nonzero column of each C_vel row)."""
         return np.argmax(np.abs(self.C_vel), axis=1)
 
+    @property
+    def collocated_rows(self) -> tuple[int, ...]:
+        """(n_u,) output row of the sensor at each actuator's DOF, in actuator order.
+
+        Derived from B and C (not from names or list positions): the feedback sets of
+        ``moms.lqg.feedback_sets`` come from this.
+        """
+        sensor_dof = self.sensor_dof.tolist()
+        return tuple(sensor_dof.index(int(a)) for a in self.actuator_dof)
+
     def dof_index(self, node: str, direction: str) -> int:
         return self.dof_names.index(f"{node}_{direction}")
 

@@ -1,4 +1,4 @@
-"""Tests of the closed-loop stage (``harness.closed_loop_stage``) and of interrupting it.
+"""Tests of the closed-loop stage (``harness.stages.closed_loop``, recorded by ``harness.io.recording``) and of interrupting it.
 
 Oracles:
 * covariance.csv: its numbers are recomputed independently from the MCAP
@@ -41,12 +41,17 @@ import pytest
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from harness import closed_loop_stage, old_stages as stages
+from harness.io import artifacts
+from harness.io import recording as io_recording
+from harness.io.rundir import RunDir
+from harness.stages import closed_loop as closed_loop_stage
+from harness.stages.identify import IdentifiedModel
+from harness.stages.plant import plant as plant_stage
 from harness.io import record, view
 from harness.config import config_from_dict, to_toml
-from harness.experiment import RunContext
+from harness.config import rng_for
 from moms import lqg, mass_stiffness, reduction, statistics
-from conftest import exact_modes
+from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
 pytestmark = pytest.mark.mujoco
 
@@ -127,17 +132,21 @@ def stage_run(tmp_path_factory):
         "cases": [STABLE_CASE, UNSTABLE_CASE], "rho": RHO, "duration_s": DURATION_S, "burn_in_s": BURN_IN_S,
         "n_batches": N_BATCHES, "rerun": "save"}})
     log: list[str] = []
-    ctx = RunContext(cfg=cfg, run_dir=out, log=log.append)
     (out / "config.toml").write_text(to_toml(cfg))
-    truss, _, plant, truth = stages.build_plant(cfg)
+    p = plant_stage(cfg)
+    truss, truth = p.truss, p.truth
     modes = exact_modes(truth)
     # msv = None: only MOMS and MT-MSM cases here; an MT-MSV case would fail loudly
-    ctx.results.update(truss=truss, plant=plant, truth=truth, modes=modes, msv=None,
-                       moms=mass_stiffness.build_moms(modes))
-    closed_loop_stage.run_cases(ctx, cfg.closed_loop.cases)
-    truth_ss = reduction.truth_state_space(truth.M, truth.K, truth.D, truth.B_force, truth.C_vel)
-    rom = reduction.moms_rom(ctx.results["moms"], 12).system
-    design = lqg.design_sampled_lqg(rom, feedback="hybrid", rho=RHO, period_s=PERIOD_S)
+    model = IdentifiedModel(modes=modes, msv=None, moms=mass_stiffness.build_moms(modes))
+    result = closed_loop_stage.closed_loop(
+        model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
+        sinks=io_recording.case_sinks(RunDir(out), truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
+        progress=log.append)
+    artifacts.write_closed_loop(RunDir(out), result)
+    truth_ss = truth.second_order.state_space()
+    rom = reduction.moms_rom(model.moms, 12).system
+    design = lqg.design_sampled_lqg(rom, feedback=TRUSS_FEEDBACK["hybrid"], rho=RHO, period_s=PERIOD_S,
+                                    weights=PAPER_WEIGHTS)
     with open(out / "closed_loop" / "covariance.csv", newline="") as f:
         reader = csv.DictReader(f)
         header, rows = reader.fieldnames, list(reader)
@@ -147,7 +156,7 @@ def stage_run(tmp_path_factory):
     burn_s = float(recording.metadata["case"]["burn_in_s"])
     tau = -1.0 / lqg.evaluate_sampled_loop(lqg.to_modal_coordinates(truth_ss), design).max_real_pole
     assert burn_s == pytest.approx(max(BURN_IN_S, closed_loop_stage.BURN_IN_TIME_CONSTANTS * tau), abs=PERIOD_S)
-    return {"dir": out, "ctx": ctx, "log": log, "truss": truss, "truth_ss": truth_ss, "design": design,
+    return {"dir": out, "result": result, "model": model, "log": log, "truss": truss, "truth_ss": truth_ss, "design": design,
             "header": header, "rows": rows, "mcap": out / "closed_loop" / f"{name}.mcap",
             "rrd": out / "closed_loop" / f"{name}.rrd",
             "recording": recording, "burn": round(burn_s / PERIOD_S), "n": round(DURATION_S / PERIOD_S)}
@@ -163,20 +172,20 @@ def test_covariance_csv_columns_and_rows(stage_run):
     rows = stage_run["rows"]
     assert [r["quantity"] for r in rows] == ["sigma_y", "sigma_u", *truss.sensor_names, *truss.actuator_names]
     assert {(r["method"], r["n_c"], r["feedback"], float(r["rho"])) for r in rows} == {
-        (closed_loop_stage.CASE_METHODS["MOMS"], "12", "hybrid", RHO)}
+        (reduction.METHOD_LABELS["MOMS"], "12", "hybrid", RHO)}
 
 
 def test_unstable_case_reported_not_simulated(stage_run):
     """The 2-state noncollocated design destabilizes the truth: status unstable, spectral radius > 1,
     no recording. Independent check: the continuous loop (Eq. 38's A_C) is unstable too."""
-    summary = {s["method"]: s for s in stage_run["ctx"].notes["closed_loop"]}
-    bad = summary[closed_loop_stage.CASE_METHODS["MT-MSM"]]
+    summary = {s["method"]: s for s in stage_run["result"].summary()}
+    bad = summary[reduction.METHOD_LABELS["MT-MSM"]]
     assert bad["status"] == "unstable" and bad["spectral_radius"] > 1
-    assert summary[closed_loop_stage.CASE_METHODS["MOMS"]]["status"] == "simulated"
+    assert summary[reduction.METHOD_LABELS["MOMS"]]["status"] == "simulated"
     assert not list((stage_run["dir"] / "closed_loop").glob("MT-MSM_nc2_*"))
-    modes = stage_run["ctx"].results["modes"]
-    design = lqg.design_sampled_lqg(reduction.mt_msm_rom(modes, 2).system, feedback="noncollocated", rho=RHO,
-                                    period_s=PERIOD_S)
+    modes = stage_run["model"].modes
+    design = lqg.design_sampled_lqg(reduction.mt_msm_rom(modes, 2).system, feedback=TRUSS_FEEDBACK["noncollocated"],
+                                    rho=RHO, period_s=PERIOD_S, weights=PAPER_WEIGHTS)
     cont = lqg.evaluate_closed_loop(lqg.to_modal_coordinates(stage_run["truth_ss"]), design.continuous)
     assert cont.status == lqg.UNSTABLE and cont.max_real_pole > 0
     # the growth rates agree: ln(radius) / T_c vs max Re(pole), 1 % (O(T_c) sampling effect)
@@ -198,7 +207,7 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
     cont = lqg.evaluate_closed_loop(truth_m, design.continuous)
     samp = lqg.evaluate_sampled_loop(truth_m, design)
     loop = lqg.assemble_sampled_loop(truth_m, design)
-    e = np.diag(np.r_[np.full(3, lqg.W_INTENSITY), np.full(6, lqg.V_INTENSITY)]) / PERIOD_S
+    e = np.diag(np.r_[np.full(3, PAPER_WEIGHTS.w_intensity), np.full(6, PAPER_WEIGHTS.v_intensity)]) / PERIOD_S
     per_batch = n // N_BATCHES
     for q, topic, analytic_c, analytic_s, sl in (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6)),
                                                  ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u,
@@ -260,7 +269,7 @@ def test_recorded_controller_is_the_design(stage_run):
         for key, mat in (("A", k.a), ("B", k.b), ("C", k.c), ("D", k.d)):
             np.testing.assert_allclose(f[key], mat, rtol=1e-12, atol=1e-12 * np.abs(mat).max())
         assert float(f["dt_s"]) == PERIOD_S
-        np.testing.assert_array_equal(f["feedback_rows"], lqg.FEEDBACK_SETS["hybrid"])
+        np.testing.assert_array_equal(f["feedback_rows"], TRUSS_FEEDBACK["hybrid"].rows)
 
 
 def test_rrd_verifies_and_replay_matches_live(stage_run, rerun_cli, tmp_path):

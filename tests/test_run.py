@@ -24,7 +24,7 @@ import scipy.linalg
 
 from harness import cli
 from harness.config import STAGES, ROM_METHODS, load_config
-from harness.experiment import save_npz, write_text
+from harness.io.rundir import save_npz, write_text
 from moms import lqg
 
 SEED = 7
@@ -543,7 +543,7 @@ def test_lqg_csv(pipe):
     assert len(opt) == n_fb * n_rho and all(r["stable"] == "True" for r in opt.values())
 
     def cost(r):
-        return lqg.Q_WEIGHT * float(r["sigma_y"]) + float(r["rho"]) ** 2 * lqg.R_WEIGHT * float(r["sigma_u"])
+        return ctl.q_weight * float(r["sigma_y"]) + float(r["rho"]) ** 2 * ctl.r_weight * float(r["sigma_u"])
 
     for r in rows:
         if r["stable"] == "True":

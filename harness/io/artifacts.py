@@ -1,0 +1,174 @@
+"""Stage results -> run-directory artifacts, and back.
+
+Each ``write_<stage>`` writes the files a user loads with numpy or a spreadsheet
+(``truth.npz``, ``markov.npz``, ``era.npz``, ``modal.npz``, ``moms.npz``, CSV tables)
+and the complete typed result; each ``load_<stage>`` rebuilds the result from the run
+directory, equal to what was written (``harness.io.codec``). ``truth.npz`` and
+``markov.npz`` are themselves the stored results (their keys are the result's fields);
+the identify, control and closed-loop results are in ``results/<stage>.npz``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from harness.config import Config, load_config
+from harness.io import codec
+from harness.io.rundir import CONFIG, RunDir, save_npz, write_text
+from harness.report.tables import table_to_csv, table_to_markdown
+from harness.sim.plant import TruthModel
+from harness.stages.closed_loop import COVARIANCE_COLUMNS, ClosedLoopResult, CovarianceRow
+from harness.stages.control import ControlResult
+from harness.stages.identify import IdentifyResult
+from harness.stages.impulse import ImpulseResult
+from harness.stages.plant import PlantResult, model_for, plant_from_mjcf, plant_result
+
+TRUTH = "truth.npz"
+MODEL_XML = "model.xml"
+MARKOV = "markov.npz"
+RESULTS = "results"
+LQG_COLUMNS = ("method", "n_c", "feedback", "rho", "sigma_y", "sigma_u", "stable", "max_real_pole", "status",
+               "riccati_residual", "lyapunov_residual")
+COVARIANCE_CSV = "closed_loop/covariance.csv"
+
+
+def result_path(run: RunDir, stage: str) -> Path:
+    """``results/<stage>.npz`` of a run."""
+    return run.path(f"{RESULTS}/{stage}.npz")
+
+
+def _csv(columns: tuple[str, ...], rows: list[object]) -> str:
+    def cell(v: object) -> str:
+        return "" if v is None else str(v)
+
+    lines = [",".join(columns)] + [",".join(cell(getattr(r, c)) for c in columns) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- plant
+
+
+def write_plant(run: RunDir, res: PlantResult) -> None:
+    """truth.npz (the TruthModel, plus geometry and names), frequencies.csv, model.xml."""
+    t = res.truss
+    codec.save(run.path(TRUTH), res.truth, extra=dict(
+        node_xy=t.node_xy, bars=t.bars, dof_names=np.array(t.dof_names), actuator_names=np.array(t.actuator_names),
+        sensor_names=np.array(t.sensor_names), mjcf=np.array(res.mjcf)))
+    tr = res.truth
+    lines = ["mode,f_hz,omega_rad_s,zeta"] + [f"{i + 1},{w / (2 * np.pi):.6f},{w:.6f},{z:.6g}"
+                                             for i, (w, z) in enumerate(zip(tr.omega_rad_s, tr.zeta))]
+    write_text(run.path("frequencies.csv"), "\n".join(lines) + "\n")
+    write_text(run.path(MODEL_XML), res.mjcf)
+
+
+def load_plant(root: Path, cfg: Config | None = None) -> PlantResult:
+    """The plant of a run: truss from its config, MuJoCo model from its model.xml, truth from truth.npz.
+
+    Parameters
+    ----------
+    root : the run directory.
+    cfg : its configuration (read from ``config.toml`` if ``None``).
+    """
+    cfg = load_config(root / CONFIG) if cfg is None else cfg
+    truss, _ = model_for(cfg)
+    mjcf = (root / MODEL_XML).read_text()
+    truth = codec.load(root / TRUTH, TruthModel)
+    return plant_result(cfg, truss, mjcf, plant_from_mjcf(cfg, truss, mjcf), truth)
+
+
+# --------------------------------------------------------------------------- impulse
+
+
+def write_impulse(run: RunDir, res: ImpulseResult) -> None:
+    """markov.npz: the ImpulseResult (keys dt_s, Y_clean, Y_noisy, Y_exact_zoh, seed, noise_rms, ...)."""
+    codec.save(run.path(MARKOV), res)
+
+
+def load_impulse(root: Path) -> ImpulseResult:
+    """The impulse result of a run (markov.npz)."""
+    return codec.load(root / MARKOV, ImpulseResult)
+
+
+# --------------------------------------------------------------------------- identify
+
+
+def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse: ImpulseResult) -> None:
+    """era.npz, modal.npz, moms.npz, modes.csv and results/identify.npz."""
+    real, modes, mm, sc = res.realization, res.modes, res.moms, res.score
+    truss, m = plant.truss, sc.match
+    f_id = modes.omega_rad_s / (2 * np.pi)
+    codec.save(result_path(run, "identify"), res)
+    save_npz(run.path("era.npz"), A_d=real.discrete.a, B_d=real.discrete.b, C_d=real.discrete.c, D_d=real.discrete.d,
+             A_c=real.continuous.a, B_c=real.continuous.b, C_c=real.continuous.c, D_c=real.continuous.d,
+             dt_s=impulse.dt_s, hankel_sv=real.hankel_sv, order=real.order, n_block_rows=real.n_block_rows,
+             n_block_cols=real.n_block_cols, orders=res.study.orders, kbar_norm=res.study.kbar_norm,
+             kbar6_norm=res.study.kbar6_norm, kbar_true_norm=sc.kbar_true_norm, kbar6_true_norm=sc.kbar6_true_norm,
+             rejected_lambda_c=np.array([p.lambda_c for p in real.rejected], dtype=complex),
+             rejected_reason=np.array([p.reason for p in real.rejected], dtype=str))
+    save_npz(run.path("modal.npz"), omega_rad_s=modes.omega_rad_s, freq_hz=f_id, zeta=modes.zeta,
+             phi_sensors=modes.phi_sensors, phi_inputs=modes.phi_inputs, Xi=modes.Xi, collocated=modes.collocated,
+             complexity=modes.complexity, msv=res.msv, emac=real.modes.emac, mpc=real.modes.mpc,
+             truth_mode=m.truth_index + 1, freq_err=m.freq_err, zeta_err=m.zeta_err, shape_err=m.shape_err,
+             sensor_names=np.array(truss.sensor_names), actuator_names=np.array(truss.actuator_names))
+    save_npz(run.path("moms.npz"), Kbar=mm.Kbar, Mbar=mm.Mbar, Dbar=mm.Dbar, Khat=mm.Khat, Mhat=mm.Mhat,
+             Dhat=mm.Dhat, Mc=mm.Mc, Omega_xi=mm.Omega_xi, omega_xi_rad_s=mm.omega_xi_rad_s,
+             Sigma=res.interface_mass.measure, Sigma_order=res.interface_mass.order, C_sensors_moms=mm.C_s,
+             T=mm.Phi_moms, B_hat=mm.B_hat, Kbar_truth=sc.kbar_true)
+    write_text(run.path("modes.csv"), modes_csv(res, plant))
+
+
+def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
+    """Per identified mode: matched truth mode, frequencies, errors and the ERA indicators."""
+    modes, real, m = res.modes, res.realization, res.score.match
+    f_true = plant.truth.omega_rad_s / (2 * np.pi)
+    match = m.truth_index
+    head = "mode,truth_mode,f_true_hz,f_id_hz,freq_err_percent,zeta_id,zeta_err,shape_err,msv,emac,mpc,complexity"
+    rows = [f"{i + 1},{match[i] + 1},{f_true[match[i]]:.6f},{modes.omega_rad_s[i] / (2 * np.pi):.6f},"
+            f"{100 * m.freq_err[i]:.5f},{modes.zeta[i]:.6g},{m.zeta_err[i]:.3g},{m.shape_err[i]:.4g},"
+            f"{real.modes.msv[i]:.4f},{real.modes.emac[i]:.4f},{real.modes.mpc[i]:.4f},{modes.complexity[i]:.3g}"
+            for i in range(modes.n_modes)]
+    return "\n".join([head, *rows]) + "\n"
+
+
+def load_identify(root: Path) -> IdentifyResult:
+    """The identify result of a run (results/identify.npz)."""
+    return codec.load(root / RESULTS / "identify.npz", IdentifyResult)
+
+
+# --------------------------------------------------------------------------- control
+
+
+def write_control(run: RunDir, res: ControlResult) -> None:
+    """table1/table2 (.csv, .md), lqg.csv and results/control.npz."""
+    for name, rows in (("table1", res.table1), ("table2", res.table2)):
+        write_text(run.path(f"{name}.csv"), table_to_csv(rows))
+        write_text(run.path(f"{name}.md"), table_to_markdown(rows))
+    write_text(run.path("lqg.csv"), _csv(LQG_COLUMNS, list(res.sweep)))
+    codec.save(result_path(run, "control"), res)
+
+
+def load_control(root: Path) -> ControlResult:
+    """The control result of a run (results/control.npz)."""
+    return codec.load(root / RESULTS / "control.npz", ControlResult)
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+def write_covariance_csv(run: RunDir, rows: tuple[CovarianceRow, ...]) -> None:
+    """closed_loop/covariance.csv (rewritten after every case, so an interrupted run keeps what is done)."""
+    write_text(run.path(COVARIANCE_CSV), _csv(COVARIANCE_COLUMNS, list(rows)))
+
+
+def write_closed_loop(run: RunDir, res: ClosedLoopResult) -> None:
+    """closed_loop/covariance.csv and results/closed_loop.npz."""
+    write_covariance_csv(run, res.rows)
+    codec.save(result_path(run, "closed_loop"), res)
+
+
+def load_closed_loop(root: Path) -> ClosedLoopResult:
+    """The closed-loop result of a run (results/closed_loop.npz)."""
+    return codec.load(root / RESULTS / "closed_loop.npz", ClosedLoopResult)
+

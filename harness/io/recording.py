@@ -1,0 +1,137 @@
+"""MCAP records (and the Rerun view) of the impulse tests and of each closed-loop case.
+
+MCAP is the record, Rerun a view of the same blocks: ``case_sink`` hands every block of
+the closed loop to both, and ``harness replay`` rebuilds the view from the MCAP alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from harness.io import record, view
+from harness.io.rundir import CONFIG, RunDir, versions
+from harness.sim.closed_loop import LoopBlock
+from harness.sim.truss import Truss
+from harness.stages.closed_loop import CasePlan
+from harness.stages.impulse import ImpulseResult
+
+IMPULSE_MCAP = "impulse.mcap"
+#: Signal topics of a closed-loop record, in logging order.
+SIGNAL_TOPICS = (record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT)
+
+
+def record_impulse(run: RunDir, impulse: ImpulseResult, truss: Truss) -> None:
+    """impulse.mcap: per input one signal channel of the noisy and one of the clean outputs.
+
+    Parameters
+    ----------
+    run : the run directory (its config.toml is attached).
+    impulse : the impulse stage's result.
+    truss : geometry and names.
+    """
+    t, Y, Yn = impulse.t_s, impulse.Y_clean, impulse.Y_noisy
+    meta = {"seed": str(impulse.seed), "dt_s": repr(float(t[1] - t[0])),
+            "noise_rms_fraction": repr(impulse.noise_rms_fraction),
+            "convention": "unit-sample ZOH force pulse, 1 N over [0, dt) on one input; outputs sampled at k dt"}
+    with record.McapRecorder(run.path(IMPULSE_MCAP), metadata={"run": meta, "versions": versions()},
+                             geometry=record.TrussGeometry.from_truss(truss)) as rec:
+        rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
+        for j, a in enumerate(truss.actuator_names):
+            for kind, data in (("y_noisy", Yn), ("y_clean", Y)):
+                rec.add_signal_block(f"/impulse/{a}/{kind}", t, data[:, :, j], names=list(truss.sensor_names),
+                                     units="m/s", timeline="impulse_time")
+
+
+def signal_names(truss: Truss, feedback_rows: tuple[int, ...], n_c: int) -> dict[str, tuple[list[str], str]]:
+    """Recorded signal topics -> (column names, unit).
+
+    Parameters
+    ----------
+    truss : sensor and actuator names.
+    feedback_rows : sensor rows fed back (the z and v columns).
+    n_c : controller states (the xhat columns).
+    """
+    z_names = [truss.sensor_names[i] for i in feedback_rows]
+    return {record.TOPIC_Y: (list(truss.sensor_names), "m/s"), record.TOPIC_U: (list(truss.actuator_names), "N"),
+            record.TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
+            record.TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), record.TOPIC_Z: (z_names, "m/s"),
+            record.TOPIC_XHAT: ([f"xi{i}" for i in range(n_c)], "1")}
+
+
+def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
+                 names: dict[str, tuple[list[str], str]]) -> None:
+    """One block of the loop into the MCAP record and the Rerun view (the same data to both)."""
+    for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
+                        (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
+        n, unit = names[topic]
+        rec.add_signal_block(topic, b.t_s, data, names=n, units=unit)
+        rv.log_signal(topic, b.t_s, data, names=n, units=unit)
+    rec.add_truss_frames(b.t_s, b.q)
+    rv.log_truss(b.t_s, b.q, u=b.u)
+
+
+def case_paths(plan: CasePlan) -> tuple[str, str]:
+    """(MCAP, .rrd) paths of a case, relative to the run directory."""
+    return f"closed_loop/{plan.case.name}.mcap", f"closed_loop/{plan.case.name}.rrd"
+
+
+def case_metadata(plan: CasePlan, *, seed: int) -> dict[str, dict[str, str]]:
+    """MCAP metadata of a case: its definition, timing convention, analytic values, versions."""
+    period, cont, samp = plan.period_s, plan.continuous, plan.sampled
+    return {"case": {"method": plan.case.method, "n_c": str(plan.n_c), "feedback": plan.case.feedback,
+                     "rho": repr(plan.rho), "controller_period_s": repr(period),
+                     "burn_in_s": repr(plan.burn_ticks * period), "duration_s": repr(plan.n_ticks * period),
+                     "seed": str(seed),
+                     "timing": "z_k read at t_k after mj_forward; u_k = C xi_k + D z_k applied with w_k over [t_k, t_k+T_c)"},
+            "analytic": {"sigma_y_continuous": repr(cont.sigma_y), "sigma_u_continuous": repr(cont.sigma_u),
+                         "sigma_y_sampled": repr(samp.sigma_y), "sigma_u_sampled": repr(samp.sigma_u)},
+            "versions": versions()}
+
+
+def controller_npz(plan: CasePlan) -> bytes:
+    """The controller and its ROM as an .npz attachment (A, B, C, D, dt_s, feedback_rows, A_R, B_R, C_R)."""
+    c, r = plan.design.controller, plan.rom
+    buf = io.BytesIO()
+    np.savez(buf, A=c.a, B=c.b, C=c.c, D=c.d, dt_s=plan.period_s, feedback_rows=np.array(plan.feedback_rows),
+             A_R=r.a, B_R=r.b, C_R=r.c)
+    return buf.getvalue()
+
+
+def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str
+               ) -> Callable[[CasePlan], contextlib.AbstractContextManager[Callable[[LoopBlock], None]]]:
+    """Sink factory for ``harness.stages.closed_loop.closed_loop``: MCAP + Rerun per case.
+
+    Parameters
+    ----------
+    run : the run directory (config.toml is attached to every record).
+    truss : geometry and names.
+    seed : the run's seed (metadata).
+    rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
+    """
+    geometry = record.TrussGeometry.from_truss(truss)
+
+    @contextlib.contextmanager
+    def sink(plan: CasePlan) -> Iterator[Callable[[LoopBlock], None]]:
+        mcap_rel, rrd_rel = case_paths(plan)
+        analytic_rms = {record.TOPIC_Y: float(np.sqrt(plan.sampled.sigma_y)),
+                        record.TOPIC_U: float(np.sqrt(plan.sampled.sigma_u))}
+        viewer = view.open_viewer(rerun, rrd_path=run.path(rrd_rel) if rerun == "save" else None,
+                                  recording_id=plan.case.name,
+                                  blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
+        names = signal_names(truss, plan.feedback_rows, plan.design.controller.a.shape[0])
+        with record.McapRecorder(run.path(mcap_rel), geometry=geometry, metadata=case_metadata(plan, seed=seed)) as rec, \
+                view.RunView(viewer.rec, geometry, analytic_rms=analytic_rms) as rv:
+            rec.add_attachment("controller.npz", controller_npz(plan), "application/x-npz")
+            rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
+            try:
+                yield lambda b: record_block(rec, rv, b, names)
+            finally:
+                rv.flush()
+                rec.add_metadata(view.VIEW_METADATA, rv.view_metadata())
+                viewer.close()
+
+    return sink

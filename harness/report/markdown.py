@@ -1,0 +1,96 @@
+"""report.md: every number of the run beside the paper's, from the stage results."""
+
+from __future__ import annotations
+
+from harness.config import Config
+from harness.report.claims import claims_markdown, table2_comparison_markdown
+from harness.report.tables import table_to_markdown
+from harness.stages.closed_loop import BURN_IN_TIME_CONSTANTS, ClosedLoopResult
+from harness.stages.control import ControlResult
+from harness.stages.identify import IdentifyResult
+
+
+def identify_markdown(res: IdentifyResult) -> str:
+    """The identification paragraph (Figs. 3-5, Table 2's full-order row)."""
+    s = res.summary()
+    return (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s['kbar_converged_order']} on "
+            f"(figures/order_convergence.png, cf. Fig. 3). "
+            f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
+            f"{s['n_modes_identified']} modes identified, {s['n_rejected_poles']} poles rejected "
+            f"({'; '.join(s['rejected']) or 'none'}); truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
+            f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
+            f"damping-ratio error max {s['max_abs_zeta_err']:.2e} (median {s['median_abs_zeta_err']:.1e}); "
+            f"identified Kbar vs truth Guyan Kbar: {s['Kbar_rel_err_percent']:.3f} % (spectral norm).\n"
+            f"Static completeness of the full identified model (Eq. 29): {s['static_completeness_percent_norm_difference']:.4f} % "
+            f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
+            f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "
+            f"stabilization.png, Khat.png (Fig. 4), Mhat.png (Fig. 5), frf_identified.png.\n")
+
+
+def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
+    """The closed-loop section: per case (a), (b), (c) ± SE of sigma_y and sigma_u."""
+    cl = cfg.closed_loop
+    md = ["| case | quantity | (a) continuous | (b) sampled | (c) simulated ± SE (batch means) | predicted SE | "
+          "within 3 SE |", "|---|---|---|---|---|---|---|"]
+    for case, c in zip(cl.cases, res.cases):
+        for r in c.rows[:2]:
+            md.append(f"| {case} | {r.quantity} | {r.analytic_continuous:.5g} | {r.analytic_sampled:.5g} | "
+                      f"{r.simulated:.5g} ± {r.std_error:.2g} | {r.predicted_std_error:.2g} | "
+                      f"{'yes' if r.within_3se else 'NO'} |")
+    return ("Sampled-data LQG (current estimator, T_c = "
+            f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
+            f"rho = {cl.rho:g}, simulated long enough for a predicted relative standard error of "
+            f"{100 * cl.target_rel_se:g} % (at most {cl.max_duration_s:g} s) after a burn-in of "
+            f"at least {cl.burn_in_s:g} s and {BURN_IN_TIME_CONSTANTS:g} slowest closed-loop time constants; "
+            f"standard errors by batch means over {cl.n_batches} batches. (a) is the paper's "
+            "continuous Eq. 38; (b) the discrete Lyapunov solution of the loop as implemented; "
+            "(c) MuJoCo.\n\n" + "\n".join(md) + "\n")
+
+
+def report_markdown(cfg: Config, identified: IdentifyResult, control: ControlResult,
+                    closed_loop: ClosedLoopResult | None = None) -> str:
+    """report.md: Tables 1-2 and the paper's statements with this run's numbers, figures, closed loop.
+
+    Parameters
+    ----------
+    cfg : the run configuration.
+    identified : the identify stage's result.
+    control : the control stage's result.
+    closed_loop : the closed-loop stage's result, if it ran.
+    """
+    ctl = cfg.control
+    figs = "\n".join(f"![{fb} N_C={n_c}](figures/lqg_{fb}_nc{n_c}.png)" for fb in ctl.feedback_sets
+                     for n_c in ctl.rom_sizes)
+    text = f"""# Run report
+
+Seed {cfg.seed}. Every number below was computed in this run; the paper's values are quoted for comparison.
+
+## Identification
+
+{identify_markdown(identified)}
+
+## Table 1: modal controllability measures (normalized to 1)
+
+{table_to_markdown(control.table1)}
+The paper's Table 1 has MOMS 1.0000, 0.7410, 0.4497, ...; MT-MSV 1.0000, 0.8514, 0.5379, ...; MT-MSM 1.0000,
+0.1512, 0.0774, ... (its truss; the orderings, not the values, are comparable).
+
+## Table 2: error in ROM static completeness (Eq. 29)
+
+{table2_comparison_markdown(control.table2)}
+## The paper's statements
+
+{claims_markdown(control.claims)}
+## LQG trade-off curves (Figs. 6-11)
+
+sigma_y = tr Y vs sigma_u = tr U (Eqs. 38-40) of each ROM-based LQG controller closed around the full-order truth,
+rho from {ctl.rho_min:g} to {ctl.rho_max:g} ({ctl.n_rho} values, log-spaced; sigma_y saturates at both ends). Dashed:
+full-order designs on the identified model and on the truth.
+
+{figs}
+
+ROM frequency responses against the truth: {", ".join(f"figures/rom_frf_nc{n}.png" for n in ctl.rom_sizes)}.
+"""
+    if closed_loop is not None:
+        text += "\n## Closed loop in MuJoCo\n\n" + closed_loop_markdown(closed_loop, cfg)
+    return text

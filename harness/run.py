@@ -1,0 +1,198 @@
+"""The runner: the configured stages in order, each result written, plotted and reported.
+
+    plant -> impulse -> identify -> control -> closed_loop
+
+Each stage is a function from typed results to a typed result (``harness.stages``);
+after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.recording``)
+and figures (``harness.report.plots``) are written, then the manifest. ``report.md``
+is written after ``control`` and again after ``closed_loop``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from harness.cancel import CancelToken
+from harness.config import Config, rng_for, to_toml
+from harness.io import artifacts, recording
+from harness.io.rundir import CONFIG, RunDir, new_run_dir, write_manifest, write_text
+from harness.report import plots
+from harness.report.markdown import report_markdown
+from harness.stages.closed_loop import ClosedLoopResult, closed_loop
+from harness.stages.control import control
+from harness.stages.identify import IdentifyResult, identify
+from harness.stages.impulse import impulse
+from harness.stages.plant import PlantResult, plant
+
+REPORT = "report.md"
+SIMULATIONS = "simulations"
+
+
+@dataclass
+class _Progress:
+    """Stages done, their wall times and summaries, for the manifest (the runner's own bookkeeping)."""
+
+    run: RunDir
+    seed: int
+    stages: tuple[str, ...]
+    log: Callable[[str], None]
+    done: list[str] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    summary: dict[str, object] = field(default_factory=dict)
+
+    def manifest(self, status: str, error: str | None = None) -> None:
+        write_manifest(self.run, status=status, seed=self.seed, stages=self.stages, done=self.done,
+                       timings_s=self.timings_s, summary=self.summary, error=error)
+
+    @contextlib.contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        self.log(f"[{name}] ...")
+        t0 = time.perf_counter()
+        yield
+        self.timings_s[name] = time.perf_counter() - t0
+        self.done.append(name)
+        self.log(f"[{name}] done in {self.timings_s[name]:.1f} s")
+        self.manifest("running")
+
+    @contextlib.contextmanager
+    def finalizing(self) -> Iterator[None]:
+        """Status ``incomplete`` on an interrupt, ``failed`` on an exception (re-raised), else ``complete``."""
+        self.manifest("running")
+        try:
+            yield
+        except KeyboardInterrupt:
+            self.manifest("incomplete", error="interrupted")
+            self.log(f"interrupted: {self.run.root} is incomplete; missing stages: "
+                     f"{', '.join(s for s in self.stages if s not in self.done)}")
+            raise
+        except Exception as exc:
+            self.manifest("failed", error=f"{type(exc).__name__}: {exc}")
+            raise
+        self.timings_s["total"] = sum(self.timings_s.values())
+        self.manifest("complete")
+
+
+def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
+                   log: Callable[[str], None] = print, cancel: CancelToken | None = None) -> Path:
+    """Run the configured stages into a new run directory and return its path.
+
+    Parameters
+    ----------
+    cfg : a validated configuration; ``cfg.stages`` is a prefix of the stage order.
+    out : run directory (default ``recordings/run-<time>-seed<seed>``).
+    force : replace an existing run directory.
+    log : progress lines.
+    cancel : checked by the long loops; a cancellation leaves ``status: incomplete``.
+    """
+    run = new_run_dir(out, force=force, seed=cfg.seed)
+    write_text(run.root / CONFIG, to_toml(cfg))
+    prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, log=log)
+    say = lambda s: log("  " + s)  # noqa: E731
+    wanted = set(cfg.stages)
+    with prog.finalizing():
+        with prog.stage("plant"):
+            p = plant(cfg)
+            say(f"{p.truss.n_dof} DOF, {len(p.truss.bars)} bars; MuJoCo K vs hand assembly: rel. err "
+                f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
+            artifacts.write_plant(run, p)
+            plots.plot_plant(run, p)
+            prog.summary["plant"] = p.summary()
+        if "impulse" in wanted:
+            with prog.stage("impulse"):
+                imp = impulse(p, cfg.impulse, rng=rng_for(cfg, "impulse-noise"), seed=cfg.seed, cancel=cancel,
+                              progress=say)
+                say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
+                artifacts.write_impulse(run, imp)
+                plots.plot_impulse(run, imp)
+                recording.record_impulse(run, imp, p.truss)
+                prog.summary["impulse"] = imp.summary()
+        if "identify" in wanted:
+            with prog.stage("identify"):
+                ident = identify(imp, p, cfg.identification, cancel=cancel, progress=say)
+                s = ident.summary()
+                say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
+                    f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
+                    f"{s['Kbar_rel_err_percent']:.3f} %, static completeness "
+                    f"{s['static_completeness_percent_norm_difference']:.4f} % / "
+                    f"{s['static_completeness_percent_error_norm']:.4f} %")
+                artifacts.write_identify(run, ident, p, imp)
+                plots.plot_identify(run, ident, p, imp)
+                prog.summary["identify"] = s
+        if "control" in wanted:
+            with prog.stage("control"):
+                ctl = control(ident.model, p, cfg.control, cancel=cancel, progress=say)
+                artifacts.write_control(run, ctl)
+                plots.plot_control(run, ctl, p, cfg)
+                write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
+                prog.summary["control"] = ctl.summary()
+        if "closed_loop" in wanted:
+            with prog.stage("closed_loop"):
+                cl = run_closed_loop(run, cfg, ident, p, log=say, cancel=cancel)
+                write_text(run.path(REPORT), report_markdown(cfg, ident, ctl, cl))
+                prog.summary["closed_loop"] = cl.summary()
+    return run.root
+
+
+def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantResult, *,
+                    log: Callable[[str], None], cancel: CancelToken | None) -> ClosedLoopResult:
+    """The closed-loop stage with its recordings, covariance.csv after every case, then figures.
+
+    Parameters
+    ----------
+    run : where the recordings and tables go.
+    cfg : the configuration (``closed_loop`` and ``control`` sections, seed).
+    ident : the identified model.
+    p : the plant.
+    log : progress lines.
+    cancel : cancellation token.
+    """
+    done = []
+
+    def on_case(c):
+        done.append(c)
+        artifacts.write_covariance_csv(run, tuple(r for x in done for r in x.rows))
+
+    cl = closed_loop(ident.model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
+                     sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
+                     on_case=on_case, cancel=cancel, progress=log)
+    artifacts.write_closed_loop(run, cl)
+    plots.plot_closed_loop(run, cl)
+    return cl
+
+
+def simulate_from_run(source: Path, cfg: Config, *, log: Callable[[str], None] = print,
+                      cancel: CancelToken | None = None) -> Path:
+    """Closed-loop cases of ``cfg`` against the identified model of an earlier run.
+
+    Parameters
+    ----------
+    source : a run directory that finished ``identify``.
+    cfg : its configuration with the closed-loop overrides applied (validated).
+    log : progress lines.
+    cancel : cancellation token.
+
+    Returns
+    -------
+    The new directory ``<source>/simulations/<time>``.
+    """
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = source / SIMULATIONS / stamp
+    k = 1
+    while out.exists():
+        out = source / SIMULATIONS / f"{stamp}-{k}"
+        k += 1
+    out.mkdir(parents=True)
+    run = RunDir(out)
+    write_text(out / CONFIG, to_toml(cfg))
+    p = artifacts.load_plant(source, cfg)
+    ident = artifacts.load_identify(source)
+    prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), log=log)
+    with prog.finalizing(), prog.stage("closed_loop"):
+        cl = run_closed_loop(run, cfg, ident, p, log=lambda s: log("  " + s), cancel=cancel)
+        prog.summary["closed_loop"] = cl.summary()
+    return out

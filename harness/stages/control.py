@@ -1,0 +1,138 @@
+"""Stage 4, control: ROMs, Tables 1-2, LQG rho sweeps scored against the truth (Figs. 6-11)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from harness.cancel import CancelToken
+from harness.config import ControlConfig
+from harness.report.claims import Claim, claims
+from harness.stages.identify import IdentifiedModel
+from harness.stages.plant import PlantResult
+from moms import lqg, reduction
+from moms.lqg import SweepRow
+from moms.reduction import ReducedModel, Table1Row, Table2Row
+from moms.types import StateSpace
+
+#: Labels of the two full-order reference designs in the sweep.
+FULL_IDENTIFIED = "full identified"
+FULL_TRUTH = "full truth"
+
+
+@dataclass(frozen=True, eq=False)
+class LabeledRom:
+    """A ROM of the sweep: its label (as in the sweep rows), order and continuous state space."""
+
+    label: str
+    n_c: int
+    system: StateSpace
+
+
+@dataclass(frozen=True, eq=False)
+class ControlResult:
+    """ROM tables and LQG trade-off curves of a run.
+
+    Attributes
+    ----------
+    table1 : Table 1 rows (ordered normalized controllability measures).
+    table2 : Table 2 rows (static completeness error of each ROM, Eq. 29).
+    sweep : one row per (ROM or reference, feedback set, rho): sigma_y, sigma_u of the
+        ROM-based design closed around the truth (Eqs. 36-40).
+    rhos : (n_rho,) the rho grid.
+    claims : the paper's statements with this run's numbers and verdicts.
+    rom_sizes : the ROM orders N_C of the sweep.
+    roms : the ROMs of the sweep (for the frequency-response figures).
+    """
+
+    table1: tuple[Table1Row, ...]
+    table2: tuple[Table2Row, ...]
+    sweep: tuple[SweepRow, ...]
+    rhos: np.ndarray
+    claims: tuple[Claim, ...]
+    rom_sizes: tuple[int, ...]
+    roms: tuple[LabeledRom, ...]
+
+    def summary(self) -> dict[str, object]:
+        """JSON-able key figures (manifest)."""
+        return {"n_designs": len(self.sweep), "n_unstable": sum(not r.stable for r in self.sweep),
+                "table2": [dict(model=r.model, n_c=r.n_c, percent_norm_difference=r.percent_norm_difference,
+                                percent_error_norm=r.percent_error_norm) for r in self.table2],
+                "claims": [{"claim": c.statement, "numbers": c.numbers, "verdict": c.verdict} for c in self.claims]}
+
+
+def rom(model: IdentifiedModel, method: str, n_c: int, *, msm_equation: int) -> ReducedModel:
+    """The ROM of ``method`` (a config name, or ``"full"``) at order ``n_c`` from the identified model.
+
+    Parameters
+    ----------
+    model : the identified model.
+    method : one of ``moms.reduction.ROM_METHODS`` or ``"full"``.
+    n_c : ROM order (first-order states; ignored for ``"full"``).
+    msm_equation : 27 or 28, the MT-MSM ordering.
+    """
+    return reduction.build_rom(method, n_c, modes=model.modes, msv=model.msv, moms=model.moms,
+                               msm_equation=msm_equation)
+
+
+def sweep_roms(model: IdentifiedModel, n_c: int, cfg: ControlConfig) -> list[tuple[str, ReducedModel]]:
+    """(label, ROM) of the configured methods at ``n_c``; MT-MSM also by the other equation (27 or 28).
+
+    Parameters
+    ----------
+    model : the identified model.
+    n_c : ROM order.
+    cfg : control settings (methods, MT-MSM equation).
+    """
+    out = []
+    for method in cfg.methods:
+        out.append((reduction.METHOD_LABELS[method], rom(model, method, n_c, msm_equation=cfg.msm_equation)))
+        if method == "MT-MSM":  # the paper's claim about Eq. 27 needs both orderings
+            other = 27 if cfg.msm_equation == 28 else 28
+            out.append((f"{reduction.METHOD_MT_MSM} (Eq. {other})", rom(model, method, n_c, msm_equation=other)))
+    return out
+
+
+def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
+            cancel: CancelToken | None = None, progress: Callable[[str], None] | None = None) -> ControlResult:
+    """Tables 1-2 and the LQG rho sweep of every ROM and both full-order references.
+
+    Parameters
+    ----------
+    model : the identified model.
+    plant : the truth (designs are scored against it) and the feedback sets of the truss.
+    cfg : ROM sizes and methods, weights and intensities (Eqs. 33, 35), rho grid.
+    cancel : checked after every (ROM, feedback set) sweep.
+    progress : called with one line per sweep.
+
+    Returns
+    -------
+    ``ControlResult``.
+    """
+    modes, msv, mm = model.modes, model.msv, model.moms
+    truth_ss = plant.truth.second_order.state_space()
+    t1 = reduction.table1_rows(mm, modes, msv=msv, n_c=cfg.table1_n_c, msm_equation=cfg.msm_equation)
+    t2 = reduction.table2_rows(modes, truth_ss, msv=msv, moms=mm, orders=cfg.rom_sizes, msm_equation=cfg.msm_equation)
+    rhos = cfg.rhos
+    weights = cfg.weights
+    roms = tuple(LabeledRom(label=label, n_c=n_c, system=r.system)
+                 for n_c in cfg.rom_sizes for label, r in sweep_roms(model, n_c, cfg))
+    jobs = [(r.label, r.system, r.n_c) for r in roms]
+    full = reduction.full_order_model(modes).system
+    jobs += [(FULL_IDENTIFIED, full, full.n_states), (FULL_TRUTH, truth_ss, truth_ss.n_states)]
+    rows: list[SweepRow] = []
+    n_jobs = len(jobs) * len(cfg.feedback_sets)
+    k = 0
+    for label, ss, n_c in jobs:
+        for fb in cfg.feedback_sets:
+            rows += lqg.sweep_rho(ss, truth_ss, method=label, feedback=plant.feedback_set(fb), rhos=rhos,
+                                  weights=weights)
+            k += 1
+            if progress:
+                progress(f"LQG sweep {k}/{n_jobs}: {label}, N_C = {n_c}, {fb}, {len(rhos)} rho")
+            if cancel is not None:
+                cancel.check()
+    return ControlResult(table1=tuple(t1), table2=tuple(t2), sweep=tuple(rows), rhos=rhos,
+                         claims=claims(rows, t2, sizes=cfg.rom_sizes), rom_sizes=tuple(cfg.rom_sizes), roms=roms)

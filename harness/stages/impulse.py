@@ -1,0 +1,87 @@
+"""Stage 2, impulse: MuJoCo impulse tests -> Markov parameters, with seeded measurement noise."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from harness.cancel import CancelToken
+from harness.config import ImpulseConfig
+from harness.sim.impulse import add_noise, simulate_impulses
+from harness.stages.plant import PlantResult
+from moms.sampling import discretize_zoh, markov_parameters
+
+
+@dataclass(frozen=True, eq=False)
+class ImpulseResult:
+    """Impulse-test data (the unit-sample ZOH pulse convention of ``harness.sim.impulse``).
+
+    Attributes
+    ----------
+    dt_s : sample period, s.
+    Y_clean : (n_t, n_y, n_u) noise-free MuJoCo Markov parameters, m/s per N of the pulse.
+    Y_noisy : (n_t, n_y, n_u) the same with measurement noise: the test data.
+    Y_exact_zoh : (n_t, n_y, n_u) Markov parameters of the exact ZOH discretization of the truth.
+    seed : the run's seed (the noise came from its ``impulse-noise`` stream).
+    noise_rms_fraction : noise rms as a fraction of each channel's noise-free rms.
+    noise_rms : (n_y, n_u) absolute noise rms per channel, m/s.
+    sensor_names, actuator_names : channel names.
+    """
+
+    dt_s: float
+    Y_clean: np.ndarray
+    Y_noisy: np.ndarray
+    Y_exact_zoh: np.ndarray
+    seed: int
+    noise_rms_fraction: float
+    noise_rms: np.ndarray
+    sensor_names: tuple[str, ...]
+    actuator_names: tuple[str, ...]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """(n_t,) sample times, s."""
+        return np.arange(self.Y_clean.shape[0]) * self.dt_s
+
+    @property
+    def rel_rms_err(self) -> np.ndarray:
+        """(n_y, n_u) rms of MuJoCo minus exact ZOH over the exact response's rms, per channel."""
+        e = self.Y_exact_zoh
+        return np.sqrt(np.mean((self.Y_clean - e) ** 2, axis=0)) / np.sqrt(np.mean(e**2, axis=0))
+
+    def summary(self) -> dict[str, object]:
+        """JSON-able key figures (manifest)."""
+        err = self.rel_rms_err
+        return {"n_t": self.Y_clean.shape[0], "dt_s": self.dt_s, "mujoco_vs_exact_zoh_max_rel_rms_err": float(err.max()),
+                "mujoco_vs_exact_zoh_median_rel_rms_err": float(np.median(err))}
+
+
+def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator, seed: int,
+            cancel: CancelToken | None = None, progress: Callable[[str], None] | None = None) -> ImpulseResult:
+    """One impulse test per actuator on the MuJoCo truss, plus noise from ``rng``.
+
+    Parameters
+    ----------
+    plant : the plant stage's result.
+    cfg : sample rate (Hz), record length (s) and noise level (fraction of channel rms).
+    rng : Generator of the measurement noise.
+    seed : the run's seed, recorded with the data.
+    cancel : checked between inputs and every few thousand samples.
+    progress : called with a one-line message per input.
+
+    Returns
+    -------
+    ``ImpulseResult``.
+    """
+    Y = simulate_impulses(plant.plant, sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s,
+                          progress=progress, cancel=cancel)
+    dt = 1.0 / cfg.sample_rate_hz
+    truth_ss = plant.truth.second_order.state_space()
+    exact = markov_parameters(discretize_zoh(truth_ss, dt), Y.shape[0])
+    Yn, noise_rms = add_noise(Y, fraction=cfg.noise_rms_fraction, rng=rng)
+    return ImpulseResult(dt_s=dt, Y_clean=Y, Y_noisy=Yn, Y_exact_zoh=exact, seed=seed,
+                         noise_rms_fraction=cfg.noise_rms_fraction, noise_rms=noise_rms,
+                         sensor_names=tuple(plant.truss.sensor_names),
+                         actuator_names=tuple(plant.truss.actuator_names))
