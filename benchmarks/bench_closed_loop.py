@@ -1,8 +1,10 @@
 """Benchmark: closed-loop simulation speed against a bare ``mj_step`` loop on the same model.
 
-Model: the 36-DOF truss as the harness runs it (RK4, h = 1e-4 s, 0.1 % modal
-damping); controller MOMS N_C = 12 collocated, rho = 0.1 (the stage default), at
-1 kHz; noise W = 1, V = 0.01 (Eq. 35). All cases run in this process,
+Model: the 36-DOF truss as the harness runs it (``harness.stages.plant`` with the
+default config: RK4, h = 1e-4 s, 0.1 % modal damping); controller MOMS N_C = 12
+collocated, planned by ``harness.stages.closed_loop.plan_case`` from the exact modes
+with the stage's defaults (rho = 0.1, 1 kHz, the paper's weights; noise W = 1,
+V = 0.01, Eq. 35, from the design). All cases run in this process,
 interleaved repeat by repeat (so drifts of this shared VM hit all alike), and
 the median of ``--repeat`` runs is reported:
 
@@ -13,9 +15,10 @@ the median of ``--repeat`` runs is reported:
   part of the plant, so this is the fair baseline.
 * ``loop``: ``harness.sim.closed_loop.simulate`` (mj_forward per tick, controller,
   noise, ``mj_step(nstep=10)``), blocks discarded.
-* ``loop + record``: the same with the stage's recording per block: MCAP
-  (``McapRecorder``: six signal topics + 30 Hz truss frames) and the Rerun view
-  (``RunView``) saved to an .rrd, as in ``harness.closed_loop_stage.run_case``.
+* ``loop + record``: the same with the stage's recording per block
+  (``harness.io.recording.record_block``): MCAP (``McapRecorder``: six signal
+  topics + 30 Hz truss frames) and the Rerun view (``RunView``) saved to an .rrd,
+  as ``harness.io.recording.case_sinks`` does (without its attachments and metadata).
 
 Throughput is given as ticks/s (1 ms controller ticks) and physics steps/s (10
 per tick); ratios are physics steps/s over each baseline. Target: ``loop +
@@ -38,14 +41,12 @@ import tempfile
 import time
 from pathlib import Path
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # before numpy: small matrices are much faster single-threaded
+import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is imported)
 
 DEFAULT_SECONDS = 2.0
 DEFAULT_REPEAT = 5
-PERIOD_S = 1e-3
-N_C = 12
-RHO = 0.1
+#: The benchmarked case (``<method>:<n_c>:<feedback>``, as in ``closed_loop.cases``).
+CASE = "MOMS:12:collocated"
 SEED = 20_261_213
 TARGET_RATIO = 0.6
 
@@ -59,42 +60,59 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+def exact_modes(truth):
+    """NormalModes of the exact MuJoCo truth (what a perfect identification would give; as tests/conftest.py)."""
+    import numpy as np
+
+    from moms.types import NormalModes
+
+    n = truth.omega_rad_s.size
+    return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
+                       phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
+                       collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))
+
+
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import mujoco
     import numpy as np
 
+    from harness.config import Config, parse_case
     from harness.io import record, view
+    from harness.io.recording import SIGNAL_TOPICS, record_block, signal_names
     from harness.sim import closed_loop
-    from harness.closed_loop_stage import record_block, signal_names
-    from harness.sim.plant import linearize, load_plant, modal_damping
-    from harness.sim.truss import TrussSpec, build_truss, to_mjcf
-    from moms import lqg, mass_stiffness, reduction
-    from moms.types import NormalModes
+    from harness.sim.plant import modal_damping
+    from harness.stages.closed_loop import CaseResult, plan_case
+    from harness.stages.identify import IdentifiedModel
+    from harness.stages.plant import plant as plant_stage
+    from moms import lqg, mass_stiffness
 
-    truss = build_truss(TrussSpec())
-    plant = load_plant(to_mjcf(truss), truss, zeta=1e-3, timestep_s=1e-4)
-    truth = linearize(plant)
-    modes = NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
-                        phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
-                        collocated=np.arange(3), complexity=np.zeros(truth.omega_rad_s.size))
-    design = lqg.design_sampled_lqg(reduction.moms_rom(mass_stiffness.build_moms(modes), N_C).system,
-                                    feedback="collocated", rho=RHO, period_s=PERIOD_S)
-    k = design.controller
-    ctrl = closed_loop.DiscreteController(a=k.a, b=k.b, c=k.c, d=k.d, dt_s=PERIOD_S,
-                                          feedback_rows=np.array(design.continuous.feedback_rows))
+    cfg = Config()
+    p = plant_stage(cfg)
+    truss, plant = p.truss, p.plant
+    modes = exact_modes(p.truth)
+    # msv = None: exact modes have no modal singular values (a MOMS case does not need them)
+    model = IdentifiedModel(modes=modes, msv=None, moms=mass_stiffness.build_moms(modes))
+    plan = plan_case(parse_case(CASE), model, p, cfg.closed_loop, cfg.control,
+                     truth_modal=lqg.to_modal_coordinates(p.truth.second_order.state_space()))
+    if isinstance(plan, CaseResult):
+        raise RuntimeError(f"{CASE}: {plan.status} ({plan.failure or f'spectral radius {plan.spectral_radius:.6f}'}); "
+                           "nothing to benchmark")
+    ctrl = plan.controller
+    period = plan.period_s
+    weights = plan.design.continuous.weights
+    n_u, n_z = truss.B_force.shape[1], len(plan.feedback_rows)
     m = plant.model
-    n_sub = round(PERIOD_S / plant.timestep_s)
-    n_ticks = round(args.seconds / PERIOD_S)
+    n_sub = round(period / plant.timestep_s)
+    n_ticks = round(args.seconds / period)
     n_steps = n_ticks * n_sub
     geometry = record.TrussGeometry.from_truss(truss)
-    topics = [record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT]
-    names = signal_names(truss, ctrl)
+    names = signal_names(truss, plan.feedback_rows, ctrl.a.shape[0])
     tmp = Path(tempfile.mkdtemp(prefix="bench_closed_loop_"))
 
     def noise(rep):
-        return closed_loop.NoiseSource(W=lqg.W_INTENSITY * np.eye(3), V=lqg.V_INTENSITY * np.eye(3), dt_s=PERIOD_S,
-                                       rng=np.random.default_rng([SEED, rep]))
+        return closed_loop.NoiseSource(W=weights.w_intensity * np.eye(n_u), V=weights.v_intensity * np.eye(n_z),
+                                       dt_s=period, rng=np.random.default_rng([SEED, rep]))
 
     def bare(rep):
         d = mujoco.MjData(m)
@@ -117,7 +135,7 @@ def main(argv=None) -> int:
         stem = tmp / f"rep{rep}"
         t0 = time.perf_counter()
         viewer = view.open_viewer("save", rrd_path=stem.with_suffix(".rrd"), recording_id=stem.name,
-                                  blueprint=view.default_blueprint(geometry, topics))
+                                  blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
         with record.McapRecorder(stem.with_suffix(".mcap"), geometry=geometry) as rec, \
                 view.RunView(viewer.rec, geometry) as rv:
             closed_loop.simulate(plant, ctrl, noise(rep), n_ticks=n_ticks,
@@ -139,7 +157,8 @@ def main(argv=None) -> int:
     med = {name: float(np.median(t)) for name, t in times.items()}
     steps_s = {name: n_steps / t for name, t in med.items()}
 
-    print(f"Closed-loop benchmark: {args.seconds:g} s simulated per run ({n_ticks} ticks, {n_steps} RK4 steps of "
+    print(f"Closed-loop benchmark: {CASE} (N_C = {plan.n_c}), rho = {plan.rho:g}, T_c = {period * 1e3:g} ms; "
+          f"{args.seconds:g} s simulated per run ({n_ticks} ticks, {n_steps} {cfg.physics.integrator} steps of "
           f"{plant.timestep_s:g} s), median of {args.repeat}; MuJoCo {mujoco.__version__}, numpy {np.__version__}, "
           f"BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}")
     print("  (ticks/s of the bare cases: physics steps / 10, the tick rate they would allow)")

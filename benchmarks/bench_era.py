@@ -12,9 +12,13 @@ against the truth (matched to the nearest truth mode) and against each other.
 
 Usage::
 
-    python benchmarks/bench_era.py                       # default sizes, order 70, 5 % noise
+    python benchmarks/bench_era.py                       # default sizes, order 70, 5 % noise, a BLAS thread per core
     python benchmarks/bench_era.py --threads 1           # one BLAS thread (steadier on a busy machine)
     python benchmarks/bench_era.py --sizes 144x144 --order 72 --noise 0
+
+BLAS threads: ``--threads``, else the environment's ``OPENBLAS_NUM_THREADS``, else one per
+core (BLAS's own default). They are set before ``harness`` (which would pin one thread)
+and numpy are imported.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ N_T = 10_001
 MATCH_RTOL = 1e-3
 #: python-control runs longer than this (s) are not repeated.
 SLOW_RUN_S = 5.0
+#: Environment variables that set the BLAS thread count (as ``harness.BLAS_THREAD_VARIABLES``).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def parse_args(argv):
@@ -49,17 +55,28 @@ def parse_args(argv):
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="noise Generator seed (default %(default)s)")
     p.add_argument("--methods", default="gram,krylov", help="moms.era methods to time (default %(default)s)")
     p.add_argument("--repeat", type=int, default=3, help="timed runs per implementation (default %(default)s)")
-    p.add_argument("--threads", type=int, default=None, help="BLAS threads (sets OPENBLAS/OMP/MKL_NUM_THREADS)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="BLAS threads (sets OPENBLAS/OMP/MKL_NUM_THREADS; default: the environment's, else one per core)")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        p.error(f"--threads {args.threads}: must be >= 1")
+    return args
+
+
+def n_cores() -> int:
+    """CPUs this process may run on (what OpenBLAS uses by default)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if args.threads is not None:
-        # BLAS reads these when numpy is first imported, hence the imports below
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ[var] = str(args.threads)
+    # BLAS reads these when numpy is first imported, hence the imports below. This benchmark
+    # compares thread counts, so it overrides harness's one-thread pin (harness/__init__.py).
+    threads = os.environ.get("OPENBLAS_NUM_THREADS") if args.threads is None else str(args.threads)
+    for var in BLAS_THREAD_VARIABLES:
+        os.environ[var] = threads or str(n_cores())
+    import harness  # noqa: F401, I001  (after the thread setting, before numpy)
     import control
     import numpy as np
 
@@ -95,7 +112,7 @@ def main(argv=None) -> int:
 
     methods = [m for m in args.methods.split(",") if m]
     print(f"ERA benchmark: order {args.order}, noise {100 * args.noise:g} %, n_t = {N_T}, 6 outputs x 3 inputs, "
-          f"BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS', 'default')}, numpy {np.__version__}, "
+          f"BLAS threads {os.environ['OPENBLAS_NUM_THREADS']}, numpy {np.__version__}, "
           f"python-control {control.__version__}")
     results = []
     for size in args.sizes.split(","):

@@ -41,6 +41,7 @@ class _Progress:
     seed: int
     stages: tuple[str, ...]
     log: Callable[[str], None]
+    cancel: CancelToken | None = None
     done: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
     summary: dict[str, object] = field(default_factory=dict)
@@ -51,6 +52,8 @@ class _Progress:
 
     @contextlib.contextmanager
     def stage(self, name: str) -> Iterator[None]:
+        if self.cancel is not None:  # a signal during a stage's last stretch stops before the next one
+            self.cancel.check()
         self.log(f"[{name}] ...")
         t0 = time.perf_counter()
         yield
@@ -91,7 +94,7 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
     """
     run = new_run_dir(out, force=force, seed=cfg.seed)
     write_text(run.root / CONFIG, to_toml(cfg))
-    prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, log=log)
+    prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, log=log, cancel=cancel)
     say = lambda s: log("  " + s)  # noqa: E731
     wanted = set(cfg.stages)
     with prog.finalizing():
@@ -191,7 +194,7 @@ def simulate_from_run(source: Path, cfg: Config, *, log: Callable[[str], None] =
     write_text(out / CONFIG, to_toml(cfg))
     p = artifacts.load_plant(source, cfg)
     ident = artifacts.load_identify(source)
-    prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), log=log)
+    prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), log=log, cancel=cancel)
     with prog.finalizing(), prog.stage("closed_loop"):
         cl = run_closed_loop(run, cfg, ident, p, log=lambda s: log("  " + s), cancel=cancel)
         prog.summary["closed_loop"] = cl.summary()

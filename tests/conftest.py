@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import os
+import harness  # first: it pins BLAS to one thread before numpy loads (see harness/__init__.py)
+import numpy as np
+import pytest
 
-# Same single-threaded BLAS as the CLI (see harness/cli.py): small dense problems run far faster.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from harness.config import ControlConfig
+from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+from moms.lqg import feedback_sets
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes  # noqa: E402
-from moms.lqg import LqgWeights, feedback_sets  # noqa: E402
+del harness
 
 ZETA = 1e-3
 #: The paper's LQG weights (Eqs. 33, 35): Q = 0.25 I per (m/s)^2, R = 0.01 I per N^2,
-#: W = 1 N^2 s, V = 0.01 (m/s)^2 s (the defaults of ``harness.config.ControlConfig``).
-PAPER_WEIGHTS = LqgWeights(q_weight=0.25, r_weight=0.01, w_intensity=1.0, v_intensity=0.01)
+#: W = 1 N^2 s, V = 0.01 (m/s)^2 s: the defaults of ``harness.config.ControlConfig`` (their one
+#: source; tests/test_config.py checks them against the paper's numbers).
+PAPER_WEIGHTS = ControlConfig().weights
 #: The paper's rho range (the config's default sweep has 41 log-spaced points in it).
 PAPER_RHO_MIN = 1e-4
 PAPER_RHO_MAX = 1e4

@@ -29,7 +29,10 @@ from numpydoc.docscrape import NumpyDocString
 import moms
 
 #: Modules outside ``moms`` whose docstrings are held to the same rule.
-EXTRA_MODULES: tuple[str, ...] = ("harness.report.tables",)
+EXTRA_MODULES: tuple[str, ...] = (
+    "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
+    "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
+    "harness.io.artifacts", "harness.io.recording", "harness.run")
 
 MOMS_MODULES = tuple(sorted(f"moms.{m.name}" for m in pkgutil.iter_modules(moms.__path__)))
 PARAMETER_SECTIONS = ("Parameters", "Other Parameters")
@@ -54,7 +57,8 @@ def public_callables(module):
 
 def signature_names(func) -> set[str]:
     params = list(inspect.signature(func).parameters.values())
-    if params and params[0].name in ("self", "cls"):
+    is_method = "." in func.__qualname__.replace(".<locals>.", ":")  # a module-level f(cls, ...) keeps its cls
+    if params and params[0].name in ("self", "cls") and is_method:
         params = params[1:]
     return {p.name for p in params}
 

@@ -35,7 +35,20 @@ COVARIANCE_CSV = "closed_loop/covariance.csv"
 
 
 def result_path(run: RunDir, stage: str) -> Path:
-    """``results/<stage>.npz`` of a run."""
+    """``results/<stage>.npz`` of a run (the complete typed result of that stage).
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    stage : str
+        Stage name, e.g. ``"identify"``, ``"control"``, ``"closed_loop"``.
+
+    Returns
+    -------
+    pathlib.Path
+        ``<run>/results/<stage>.npz``; its ``results`` folder exists afterwards.
+    """
     return run.path(f"{RESULTS}/{stage}.npz")
 
 
@@ -51,7 +64,21 @@ def _csv(columns: tuple[str, ...], rows: list[object]) -> str:
 
 
 def write_plant(run: RunDir, res: PlantResult) -> None:
-    """truth.npz (the TruthModel, plus geometry and names), frequencies.csv, model.xml."""
+    """truth.npz (the TruthModel, plus geometry and names), frequencies.csv, model.xml.
+
+    ``truth.npz`` holds the ``TruthModel`` fields (M, K, D, B_force, C_vel,
+    omega_rad_s, Phi, zeta) plus ``node_xy`` (m), ``bars``, ``dof_names``,
+    ``actuator_names``, ``sensor_names`` and the MJCF text ``mjcf``;
+    ``frequencies.csv`` has one row per mode (``mode, f_hz, omega_rad_s, zeta``);
+    ``model.xml`` is the MJCF MuJoCo compiled.
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    res : harness.stages.plant.PlantResult
+        The plant stage's result (truss, MJCF text and truth are written).
+    """
     t = res.truss
     codec.save(run.path(TRUTH), res.truth, extra=dict(
         node_xy=t.node_xy, bars=t.bars, dof_names=np.array(t.dof_names), actuator_names=np.array(t.actuator_names),
@@ -68,8 +95,19 @@ def load_plant(root: Path, cfg: Config | None = None) -> PlantResult:
 
     Parameters
     ----------
-    root : the run directory.
-    cfg : its configuration (read from ``config.toml`` if ``None``).
+    root : pathlib.Path
+        The run directory, as written by a run (``RunDir.root``).
+        ``model.xml``, ``truth.npz`` and, when ``cfg`` is ``None``, ``config.toml``
+        are read from it.
+    cfg : harness.config.Config, optional
+        The run's configuration (truss and physics sections); read from
+        ``<root>/config.toml`` if ``None``.
+
+    Returns
+    -------
+    harness.stages.plant.PlantResult
+        The plant with the MuJoCo model recompiled from ``model.xml`` and the stored
+        truth (not re-linearized).
     """
     cfg = load_config(root / CONFIG) if cfg is None else cfg
     truss, _ = model_for(cfg)
@@ -82,12 +120,32 @@ def load_plant(root: Path, cfg: Config | None = None) -> PlantResult:
 
 
 def write_impulse(run: RunDir, res: ImpulseResult) -> None:
-    """markov.npz: the ImpulseResult (keys dt_s, Y_clean, Y_noisy, Y_exact_zoh, seed, noise_rms, ...)."""
+    """markov.npz: the ImpulseResult (keys dt_s, Y_clean, Y_noisy, Y_exact_zoh, seed, noise_rms, ...).
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    res : harness.stages.impulse.ImpulseResult
+        The impulse stage's result; its Markov parameters are (n_t, n_y, n_u)
+        arrays, m/s per N of the unit-sample pulse, with sample period ``dt_s`` in s.
+    """
     codec.save(run.path(MARKOV), res)
 
 
 def load_impulse(root: Path) -> ImpulseResult:
-    """The impulse result of a run (markov.npz)."""
+    """The impulse result of a run (markov.npz).
+
+    Parameters
+    ----------
+    root : pathlib.Path
+        The run directory, as written by a run (``RunDir.root``).
+
+    Returns
+    -------
+    harness.stages.impulse.ImpulseResult
+        The result read from ``<root>/markov.npz``.
+    """
     return codec.load(root / MARKOV, ImpulseResult)
 
 
@@ -95,7 +153,27 @@ def load_impulse(root: Path) -> ImpulseResult:
 
 
 def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse: ImpulseResult) -> None:
-    """era.npz, modal.npz, moms.npz, modes.csv and results/identify.npz."""
+    """era.npz, modal.npz, moms.npz, modes.csv and results/identify.npz.
+
+    ``era.npz``: discrete and continuous realization (``A_d``..``D_d``, ``A_c``..``D_c``),
+    ``dt_s`` (s), Hankel singular values, order study and rejected poles;
+    ``modal.npz``: identified ``omega_rad_s``, ``freq_hz``, ``zeta``, mode shapes, ERA
+    indicators and the match to the truth; ``moms.npz``: the minimum-order model
+    (``Kbar``, ``Mbar``, ``Dbar``, ...) and the interface-mass ranking;
+    ``modes.csv``: see ``modes_csv``.
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    res : harness.stages.identify.IdentifyResult
+        The identify stage's result (stored whole in ``results/identify.npz``).
+    plant : harness.stages.plant.PlantResult
+        The plant: sensor and actuator names and the truth frequencies (for ``modes.csv``).
+    impulse : harness.stages.impulse.ImpulseResult
+        The impulse result the model was identified from (its ``dt_s``, s, goes into
+        ``era.npz``).
+    """
     real, modes, mm, sc = res.realization, res.modes, res.moms, res.score
     truss, m = plant.truss, sc.match
     f_id = modes.omega_rad_s / (2 * np.pi)
@@ -120,7 +198,24 @@ def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse
 
 
 def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
-    """Per identified mode: matched truth mode, frequencies, errors and the ERA indicators."""
+    """Per identified mode: matched truth mode, frequencies, errors and the ERA indicators.
+
+    Parameters
+    ----------
+    res : harness.stages.identify.IdentifyResult
+        The identified modes and their score against the truth (``res.score.match``).
+    plant : harness.stages.plant.PlantResult
+        The plant whose truth frequencies (``truth.omega_rad_s``, rad/s) the modes
+        were matched to.
+
+    Returns
+    -------
+    str
+        CSV text, a header ``mode,truth_mode,f_true_hz,f_id_hz,freq_err_percent,zeta_id,
+        zeta_err,shape_err,msv,emac,mpc,complexity`` and one row per identified mode
+        (1-based mode numbers, frequencies in Hz, frequency error in percent), ending
+        in a newline.
+    """
     modes, real, m = res.modes, res.realization, res.score.match
     f_true = plant.truth.omega_rad_s / (2 * np.pi)
     match = m.truth_index
@@ -133,7 +228,18 @@ def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
 
 
 def load_identify(root: Path) -> IdentifyResult:
-    """The identify result of a run (results/identify.npz)."""
+    """The identify result of a run (results/identify.npz).
+
+    Parameters
+    ----------
+    root : pathlib.Path
+        The run directory, as written by a run (``RunDir.root``).
+
+    Returns
+    -------
+    harness.stages.identify.IdentifyResult
+        The result read from ``<root>/results/identify.npz``.
+    """
     return codec.load(root / RESULTS / "identify.npz", IdentifyResult)
 
 
@@ -141,7 +247,17 @@ def load_identify(root: Path) -> IdentifyResult:
 
 
 def write_control(run: RunDir, res: ControlResult) -> None:
-    """table1/table2 (.csv, .md), lqg.csv and results/control.npz."""
+    """table1/table2 (.csv, .md), lqg.csv and results/control.npz.
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    res : harness.stages.control.ControlResult
+        The control stage's result: Table 1 and Table 2 rows (CSV and Markdown), the
+        LQG sweep rows (``lqg.csv``, columns ``LQG_COLUMNS``; sigma_y in (m/s)^2,
+        sigma_u in N^2) and the whole result in ``results/control.npz``.
+    """
     for name, rows in (("table1", res.table1), ("table2", res.table2)):
         write_text(run.path(f"{name}.csv"), table_to_csv(rows))
         write_text(run.path(f"{name}.md"), table_to_markdown(rows))
@@ -150,7 +266,18 @@ def write_control(run: RunDir, res: ControlResult) -> None:
 
 
 def load_control(root: Path) -> ControlResult:
-    """The control result of a run (results/control.npz)."""
+    """The control result of a run (results/control.npz).
+
+    Parameters
+    ----------
+    root : pathlib.Path
+        The run directory, as written by a run (``RunDir.root``).
+
+    Returns
+    -------
+    harness.stages.control.ControlResult
+        The result read from ``<root>/results/control.npz``.
+    """
     return codec.load(root / RESULTS / "control.npz", ControlResult)
 
 
@@ -158,17 +285,46 @@ def load_control(root: Path) -> ControlResult:
 
 
 def write_covariance_csv(run: RunDir, rows: tuple[CovarianceRow, ...]) -> None:
-    """closed_loop/covariance.csv (rewritten after every case, so an interrupted run keeps what is done)."""
+    """closed_loop/covariance.csv (rewritten after every case, so an interrupted run keeps what is done).
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    rows : tuple of harness.stages.closed_loop.CovarianceRow
+        All rows so far, one line each in ``COVARIANCE_COLUMNS`` order; variances in
+        (m/s)^2 for sensors and N^2 for actuators, ``None`` written as an empty cell.
+    """
     write_text(run.path(COVARIANCE_CSV), _csv(COVARIANCE_COLUMNS, list(rows)))
 
 
 def write_closed_loop(run: RunDir, res: ClosedLoopResult) -> None:
-    """closed_loop/covariance.csv and results/closed_loop.npz."""
+    """closed_loop/covariance.csv and results/closed_loop.npz.
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into (parent folders are created).
+    res : harness.stages.closed_loop.ClosedLoopResult
+        The closed-loop stage's result: its ``rows`` go to the CSV (see
+        ``write_covariance_csv``), the whole result to ``results/closed_loop.npz``.
+    """
     write_covariance_csv(run, res.rows)
     codec.save(result_path(run, "closed_loop"), res)
 
 
 def load_closed_loop(root: Path) -> ClosedLoopResult:
-    """The closed-loop result of a run (results/closed_loop.npz)."""
+    """The closed-loop result of a run (results/closed_loop.npz).
+
+    Parameters
+    ----------
+    root : pathlib.Path
+        The run directory, as written by a run (``RunDir.root``).
+
+    Returns
+    -------
+    harness.stages.closed_loop.ClosedLoopResult
+        The result read from ``<root>/results/closed_loop.npz``.
+    """
     return codec.load(root / RESULTS / "closed_loop.npz", ClosedLoopResult)
 

@@ -48,6 +48,21 @@ class CodecError(ValueError):
 
 
 def qualified_name(cls: type) -> str:
+    """The dotted name stored under ``TYPE_KEY`` and compared on load (``unflatten``).
+
+    Parameters
+    ----------
+    cls : type
+        The class to name, usually a result dataclass such as
+        ``harness.stages.impulse.ImpulseResult``.
+
+    Returns
+    -------
+    str
+        ``f"{cls.__module__}.{cls.__qualname__}"``, e.g.
+        ``"harness.stages.impulse.ImpulseResult"``; a nested class keeps its enclosing
+        class in the name (``__qualname__``).
+    """
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
@@ -75,12 +90,18 @@ def flatten(obj: object, prefix: str = "") -> dict[str, np.ndarray]:
 
     Parameters
     ----------
-    obj : a dataclass instance.
-    prefix : key prefix (with its trailing dot), ``""`` at the top.
+    obj : dataclass instance
+        The result tree to flatten; its leaves are arrays, numbers, strings, ``None``
+        and tuples of them (``TypeError`` for a class or a non-dataclass).
+    prefix : str
+        Key prefix including its trailing dot (``"p.f."``); ``""`` at the top, where
+        the ``TYPE_KEY`` entry is added.
 
     Returns
     -------
-    dict of ndarrays, no object arrays.
+    dict of str to numpy.ndarray
+        ``{dotted key: array}`` with no object arrays, so ``np.savez`` stores it and
+        ``np.load(..., allow_pickle=False)`` reads it back.
     """
     if not dataclasses.is_dataclass(obj) or isinstance(obj, type):
         raise TypeError(f"flatten needs a dataclass instance, got {type(obj).__name__}")
@@ -131,13 +152,21 @@ def unflatten(cls: type, data: Mapping[str, np.ndarray], prefix: str = "") -> ob
 
     Parameters
     ----------
-    cls : the dataclass type.
-    data : mapping of keys to arrays (an open ``NpzFile`` works).
-    prefix : key prefix, ``""`` at the top.
+    cls : type
+        The dataclass to build; its type hints say how each field is decoded. At the
+        top (``prefix == ""``) a stored ``TYPE_KEY`` must equal ``qualified_name(cls)``,
+        else ``CodecError``.
+    data : Mapping of str to numpy.ndarray
+        ``{dotted key: array}`` as made by ``flatten``; an open ``numpy.lib.npyio.NpzFile``
+        works. ``CodecError`` names a missing key.
+    prefix : str
+        Key prefix including its trailing dot; ``""`` at the top.
 
     Returns
     -------
-    an instance of ``cls``.
+    object
+        An instance of ``cls`` (nested dataclasses and tuples rebuilt, arrays as
+        ``numpy.ndarray``, ``None`` where the ``NONE`` marker was stored).
     """
     if not prefix and TYPE_KEY in data and str(data[TYPE_KEY]) != qualified_name(cls):
         raise CodecError(f"holds a {data[TYPE_KEY]}, not a {qualified_name(cls)}")
@@ -190,7 +219,20 @@ def _is_none(a: np.ndarray) -> bool:
 
 
 def equal(a: object, b: object) -> bool:
-    """Whether two dataclass trees store exactly the same keys and values (NaN equals NaN)."""
+    """Whether two dataclass trees store exactly the same keys and values (NaN equals NaN).
+
+    Parameters
+    ----------
+    a, b : dataclass instance
+        The two result trees; both are compared through ``flatten``, so the stored
+        type names (``TYPE_KEY``) must match as well.
+
+    Returns
+    -------
+    bool
+        True if both flatten to the same keys and, per key, arrays of the same shape,
+        dtype and values (NaN equal to NaN in float and complex arrays).
+    """
     fa, fb = flatten(a), flatten(b)
     return fa.keys() == fb.keys() and all(
         fa[k].shape == fb[k].shape and fa[k].dtype == fb[k].dtype
@@ -198,7 +240,20 @@ def equal(a: object, b: object) -> bool:
 
 
 def save(path: Path, obj: object, *, extra: Mapping[str, np.ndarray] | None = None) -> None:
-    """Write ``flatten(obj)`` (plus ``extra`` keys, e.g. convenience copies) atomically."""
+    """Write ``flatten(obj)`` (plus ``extra`` keys, e.g. convenience copies) atomically.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The ``.npz`` file to write; it is written to a temporary name and renamed
+        (``harness.io.rundir.save_npz``), so no half-written file appears under ``path``.
+    obj : dataclass instance
+        The result to store (see ``flatten``).
+    extra : Mapping of str to array_like, optional
+        Additional top-level arrays stored beside the fields, e.g. ``node_xy`` or
+        ``sensor_names`` in ``truth.npz``; ignored by ``load``. A key that clashes with
+        a stored field raises ``KeyError``. ``None`` adds nothing.
+    """
     data = flatten(obj)
     if extra:
         clash = sorted(set(extra) & set(data))
@@ -209,7 +264,21 @@ def save(path: Path, obj: object, *, extra: Mapping[str, np.ndarray] | None = No
 
 
 def load(path: Path, cls: type) -> object:
-    """Read a file written by ``save`` as a ``cls``; ``CodecError`` names what is wrong."""
+    """Read a file written by ``save`` as a ``cls``; ``CodecError`` names what is wrong.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The ``.npz`` file, read with ``allow_pickle=False``.
+    cls : type
+        The dataclass the file must hold (its ``TYPE_KEY`` is checked); the error
+        message is prefixed with ``path``.
+
+    Returns
+    -------
+    object
+        The rebuilt instance of ``cls`` (see ``unflatten``).
+    """
     try:
         with np.load(path, allow_pickle=False) as f:
             return unflatten(cls, f)

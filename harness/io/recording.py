@@ -64,7 +64,25 @@ def signal_names(truss: Truss, feedback_rows: tuple[int, ...], n_c: int) -> dict
 
 def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
                  names: dict[str, tuple[list[str], str]]) -> None:
-    """One block of the loop into the MCAP record and the Rerun view (the same data to both)."""
+    """One block of the loop into the MCAP record and the Rerun view (the same data to both).
+
+    Writes each of ``SIGNAL_TOPICS`` (y, u, w, v, z, xhat) as one signal block to
+    ``rec`` and to ``rv``, then the truss displacements as frames
+    (``McapRecorder.add_truss_frames``, ``RunView.log_truss`` with u as force arrows).
+
+    Parameters
+    ----------
+    rec : harness.io.record.McapRecorder
+        The open MCAP recorder of the case.
+    rv : harness.io.view.RunView
+        The Rerun view of the case.
+    b : harness.sim.closed_loop.LoopBlock
+        Samples at the controller ticks, time first: ``t_s`` (n,) s, ``y`` (n, n_y) m/s,
+        ``u`` and ``w`` (n, n_u) N, ``v`` and ``z`` (n, n_z) m/s, ``xhat`` (n, n_c),
+        ``q`` (n, n_dof) m.
+    names : dict of str to (list of str, str)
+        Per signal topic its column names and unit, as made by ``signal_names``.
+    """
     for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
                         (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
         n, unit = names[topic]
@@ -75,12 +93,39 @@ def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
 
 
 def case_paths(plan: CasePlan) -> tuple[str, str]:
-    """(MCAP, .rrd) paths of a case, relative to the run directory."""
+    """(MCAP, .rrd) paths of a case, relative to the run directory.
+
+    Parameters
+    ----------
+    plan : harness.stages.closed_loop.CasePlan
+        The planned case; its ``case.name`` names the files.
+
+    Returns
+    -------
+    mcap, rrd : str
+        ``"closed_loop/<case name>.mcap"`` and ``"closed_loop/<case name>.rrd"``.
+    """
     return f"closed_loop/{plan.case.name}.mcap", f"closed_loop/{plan.case.name}.rrd"
 
 
 def case_metadata(plan: CasePlan, *, seed: int) -> dict[str, dict[str, str]]:
-    """MCAP metadata of a case: its definition, timing convention, analytic values, versions."""
+    """MCAP metadata of a case: its definition, timing convention, analytic values, versions.
+
+    Parameters
+    ----------
+    plan : harness.stages.closed_loop.CasePlan
+        The planned case: method, N_C, feedback set, rho, controller period T_c (s),
+        burn-in and measured ticks, and the analytic continuous and sampled
+        covariances sigma_y ((m/s)^2) and sigma_u (N^2).
+    seed : int
+        The run's seed, recorded as metadata.
+
+    Returns
+    -------
+    dict of str to dict of str to str
+        Metadata records ``{"case": ..., "analytic": ..., "versions": ...}``; every
+        value is a string (floats as ``repr``, times in s).
+    """
     period, cont, samp = plan.period_s, plan.continuous, plan.sampled
     return {"case": {"method": plan.case.method, "n_c": str(plan.n_c), "feedback": plan.case.feedback,
                      "rho": repr(plan.rho), "controller_period_s": repr(period),
@@ -93,7 +138,22 @@ def case_metadata(plan: CasePlan, *, seed: int) -> dict[str, dict[str, str]]:
 
 
 def controller_npz(plan: CasePlan) -> bytes:
-    """The controller and its ROM as an .npz attachment (A, B, C, D, dt_s, feedback_rows, A_R, B_R, C_R)."""
+    """The controller and its ROM as an .npz attachment (A, B, C, D, dt_s, feedback_rows, A_R, B_R, C_R).
+
+    Parameters
+    ----------
+    plan : harness.stages.closed_loop.CasePlan
+        The planned case: its discrete controller (``plan.design.controller``), controller
+        period ``plan.period_s`` (s), fed-back sensor rows and continuous ROM
+        (``plan.rom``).
+
+    Returns
+    -------
+    bytes
+        The ``np.savez`` file content: ``A`` (n_c, n_c), ``B`` (n_c, n_z), ``C`` (n_u, n_c),
+        ``D`` (n_u, n_z) of the discrete controller, ``dt_s``, ``feedback_rows`` (n_z,),
+        and the ROM's ``A_R``, ``B_R``, ``C_R``.
+    """
     c, r = plan.design.controller, plan.rom
     buf = io.BytesIO()
     np.savez(buf, A=c.a, B=c.b, C=c.c, D=c.d, dt_s=plan.period_s, feedback_rows=np.array(plan.feedback_rows),

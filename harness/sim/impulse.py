@@ -12,7 +12,6 @@ Y_0 = D = 0 (velocity outputs), Y_k = C A_d^(k-1) B_d.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -27,27 +26,6 @@ PULSE_N = 1.0
 #: (measured 0.48 ms per sample of 10 physics steps), so a cancelled test stops
 #: within a second; the check itself costs ~0.1 us.
 CANCEL_CHECK_SAMPLES = 1000
-
-
-@dataclass(frozen=True, eq=False)
-class ImpulseData:
-    """Impulse-test data.
-
-    Attributes
-    ----------
-    dt_s : sample period, s.
-    Y_clean : (n_t, n_y, n_u) noise-free Markov parameters, m/s per N of the unit-sample pulse.
-    Y_noisy : (n_t, n_y, n_u) with measurement noise added.
-    noise_rms_fraction : noise rms as a fraction of each channel's noise-free rms.
-    noise_rms : (n_y, n_u) absolute noise rms per channel, m/s.
-    seed_entropy : entropy of the Generator that drew the noise.
-    """
-
-    dt_s: float
-    Y_clean: np.ndarray
-    Y_noisy: np.ndarray
-    noise_rms_fraction: float
-    noise_rms: np.ndarray
 
 
 def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,

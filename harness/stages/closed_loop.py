@@ -208,7 +208,21 @@ class BatchStats:
         self.trace_su: list[float] = []
 
     def add(self, t: np.ndarray, y: np.ndarray, u: np.ndarray) -> None:
-        """Add the ticks of one block: t (n,) s, y (n, n_y) m/s, u (n, n_u) N."""
+        """Add the ticks of one block: t (n,) s, y (n, n_y) m/s, u (n, n_u) N.
+
+        Squares of y and u are summed per channel into the batch of each tick
+        (``batch_ticks`` ticks per batch, counted from the first added tick), and the
+        running sigma_y, sigma_u estimates at ``t[-1]`` are appended to the traces.
+
+        Parameters
+        ----------
+        t : (n,) array
+            Tick times of the block, s; only ``t[-1]`` is kept (``trace_t``).
+        y : (n, n_y) array
+            All velocity sensors at the ticks, m/s.
+        u : (n, n_u) array
+            Actuator forces at the ticks, N.
+        """
         idx = (self.count + np.arange(len(t))) // self.batch_ticks
         np.add.at(self.sum_y, idx, y**2)
         np.add.at(self.sum_u, idx, u**2)

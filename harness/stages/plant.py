@@ -36,7 +36,19 @@ class PlantResult:
     m_rel_err_vs_hand: float
 
     def feedback_set(self, name: str) -> FeedbackSet:
-        """The feedback set called ``name`` (one of ``FEEDBACK_NAMES``)."""
+        """The feedback set called ``name`` (one of ``FEEDBACK_NAMES``).
+
+        Parameters
+        ----------
+        name : str
+            One of ``moms.lqg.FEEDBACK_NAMES`` (collocated, noncollocated, hybrid);
+            any other name raises ``ValueError`` listing the valid ones.
+
+        Returns
+        -------
+        moms.lqg.FeedbackSet
+            The set's name and its 0-based sensor rows (z = y[rows] + v).
+        """
         for fb in self.feedback:
             if fb.name == name:
                 return fb

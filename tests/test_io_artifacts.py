@@ -1,0 +1,149 @@
+"""Round trips: every stage result written to a run directory loads back equal to what was written.
+
+The stages run in process on a small configuration (about 15 s); each result is written
+with ``harness.io.artifacts`` and loaded back. Equality is exact (``codec.equal``: same
+keys, shapes, dtypes and values, NaN equal to NaN): files hold the float64 bits.
+The user-facing files (truth.npz, markov.npz, modal.npz, CSV tables) are checked
+against the result fields they are written from.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+
+from harness.config import config_from_dict, rng_for, to_toml
+from harness.io import artifacts, codec
+from harness.io.rundir import CONFIG, RunDir
+from harness.stages.closed_loop import closed_loop
+from harness.stages.control import control
+from harness.stages.identify import identify
+from harness.stages.impulse import impulse
+from harness.stages.plant import plant
+
+pytestmark = pytest.mark.mujoco
+
+SMALL = {
+    "seed": 5,
+    "impulse": {"duration_s": 1.5},
+    "identification": {"hankel_block_rows": 100, "hankel_block_cols": 600, "order_sweep_min": 68,
+                       "order_sweep_max": 70},
+    "control": {"n_rho": 3, "methods": ["MOMS", "MT-MSM"], "feedback_sets": ["collocated", "hybrid"]},
+    "closed_loop": {"cases": ["MOMS:12:collocated", "MT-MSM:2:noncollocated"], "duration_s": 0.2,
+                    "burn_in_s": 0.1, "n_batches": 4, "rho": 1e-3, "rerun": "none"},
+}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    cfg = config_from_dict(SMALL)
+    run = RunDir(tmp_path_factory.mktemp("roundtrip"))
+    (run.root / CONFIG).write_text(to_toml(cfg))
+    p = plant(cfg)
+    imp = impulse(p, cfg.impulse, rng=rng_for(cfg, "impulse-noise"), seed=cfg.seed)
+    ident = identify(imp, p, cfg.identification)
+    ctl = control(ident.model, p, cfg.control)
+    cl = closed_loop(ident.model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s))
+    artifacts.write_plant(run, p)
+    artifacts.write_impulse(run, imp)
+    artifacts.write_identify(run, ident, p, imp)
+    artifacts.write_control(run, ctl)
+    artifacts.write_closed_loop(run, cl)
+    return {"cfg": cfg, "run": run, "plant": p, "impulse": imp, "identify": ident, "control": ctl, "closed_loop": cl}
+
+
+def test_plant_round_trip(written):
+    p, q = written["plant"], artifacts.load_plant(written["run"].root)
+    assert codec.equal(p.truth, q.truth)
+    assert q.mjcf == p.mjcf
+    assert q.feedback == p.feedback
+    np.testing.assert_array_equal(q.truss.K, p.truss.K)
+    assert q.plant.model.nv == p.plant.model.nv
+    np.testing.assert_array_equal(q.plant.damping_n_s_m, p.plant.damping_n_s_m)
+
+
+@pytest.mark.parametrize("stage", ["impulse", "identify", "control", "closed_loop"])
+def test_result_round_trip(written, stage):
+    loaded = getattr(artifacts, f"load_{stage}")(written["run"].root)
+    assert type(loaded) is type(written[stage])
+    assert codec.equal(loaded, written[stage])
+
+
+def test_closed_loop_round_trip_holds_both_outcomes(written):
+    """The small config has one simulated and one unstable case: both kinds survive the round trip."""
+    cases = artifacts.load_closed_loop(written["run"].root).cases
+    assert [c.status for c in cases] == ["simulated", "unstable"]
+    assert cases[0].rows[0].quantity == "sigma_y" and cases[1].rows == ()
+    assert cases[0].rows[2].predicted_std_error is None
+
+
+def test_user_files_hold_the_result_fields(written):
+    root, imp, ident = written["run"].root, written["impulse"], written["identify"]
+    with np.load(root / "markov.npz") as f:  # plain numpy, no pickle
+        for k in ("Y_clean", "Y_noisy", "Y_exact_zoh", "noise_rms"):
+            np.testing.assert_array_equal(f[k], getattr(imp, k))
+        assert float(f["dt_s"]) == imp.dt_s and int(f["seed"]) == 5
+    with np.load(root / "truth.npz") as f:
+        np.testing.assert_array_equal(f["K"], written["plant"].truth.K)
+    with np.load(root / "modal.npz") as f:
+        np.testing.assert_array_equal(f["omega_rad_s"], ident.modes.omega_rad_s)
+        np.testing.assert_array_equal(f["truth_mode"], ident.score.match.truth_index + 1)
+    with open(root / "lqg.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(written["control"].sweep)
+    assert [float(r["sigma_y"]) for r in rows] == [r.sigma_y for r in written["control"].sweep]
+
+
+def test_loading_the_wrong_type_is_refused(written):
+    from harness.stages.impulse import ImpulseResult
+
+    with pytest.raises(codec.CodecError, match="not a harness.stages.impulse.ImpulseResult"):
+        codec.load(written["run"].root / "results" / "identify.npz", ImpulseResult)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Leaf:
+    a: np.ndarray
+    z: complex
+    name: str
+    opt: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Row:
+    k: int
+    x: float | None
+    s: str
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Tree:
+    leaf: _Leaf
+    leaves: tuple[_Leaf, ...]
+    rows: tuple[_Row, ...]
+    names: tuple[str, ...]
+    empty: tuple[int, ...]
+    maybe: _Leaf | None
+
+
+def test_codec_round_trips_every_supported_shape(tmp_path):
+    t = _Tree(leaf=_Leaf(np.arange(6.0).reshape(2, 3), 1 - 2j, "a", None),
+              leaves=(_Leaf(np.array([np.nan, np.inf]), 0j, "", 2.5), _Leaf(np.zeros((0, 3)), 1j, "ü", None)),
+              rows=(_Row(1, None, "x"), _Row(2, 3.5, "")), names=("p", "qq"), empty=(), maybe=None)
+    codec.save(tmp_path / "t.npz", t)
+    u = codec.load(tmp_path / "t.npz", _Tree)
+    assert codec.equal(t, u)
+    assert u.rows == t.rows and u.names == ("p", "qq") and u.empty == () and u.maybe is None
+    assert u.leaf.opt is None and u.leaves[0].opt == 2.5 and u.leaves[1].name == "ü"
+    with np.load(tmp_path / "t.npz", allow_pickle=False) as f:
+        assert all(f[k].dtype != object for k in f.files)
+
+
+def test_codec_refuses_what_it_cannot_store_without_pickle(tmp_path):
+    with pytest.raises(TypeError, match="without pickling"):
+        codec.save(tmp_path / "x.npz", _Leaf(np.array([object()]), 0j, "", None))
+    with pytest.raises(TypeError, match="without pickling"):
+        codec.save(tmp_path / "y.npz", _Leaf(np.array(2**70), 0j, "", None))
