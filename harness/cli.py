@@ -1,4 +1,4 @@
-"""The ``harness`` command: run the experiment, regenerate models, simulate, replay.
+"""The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover.
 
 Expected errors (bad config, existing output, bad MCAP file) print one line
 ``harness: error: ...`` and exit with code 2; an interrupted run exits 130.
@@ -12,9 +12,10 @@ import sys
 from pathlib import Path
 
 from harness.cancel import signals_cancel
-from harness.config import RERUN_MODES, ConfigError, load_config, validate
+from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
 from harness.io.codec import CodecError
 from harness.io.rundir import CONFIG, RunDirError
+from harness.io.record import recover_main
 from harness.io.view import replay_main
 from harness.run import run_experiment, simulate_from_run
 from harness.sim import truss
@@ -39,6 +40,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_generate_models(args: argparse.Namespace) -> int:
     """``harness generate-models``: write (or ``--check``) the committed MJCF files."""
     root = Path(args.dir)
+    if not root.is_dir():
+        raise ConfigError(f"--dir {str(root)!r} is not a directory; run from the repository root (where models/ is) "
+                          "or pass --dir")
     stale = []
     for name, spec in truss.MODEL_FILES.items():
         text = truss.to_mjcf(truss.build_truss(spec), model_name=name.removesuffix(".xml"))
@@ -69,7 +73,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     for key in ("rho", "duration_s", "rerun"):
         if getattr(args, key) is not None:
             over[key] = getattr(args, key)
-    cfg = dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop, **over))
+    # validated as a config that runs the closed loop (the source run may have stopped after identify)
+    cfg = dataclasses.replace(cfg, stages=STAGES, closed_loop=dataclasses.replace(cfg.closed_loop, **over))
     validate(cfg)
     out = simulate_from_run(run, cfg, cancel=args.cancel)
     print(f"simulations written to {out}")
@@ -79,6 +84,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     """``harness replay``: rebuild the Rerun view of a recorded MCAP file."""
     return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve, cancel=args.cancel)
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    """``harness recover``: a valid MCAP from the complete chunks of a partial one (a killed run)."""
+    return recover_main(args.partial, args.out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     grp.add_argument("--spawn", action="store_true")
     grp.add_argument("--serve", action="store_true")
     rp.set_defaults(func=cmd_replay)
+    rc = sub.add_parser("recover", help="write a valid MCAP from what a killed run's .partial.mcap holds")
+    rc.add_argument("partial", help="the <name>.partial.mcap a killed run left")
+    rc.add_argument("out", help="the MCAP file to write (never overwritten)")
+    rc.set_defaults(func=cmd_recover)
     return p
 
 
@@ -124,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not sys.stdout.isatty() and hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)  # a log file sees each line as it is written
     try:
         with signals_cancel() as token:
             args.cancel = token

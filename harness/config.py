@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import os
+import sys
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -27,6 +29,12 @@ from moms.reduction import ROM_METHODS
 INTEGRATORS = ("RK4", "Euler", "implicitfast")
 #: Closed-loop viewer modes (``harness.io.view``).
 RERUN_MODES = ("none", "save", "spawn", "serve")
+#: Largest seed: numpy SeedSequence takes any int, but npz files store int64 without pickling.
+MAX_SEED = 2**63 - 1
+#: Largest measurement noise, as a fraction of each channel's rms (100 %).
+MAX_NOISE_FRACTION = 1.0
+#: Longest closed-loop simulation per case, s (about 14 h of wall time at 2k ticks/s).
+MAX_SIMULATED_S = 1e5
 #: A closed-loop case may also use the full identified model.
 CASE_METHODS = ROM_METHODS + ("full",)
 
@@ -248,17 +256,50 @@ def config_from_dict(data: dict, *, stages: tuple[str, ...] | None = None) -> Co
 
 
 def load_config(path: str | Path | None, *, stages: tuple[str, ...] | None = None) -> Config:
-    """Load a TOML config file (``None``: the built-in default experiment); see ``config_from_dict``."""
+    """Load a TOML config file (``None``: the built-in default experiment); see ``config_from_dict``.
+
+    Parameters
+    ----------
+    path : the TOML file, or ``None`` for the defaults.
+    stages : replaces the configured stages before validation.
+    """
     if path is None:
         return config_from_dict({}, stages=stages)
     p = Path(path)
-    if not p.is_file():
+    if p.is_dir():
+        raise ConfigError(f"config file {str(p)!r} is a directory; give a TOML file")
+    if not p.exists():
         raise ConfigError(f"config file {str(p)!r} does not exist")
     try:
-        data = tomllib.loads(p.read_text())
+        text = p.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"config file {str(p)!r} cannot be read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text (byte {exc.start}); TOML files are UTF-8") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
     return config_from_dict(data, stages=stages)
+
+
+def has_display() -> bool:
+    """Whether a native window can be opened (X11 or Wayland; always on macOS/Windows)."""
+    if sys.platform != "linux":
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
+
+
+def _finite_floats(cfg: Config) -> None:
+    """Every float of every section is finite (TOML may say inf/nan; CLI overrides too)."""
+    for sec in dataclasses.fields(cfg):
+        v = getattr(cfg, sec.name)
+        if not dataclasses.is_dataclass(v):
+            continue
+        for f in dataclasses.fields(v):
+            x = getattr(v, f.name)
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ConfigError(f"{sec.name}.{f.name} = {x!r}: must be a finite number")
 
 
 def _positive(key: str, v: float) -> None:
@@ -277,8 +318,9 @@ def integer_ratio(key: str, numerator_s: float, denominator_s: float) -> int:
 
 def validate(cfg: Config) -> None:
     """Check every value that can be checked before work starts; raise ConfigError."""
-    if cfg.seed < 0:
-        raise ConfigError(f"seed = {cfg.seed}: must be >= 0")
+    if not 0 <= cfg.seed <= MAX_SEED:
+        raise ConfigError(f"seed = {cfg.seed}: must be in 0 .. 2**63 - 1 = {MAX_SEED}")
+    _finite_floats(cfg)
     for s in cfg.stages:
         if s not in STAGES:
             raise ConfigError(f"stages: {s!r} is not a stage; valid stages, in order: {', '.join(STAGES)}")
@@ -296,16 +338,18 @@ def validate(cfg: Config) -> None:
                           "stages = [\"plant\", \"impulse\"] (the rigid-body MOMS form, Eq. 15, is in "
                           "moms.mass_stiffness for exact modes)")
     ph = cfg.physics
-    if not 0 <= ph.zeta < 1:
-        raise ConfigError(f"physics.zeta = {ph.zeta}: must be in [0, 1)")
+    if not 0 < ph.zeta < 1:
+        raise ConfigError(f"physics.zeta = {ph.zeta}: must be in (0, 1); undamped modes never decay, so ERA cannot "
+                          "separate them from noise (the paper: 0.001)")
     _positive("physics.timestep_s", ph.timestep_s)
     if ph.integrator not in INTEGRATORS:
         raise ConfigError(f"physics.integrator = {ph.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     imp = cfg.impulse
     _positive("impulse.sample_rate_hz", imp.sample_rate_hz)
     _positive("impulse.duration_s", imp.duration_s)
-    if imp.noise_rms_fraction < 0:
-        raise ConfigError(f"impulse.noise_rms_fraction = {imp.noise_rms_fraction}: must be >= 0 (0.05 is 5 % rms)")
+    if not 0 <= imp.noise_rms_fraction <= MAX_NOISE_FRACTION:
+        raise ConfigError(f"impulse.noise_rms_fraction = {imp.noise_rms_fraction}: must be in [0, {MAX_NOISE_FRACTION:g}] "
+                          "(0.05 is 5 % rms of each channel)")
     omega, _ = truss_mod.normal_modes(t.M, t.K)
     f_max = float(omega.max() / (2 * np.pi))
     if imp.sample_rate_hz <= 2 * f_max:
@@ -314,7 +358,8 @@ def validate(cfg: Config) -> None:
     if omega.max() * ph.timestep_s > 1.0:
         raise ConfigError(f"physics.timestep_s = {ph.timestep_s:g}: too large for the top mode ({f_max:.1f} Hz); "
                           f"need omega_max * h <= 1, i.e. h <= {1 / omega.max():.3g} s")
-    integer_ratio("impulse.sample_rate_hz", 1.0 / imp.sample_rate_hz, ph.timestep_s)
+    integer_ratio(f"physics.timestep_s = {ph.timestep_s:g} with impulse.sample_rate_hz = {imp.sample_rate_hz:g}",
+                  1.0 / imp.sample_rate_hz, ph.timestep_s)
     n_t = imp.duration_s * imp.sample_rate_hz
     if n_t < 200:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
@@ -334,8 +379,17 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"identification.hankel_block_rows/cols = {rows}/{cols}: the Hankel matrix needs "
                               f"{need + 1} samples but impulse.duration_s = {imp.duration_s:g} gives {n_avail + 1}; "
                               "use fewer blocks (0: automatic) or a longer record")
+        n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
+        top = max(idc.order, idc.order_sweep_max)
+        for key, blocks, width in (("hankel_block_rows", rows, n_y), ("hankel_block_cols", cols, n_in)):
+            if blocks and blocks * width < top:
+                raise ConfigError(f"identification.{key} = {blocks}: {blocks} x {width} = {blocks * width} Hankel "
+                                  f"{'rows' if width == n_y else 'columns'} cannot hold an order-{top} realization; "
+                                  f"need >= {-(-top // width)} blocks (0: automatic)")
     ctl = cfg.control
     n_u = len(cfg.truss.actuators)
+    if "control" in cfg.stages and not ctl.rom_sizes:
+        raise ConfigError("control.rom_sizes = []: give at least one ROM order, e.g. [24, 12]")
     for n_c in ctl.rom_sizes:
         if n_c % 2 or n_c < 2 * n_u + 2 or n_c > idc.order:
             raise ConfigError(f"control.rom_sizes: {n_c} must be even, >= {2 * n_u + 2} (the {n_u} actuator DOF plus "
@@ -364,16 +418,26 @@ def validate(cfg: Config) -> None:
     cl = cfg.closed_loop
     for case in cl.cases:
         c = parse_case(case)
-        if "closed_loop" in cfg.stages and not fb_rows[c.feedback].rows:
+        if "closed_loop" not in cfg.stages:
+            continue
+        if not fb_rows[c.feedback].rows:
             raise ConfigError(f"closed_loop.cases: {case!r} uses feedback {c.feedback!r}, which is empty for this "
                               "truss (no sensor other than the collocated ones)")
+        if c.method != "full" and c.n_c > idc.order:
+            raise ConfigError(f"closed_loop.cases: {case!r}: N_C = {c.n_c} exceeds identification.order = {idc.order}")
+        if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
+            raise ConfigError(f"closed_loop.cases: {case!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "
+                              "plus one residual mode, Eq. 24)")
     _positive("closed_loop.rho", cl.rho)
     _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
     integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
     if cl.burn_in_s < 0:
         raise ConfigError(f"closed_loop.burn_in_s = {cl.burn_in_s}: must be >= 0")
-    if cl.duration_s < 0:
-        raise ConfigError(f"closed_loop.duration_s = {cl.duration_s}: must be >= 0 (0: automatic)")
+    if not 0 <= cl.duration_s <= MAX_SIMULATED_S:
+        raise ConfigError(f"closed_loop.duration_s = {cl.duration_s}: must be in [0, {MAX_SIMULATED_S:g}] s "
+                          "(0: automatic)")
+    if cl.max_duration_s > MAX_SIMULATED_S:
+        raise ConfigError(f"closed_loop.max_duration_s = {cl.max_duration_s}: must be <= {MAX_SIMULATED_S:g} s")
     if not 0 < cl.target_rel_se < 1:
         raise ConfigError(f"closed_loop.target_rel_se = {cl.target_rel_se}: must be in (0, 1), e.g. 0.025")
     _positive("closed_loop.max_duration_s", cl.max_duration_s)
@@ -381,6 +445,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
     if cl.rerun not in RERUN_MODES:
         raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of {', '.join(RERUN_MODES)}")
+    if cl.rerun == "spawn" and "closed_loop" in cfg.stages and not has_display():
+        raise ConfigError("closed_loop.rerun = 'spawn' needs a display (DISPLAY/WAYLAND_DISPLAY unset); use "
+                          "'save' and open the .rrd elsewhere, or 'serve' and a browser")
 
 
 @dataclass(frozen=True)

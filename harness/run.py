@@ -18,9 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from harness.cancel import CancelToken
-from harness.config import Config, rng_for, to_toml
+from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
-from harness.io.rundir import CONFIG, RunDir, new_run_dir, write_manifest, write_text
+from harness.progress import Reporter
+from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, discard_replaced, new_run_dir, read_manifest,
+                               write_manifest, write_text)
 from harness.report import plots
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
@@ -40,7 +42,7 @@ class _Progress:
     run: RunDir
     seed: int
     stages: tuple[str, ...]
-    log: Callable[[str], None]
+    progress: Reporter
     cancel: CancelToken | None = None
     done: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -54,12 +56,12 @@ class _Progress:
     def stage(self, name: str) -> Iterator[None]:
         if self.cancel is not None:  # a signal during a stage's last stretch stops before the next one
             self.cancel.check()
-        self.log(f"[{name}] ...")
+        self.progress.line(f"[{name}] ...")
         t0 = time.perf_counter()
         yield
         self.timings_s[name] = time.perf_counter() - t0
         self.done.append(name)
-        self.log(f"[{name}] done in {self.timings_s[name]:.1f} s")
+        self.progress.line(f"[{name}] done in {self.timings_s[name]:.1f} s")
         self.manifest("running")
 
     @contextlib.contextmanager
@@ -70,7 +72,7 @@ class _Progress:
             yield
         except KeyboardInterrupt:
             self.manifest("incomplete", error="interrupted")
-            self.log(f"interrupted: {self.run.root} is incomplete; missing stages: "
+            self.progress.line(f"interrupted: {self.run.root} is incomplete; missing stages: "
                      f"{', '.join(s for s in self.stages if s not in self.done)}")
             raise
         except Exception as exc:
@@ -81,7 +83,7 @@ class _Progress:
 
 
 def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
-                   log: Callable[[str], None] = print, cancel: CancelToken | None = None) -> Path:
+                   progress: Reporter | None = None, cancel: CancelToken | None = None) -> Path:
     """Run the configured stages into a new run directory and return its path.
 
     Parameters
@@ -89,13 +91,29 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
     cfg : a validated configuration; ``cfg.stages`` is a prefix of the stage order.
     out : run directory (default ``recordings/run-<time>-seed<seed>``).
     force : replace an existing run directory.
-    log : progress lines.
+    progress : where progress goes (default: stdout, bars on a terminal).
     cancel : checked by the long loops; a cancellation leaves ``status: incomplete``.
     """
-    run = new_run_dir(out, force=force, seed=cfg.seed)
+    progress = progress or Reporter()
+    run, lock, replaced = new_run_dir(out, force=force, seed=cfg.seed)
+    try:
+        _run_stages(run, cfg, progress=progress, cancel=cancel)
+    except BaseException:
+        if replaced is not None:
+            progress.line(f"the run that --force was to replace is kept at {replaced}")
+        raise
+    finally:
+        lock.release()
+    discard_replaced(replaced)
+    return run.root
+
+
+def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelToken | None) -> None:
+    """The stages of ``cfg`` into ``run`` (locked by the caller), manifest after each."""
     write_text(run.root / CONFIG, to_toml(cfg))
-    prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, log=log, cancel=cancel)
-    say = lambda s: log("  " + s)  # noqa: E731
+    prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, progress=progress, cancel=cancel)
+    inner = progress.indented()
+    say = inner.line
     wanted = set(cfg.stages)
     with prog.finalizing():
         with prog.stage("plant"):
@@ -108,7 +126,7 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
         if "impulse" in wanted:
             with prog.stage("impulse"):
                 imp = impulse(p, cfg.impulse, rng=rng_for(cfg, "impulse-noise"), seed=cfg.seed, cancel=cancel,
-                              progress=say)
+                              progress=inner)
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
                 plots.plot_impulse(run, imp)
@@ -116,7 +134,7 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
             with prog.stage("identify"):
-                ident = identify(imp, p, cfg.identification, cancel=cancel, progress=say)
+                ident = identify(imp, p, cfg.identification, cancel=cancel, progress=inner)
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
@@ -128,21 +146,20 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
-                ctl = control(ident.model, p, cfg.control, cancel=cancel, progress=say)
+                ctl = control(ident.model, p, cfg.control, cancel=cancel, progress=inner)
                 artifacts.write_control(run, ctl)
                 plots.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
             with prog.stage("closed_loop"):
-                cl = run_closed_loop(run, cfg, ident, p, log=say, cancel=cancel)
+                cl = run_closed_loop(run, cfg, ident, p, progress=inner, cancel=cancel)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl, cl))
                 prog.summary["closed_loop"] = cl.summary()
-    return run.root
 
 
 def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantResult, *,
-                    log: Callable[[str], None], cancel: CancelToken | None) -> ClosedLoopResult:
+                    progress: Reporter, cancel: CancelToken | None) -> ClosedLoopResult:
     """The closed-loop stage with its recordings, covariance.csv after every case, then figures.
 
     Parameters
@@ -151,7 +168,7 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
     cfg : the configuration (``closed_loop`` and ``control`` sections, seed).
     ident : the identified model.
     p : the plant.
-    log : progress lines.
+    progress : progress counters and lines.
     cancel : cancellation token.
     """
     done = []
@@ -162,13 +179,33 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
 
     cl = closed_loop(ident.model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
                      sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
-                     on_case=on_case, cancel=cancel, progress=log)
+                     on_case=on_case, cancel=cancel, progress=progress)
     artifacts.write_closed_loop(run, cl)
     plots.plot_closed_loop(run, cl)
     return cl
 
 
-def simulate_from_run(source: Path, cfg: Config, *, log: Callable[[str], None] = print,
+def check_cases(cfg: Config, ident: IdentifyResult) -> None:
+    """Refuse closed-loop cases the identified model cannot deliver (before any work starts).
+
+    Parameters
+    ----------
+    cfg : the configuration whose ``closed_loop.cases`` are checked.
+    ident : the identified model of the run.
+    """
+    n_max = 2 * ident.modes.n_modes
+    n_u = ident.moms.n_retained
+    for text in cfg.closed_loop.cases:
+        c = parse_case(text)
+        if c.method != "full" and not (2 <= c.n_c <= n_max):
+            raise ConfigError(f"closed-loop case {text!r}: N_C = {c.n_c} exceeds the identified model's order {n_max} "
+                              f"({ident.modes.n_modes} modes); choose N_C <= {n_max}")
+        if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
+            raise ConfigError(f"closed-loop case {text!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "
+                              "plus one residual mode, Eq. 24)")
+
+
+def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = None,
                       cancel: CancelToken | None = None) -> Path:
     """Closed-loop cases of ``cfg`` against the identified model of an earlier run.
 
@@ -176,13 +213,21 @@ def simulate_from_run(source: Path, cfg: Config, *, log: Callable[[str], None] =
     ----------
     source : a run directory that finished ``identify``.
     cfg : its configuration with the closed-loop overrides applied (validated).
-    log : progress lines.
+    progress : where progress goes (default: stdout, bars on a terminal).
     cancel : cancellation token.
 
     Returns
     -------
     The new directory ``<source>/simulations/<time>``.
     """
+    m = read_manifest(source)
+    if m is None:
+        raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
+    if m["status"] == "running":
+        raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
+    p = artifacts.load_plant(source, cfg)
+    ident = artifacts.load_identify(source)
+    check_cases(cfg, ident)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = source / SIMULATIONS / stamp
     k = 1
@@ -191,11 +236,19 @@ def simulate_from_run(source: Path, cfg: Config, *, log: Callable[[str], None] =
         k += 1
     out.mkdir(parents=True)
     run = RunDir(out)
-    write_text(out / CONFIG, to_toml(cfg))
-    p = artifacts.load_plant(source, cfg)
-    ident = artifacts.load_identify(source)
-    prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), log=log, cancel=cancel)
-    with prog.finalizing(), prog.stage("closed_loop"):
-        cl = run_closed_loop(run, cfg, ident, p, log=lambda s: log("  " + s), cancel=cancel)
-        prog.summary["closed_loop"] = cl.summary()
+    lock = RunLock(out)
+    lock.acquire()
+    try:
+        _simulate(run, cfg, p, ident, progress=progress or Reporter(), cancel=cancel)
+    finally:
+        lock.release()
     return out
+
+
+def _simulate(run: RunDir, cfg: Config, p: PlantResult, ident: IdentifyResult, *, progress: Reporter,
+              cancel: CancelToken | None) -> None:
+    write_text(run.root / CONFIG, to_toml(cfg))
+    prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), progress=progress, cancel=cancel)
+    with prog.finalizing(), prog.stage("closed_loop"):
+        cl = run_closed_loop(run, cfg, ident, p, progress=progress.indented(), cancel=cancel)
+        prog.summary["closed_loop"] = cl.summary()

@@ -154,13 +154,18 @@ def test_never_overwrite_without_force(tmp_path, capsys):
     captured = capsys.readouterr()
     assert_one_error_line(captured.err, str(out), "--force")
     assert snapshot(out) == before  # same bytes, same mtimes: nothing was rewritten
-    # --force replaces the run: a stray file is gone and the new manifest is complete
-    (out / "stray.txt").write_text("from the old run")
+    # --force replaces a run of this harness; the old one is moved aside until the new one is complete
     assert cli.main([*args, "--force"]) == 0
     assert capsys.readouterr().out.strip().splitlines()[-1] == f"run complete: {out}"
-    assert not (out / "stray.txt").exists()
     assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
     assert (out / "truth.npz").stat().st_mtime_ns != before["truth.npz"][1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # the replaced run is gone
+    # a foreign file makes it not a pure run: --force refuses, touches nothing, the file survives
+    (out / "ch1.tex").write_text("a thesis chapter")
+    before = snapshot(out)
+    assert cli.main([*args, "--force"]) == cli.EXIT_USAGE
+    assert_one_error_line(capsys.readouterr().err, "ch1.tex", "nothing was touched")
+    assert snapshot(out) == before
 
 
 @pytest.mark.mujoco
@@ -256,4 +261,4 @@ def test_sigterm_during_impulse_stage(tmp_path):
         assert t["M"].shape == (36, 36)
     assert not (out / "markov.npz").exists() and not (out / "impulse.mcap").exists()
     assert m["artifacts"] == sorted(str(p.relative_to(out)) for p in out.rglob("*")
-                                    if p.is_file() and p.name != "manifest.json")
+                                    if p.is_file() and p.name not in ("manifest.json", ".lock"))

@@ -8,6 +8,7 @@ construction; statistics and CRCs are read with mcap's own seeking reader.
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -39,7 +40,11 @@ from harness.io.record import (
     RecordingError,
     RecordingExistsError,
     TrussGeometry,
+    final_path,
+    is_partial_path,
+    partial_path,
     read_recording,
+    recover_mcap,
 )
 from harness.sim.truss import build_truss
 
@@ -253,10 +258,73 @@ def test_never_overwrites(tmp_path, geometry):
         McapRecorder(tmp_path / "no_dir" / "b.mcap", geometry=geometry)
 
 
+def test_partial_names():
+    assert partial_path("runs/a/case.mcap") == Path("runs/a/case.partial.mcap")
+    assert partial_path(Path("v.rrd")) == Path("v.partial.rrd")
+    assert is_partial_path("case.partial.mcap") and not is_partial_path("case.mcap")
+    assert final_path("runs/case.partial.mcap") == Path("runs/case.mcap")
+    with pytest.raises(ValueError, match="not a partial name"):
+        final_path("case.mcap")
+
+
+def test_recorder_writes_the_partial_name_until_closed(tmp_path, geometry, truss):
+    path = tmp_path / "p.mcap"
+    t = np.arange(10) * DT_S
+    with McapRecorder(path, geometry=geometry) as rec:
+        assert rec.partial_path == tmp_path / "p.partial.mcap"
+        rec.add_signal_block(TOPIC_Y, t, np.ones((10, 6)), names=truss.sensor_names, units="m/s")
+        assert [p.name for p in tmp_path.iterdir()] == ["p.partial.mcap"]
+        with pytest.raises(RecordingError, match="p.partial.mcap: partial recording.*harness recover"):
+            read_recording(rec.partial_path)
+    assert [p.name for p in tmp_path.iterdir()] == ["p.mcap"]
+    assert np.array_equal(read_recording(path).signals[TOPIC_Y].values, np.ones((10, 6)))
+    os.replace(path, rec.partial_path)  # a finished file under a partial name is still refused, by its name
+    with pytest.raises(RecordingError, match="p.partial.mcap: partial recording .its name marks"):
+        read_recording(rec.partial_path)
+
+
+def test_refuses_when_a_partial_file_exists(tmp_path, geometry):
+    partial = tmp_path / "a.partial.mcap"
+    partial.write_bytes(b"unfinished")
+    with pytest.raises(RecordingExistsError, match="a.partial.mcap exists.*harness recover") as info:
+        McapRecorder(tmp_path / "a.mcap", geometry=geometry)
+    assert isinstance(info.value, FileExistsError)
+    assert partial.read_bytes() == b"unfinished" and not (tmp_path / "a.mcap").exists()
+    with pytest.raises(RecordingError, match=r"must not end in \.partial\.mcap"):
+        McapRecorder(tmp_path / "b.partial.mcap", geometry=geometry)
+    assert [p.name for p in tmp_path.iterdir()] == ["a.partial.mcap"]
+
+
+@pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])
+def test_exception_inside_with_renames_a_finished_file(tmp_path, geometry, truss, exc):
+    path = tmp_path / "e.mcap"
+    t = np.arange(10) * DT_S
+    with pytest.raises(exc), McapRecorder(path, geometry=geometry) as rec:
+        rec.add_signal_block(TOPIC_Y, t, np.full((10, 6), 2.0), names=truss.sensor_names, units="m/s")
+        raise exc("stop")
+    assert [p.name for p in tmp_path.iterdir()] == ["e.mcap"]
+    assert np.array_equal(read_recording(path).signals[TOPIC_Y].values, np.full((10, 6), 2.0))
+
+
+def test_failed_finish_leaves_only_the_partial_file(tmp_path, geometry):
+    """No footer, no rename: the file stays partial (and its first chunk, the geometry, is recoverable)."""
+    rec = McapRecorder(tmp_path / "f.mcap", geometry=geometry)
+
+    def disk_full():
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    rec._writer.finish = disk_full
+    with pytest.raises(OSError, match="No space"):
+        rec.close()
+    assert rec.closed and [p.name for p in tmp_path.iterdir()] == ["f.partial.mcap"]
+    report = recover_mcap(rec.partial_path, tmp_path / "f.mcap")
+    assert report.topics == {TOPIC_GEOMETRY: 1} and read_recording(tmp_path / "f.mcap").geometry.n_dof == 36
+
+
 def test_bad_inputs_raise_valueerror_naming_the_value(tmp_path, truss, geometry):
     with pytest.raises(ValueError, match="metadata 'run'"):
         McapRecorder(tmp_path / "m.mcap", geometry=geometry, metadata={"run": {"seed": 7}})
-    assert not (tmp_path / "m.mcap").exists()  # checked before the file is created
+    assert list(tmp_path.iterdir()) == []  # checked before the file is created
     t = np.arange(10) * DT_S
     with McapRecorder(tmp_path / "ok.mcap", geometry=geometry) as rec:
         rec.add_signal_block(TOPIC_Y, t, np.zeros((10, 6)), names=truss.sensor_names, units="m/s")
@@ -304,20 +372,32 @@ def test_not_mcap_and_foreign_mcap(tmp_path):
 
 
 @pytest.mark.parametrize("keep", [0.5, 0.9, 0.999, 40])
-def test_truncated_file(run, tmp_path, keep):
+def test_truncated_file_is_partial(run, tmp_path, keep):
+    """No footer: one line saying the file is partial and naming the recover command."""
     raw = run[0].read_bytes()
     n = int(len(raw) * keep) if keep < 1 else keep
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(raw[:n])
-    with pytest.raises(RecordingError, match="cut.mcap: truncated"):
+    with pytest.raises(RecordingError, match="cut.mcap: partial recording") as info:
         read_recording(cut)
+    assert str(info.value).count("\n") == 0
+    assert f"harness recover {cut} {tmp_path / 'cut.recovered.mcap'}" in str(info.value)
 
 
-def test_truncated_with_magic_appended_is_corrupt(run, tmp_path):
-    """A cut file that still ends in the magic must fail on its records, not pass."""
+def test_truncated_with_magic_appended_is_partial(run, tmp_path):
+    """The closing magic alone is not a footer: the file is still partial."""
     raw = run[0].read_bytes()
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(raw[: len(raw) // 2] + raw[-8:])
+    with pytest.raises(RecordingError, match="bad.mcap: partial recording"):
+        read_recording(bad)
+
+
+def test_truncated_with_footer_appended_is_corrupt(run, tmp_path):
+    """A cut file that still ends in a footer record and the magic must fail on its records, not pass."""
+    raw = run[0].read_bytes()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(raw[: len(raw) // 2] + raw[-(9 + 20 + 8):])
     with pytest.raises(RecordingError, match="bad.mcap: corrupt"):
         read_recording(bad)
 

@@ -50,6 +50,7 @@ from harness.stages.plant import plant as plant_stage
 from harness.io import record, view
 from harness.config import config_from_dict, to_toml
 from harness.config import rng_for
+from harness.progress import Reporter
 from moms import lqg, mass_stiffness, reduction, statistics
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
@@ -141,7 +142,7 @@ def stage_run(tmp_path_factory):
     result = closed_loop_stage.closed_loop(
         model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
         sinks=io_recording.case_sinks(RunDir(out), truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
-        progress=log.append)
+        progress=Reporter(log.append))
     artifacts.write_closed_loop(RunDir(out), result)
     truth_ss = truth.second_order.state_space()
     rom = reduction.moms_rom(model.moms, 12).system
@@ -329,9 +330,9 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
         env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
-    progress = re.compile(r"MOMS_nc12_collocated: ([0-9.]+)/([0-9.]+) s simulated")
+    progress = re.compile(r"MOMS_nc12_collocated measured: ([0-9.]+)/([0-9.]+) s simulated")
     deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
-    reported_s, mcap, size0 = None, None, None
+    reported_s, mcap, growing, size0 = None, None, None, None
     try:
         while time.monotonic() < deadline:
             try:
@@ -341,10 +342,13 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
             assert line is not None, f"harness simulate ended early: {proc.stderr.read()[-2000:]}"
             if m := progress.search(line):
                 reported_s = float(m.group(1))
-            found = list(identified_run.glob("simulations/*/closed_loop/MOMS_nc12_collocated.mcap"))
+            # while recording, only the partial name exists (renamed when the file is finished)
+            found = list(identified_run.glob("simulations/*/closed_loop/MOMS_nc12_collocated.partial.mcap"))
             if found and size0 is None:
-                mcap, size0 = found[0], found[0].stat().st_size
-            if reported_s and mcap is not None and mcap.stat().st_size > size0:
+                growing, size0 = found[0], found[0].stat().st_size
+                mcap = growing.with_name("MOMS_nc12_collocated.mcap")
+                assert not mcap.exists()
+            if reported_s and size0 is not None and growing.stat().st_size > size0:
                 break
         else:
             pytest.fail("no progress line / growing MCAP before the timeout")
@@ -357,6 +361,7 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
     stderr = proc.stderr.read()
     assert rc == 130, stderr[-2000:]
     assert "harness: interrupted" in stderr
+    assert mcap.is_file() and not growing.exists()  # finished and renamed on the interrupt
     sim_dir = mcap.parent.parent
     manifest = json.loads((sim_dir / "manifest.json").read_text())
     assert manifest["status"] == "incomplete" and manifest["error"] == "interrupted"

@@ -27,7 +27,7 @@ from rerun.chunk import RrdReader
 
 from harness.cancel import CancelToken
 from harness.io import view as view_module
-from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, read_recording
+from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, partial_path, read_recording
 from harness.sim.truss import build_truss
 from harness.io.view import (
     AUTO_DISPLAY_FRACTION,
@@ -298,6 +298,49 @@ def test_open_viewer_errors(tmp_path, monkeypatch):
     assert (tmp_path / "x.rrd").read_bytes() == b"keep"
 
 
+def test_save_mode_writes_the_partial_name_until_closed(geometry, truss, tmp_path):
+    """While open only ``v.partial.rrd`` exists; a clean close leaves only ``v.rrd``, finished and verified."""
+    final = tmp_path / "v.rrd"
+    viewer = open_viewer("save", rrd_path=final, blueprint=default_blueprint(geometry, [TOPIC_Y]))
+    assert viewer.rrd_path == final and viewer.partial_path == partial_path(final) == tmp_path / "v.partial.rrd"
+    t = np.arange(BLOCK) * DT_S
+    with RunView(viewer.rec, geometry) as view:
+        view.log_signal(TOPIC_Y, t, np.ones((BLOCK, 6)), names=truss.sensor_names, units="m/s")
+        view.log_truss(t, 1e-4 * np.ones((BLOCK, geometry.n_dof)))
+    viewer.rec.flush()
+    assert [p.name for p in tmp_path.iterdir()] == ["v.partial.rrd"]
+    viewer.close()
+    assert [p.name for p in tmp_path.iterdir()] == ["v.rrd"]
+    rows = rrd_content(final)
+    assert rows[("/signals/y", False)]["rows"] == BLOCK
+    assert rows[(ENTITY_NODES, False)]["rows"] == expected_ticks(t, FRAME_RATE_HZ).size
+    viewer.close()  # again: nothing changes
+    assert [p.name for p in tmp_path.iterdir()] == ["v.rrd"]
+    if RERUN is not None:
+        out = subprocess.run([RERUN, "rrd", "verify", str(final)], capture_output=True, text=True, timeout=60,
+                             env={**os.environ, "RERUN_ANALYTICS": "0"})
+        assert out.returncode == 0, (out.stdout, out.stderr)
+
+
+def test_save_mode_refuses_an_existing_partial_file(tmp_path):
+    (tmp_path / "x.partial.rrd").write_bytes(b"keep")
+    with pytest.raises(ViewerError, match="x.rrd: x.partial.rrd exists"):
+        open_viewer("save", rrd_path=tmp_path / "x.rrd")
+    assert [p.name for p in tmp_path.iterdir()] == ["x.partial.rrd"]
+    assert (tmp_path / "x.partial.rrd").read_bytes() == b"keep"
+
+
+def test_failed_replay_leaves_no_rrd(run, tmp_path, monkeypatch):
+    """A replay that raises half-way (here: while logging) publishes nothing and removes its partial file."""
+    def fail(*args, **kwargs):
+        raise RuntimeError("logging failed")
+
+    monkeypatch.setattr(view_module, "view_for_recording", fail)
+    with pytest.raises(RuntimeError, match="logging failed"):
+        replay(run["dir"] / "run.mcap", mode="save", rrd_path=tmp_path / "f.rrd")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_none_mode_accepts_logging(geometry, tmp_path):
     viewer = open_viewer("none")
     with RunView(viewer.rec, geometry) as view:
@@ -326,6 +369,7 @@ def test_replay_main_exit_codes(run, tmp_path, capsys, monkeypatch):
         assert replay_main(run["dir"] / "run.mcap", spawn=True) == 2
         assert "no display" in capsys.readouterr().err
     assert replay_main(run["dir"] / "run.mcap", save=tmp_path / "o.rrd") == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.mcap", "o.rrd"]  # no partial left
     assert rrd_content(tmp_path / "o.rrd")[(ENTITY_NODES, False)]["rows"] == \
         read_recording(run["dir"] / "run.mcap").frames.t_s.size
 

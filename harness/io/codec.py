@@ -25,6 +25,7 @@ import functools
 import importlib
 import types
 import typing
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -284,3 +285,5 @@ def load(path: Path, cls: type) -> object:
             return unflatten(cls, f)
     except CodecError as exc:
         raise CodecError(f"{path}: {exc}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # missing, truncated, not an npz
+        raise CodecError(f"{path}: cannot be read as a stored result ({type(exc).__name__}: {exc})") from None

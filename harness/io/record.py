@@ -25,14 +25,54 @@ there the first SIGINT/SIGTERM only sets a flag, so no write is cut in half,
 and the loop feeding the recorder stops between blocks (``CancelToken.check``),
 leaving a file that holds every block handed over. A ``KeyboardInterrupt``
 raised inside a write (a Ctrl-C outside ``signals_cancel``, or a second signal
-within it) can leave the last chunk unreadable. SIGKILL cannot be handled: such
-a file has no footer and ``read_recording`` reports it as truncated.
+within it) can leave the last chunk unreadable.
+
+Crash consistency: a file under its final name is always finished. The
+recorder writes ``partial_path(path)`` (``run.mcap`` is ``run.partial.mcap``
+until closed) and only after the footer is written, flushed and fsync'ed renames
+it to ``path`` (``os.replace``, then an fsync of the directory so the rename
+survives a power cut). SIGKILL, a power cut or a failing ``finish`` leave only
+the ``.partial.mcap``; ``read_recording`` refuses it with one line naming
+``harness recover``. A recorder refuses to start while either name exists.
+
+Recovery (``recover_mcap``): an MCAP file is the magic, then records, each
+``opcode (1 byte) | length (8 bytes, little endian) | body``. The data section
+here is a Header, metadata and attachment records (written at once), and Chunk
+records, each followed by its MessageIndex records; summary and Footer come
+only from ``finish``. Messages (and the schema and channel records registered
+with them) are collected in memory until the chunk holds ``chunk_size_b``
+uncompressed bytes, then written as one zstd-compressed Chunk record whose
+header carries the CRC32 of the uncompressed records. The recorder writes a
+first chunk at once (schemas, the fixed channels, the geometry), so any file
+that got past the constructor can be recovered. A killed writer leaves whole
+records followed by at most one cut record (usually the Chunk being written, or
+its MessageIndex records), and loses the chunk it was still filling in memory
+(and what sat in the file object's 8 KiB buffer: the file on disk is always a
+byte prefix of what the writer wrote).
+Recovery frames the records itself (opcode and declared length, checked against
+the bytes in the file), parses each with mcap's ``StreamReader``, checks every
+chunk's CRC (and every attachment's), keeps header, schemas, channels, metadata,
+attachments and the messages of every complete chunk, and stops at the first
+record that is cut, corrupt or not a data-section record. Metadata records have
+no CRC of their own (only the data-section CRC in DataEnd, which a partial file
+lacks): one that still parses after damage cannot be detected. The last chunk
+is lost, whether it was cut while being written (a cut chunk can be neither
+decompressed nor checked) or was still being filled in memory: every message
+after the last complete chunk, about one chunk's worth at most
+(``chunk_size_b`` uncompressed plus the message that filled it; about 2 s of a
+closed-loop run at ``DEFAULT_CHUNK_SIZE_B``). A frame block (``/truss/q`` and its Foxglove frames) cut at a
+chunk end is dropped whole, so the result passes ``read_recording``. The result
+is written like a recording (same writer settings, the source's header strings,
+its format record, plus a ``RECOVERY_METADATA`` record) to a partial name,
+read back completely, and only then renamed to its final name.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import struct
+import sys
 import time
 import zlib
 from collections.abc import Mapping, Sequence
@@ -51,11 +91,26 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    Schema,
+    Statistics,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
+
+from harness.io.rundir import PARTIAL
 
 #: Value of the ``format`` key of the ``FORMAT_METADATA`` record.
 FORMAT_NAME = "moms-harness-mcap"
@@ -72,6 +127,12 @@ DEFAULT_CHUNK_SIZE_B = 1 << 20
 DEFAULT_FRAME_RATE_HZ = 30.0
 #: Timeline (clock) name of closed-loop signals; impulse tests may use another.
 DEFAULT_TIMELINE = "sim_time"
+#: Infix of the name a file has while it is written (``run.mcap`` is ``run.partial.mcap``,
+#: ``view.rrd`` is ``view.partial.rrd``): the run directory's temporary infix, so a
+#: manifest never lists an unfinished file.
+PARTIAL_INFIX = PARTIAL
+#: Name of the metadata record ``recover_mcap`` adds: where the data came from, what was lost.
+RECOVERY_METADATA = "moms_harness.recovery"
 
 #: Reserved topics (``/truss/...`` cannot be used by ``add_signal_block``).
 TOPIC_GEOMETRY = "/truss/geometry"
@@ -102,6 +163,13 @@ _TOPIC_RE = re.compile(r"^(/[A-Za-z0-9_\-]+)+$")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Footer record tail: summary_crc (4 bytes) then the closing magic.
 _FOOTER_CRC_AND_MAGIC_B = 4 + len(_MCAP_MAGIC)
+#: Record framing: opcode (1 byte) and body length (8 bytes).
+_RECORD_HEAD_B = 1 + 8
+#: Footer body: summary_start, summary_offset_start (8 bytes each), summary_crc (4 bytes).
+_FOOTER_BODY_B = 8 + 8 + 4
+#: Records that may appear in the data section (before DataEnd) of a recording.
+_DATA_OPCODES = frozenset({Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
+                           Opcode.MESSAGE_INDEX, Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END})
 
 
 class RecordingError(ValueError):
@@ -381,6 +449,118 @@ class FrameDecimator:
 # --------------------------------------------------------------------------- writer
 
 
+def partial_path(path: str | Path) -> Path:
+    """The name a file has while it is written: ``<stem>.partial<suffix>`` beside ``path``.
+
+    Parameters
+    ----------
+    path : the final name, e.g. ``run.mcap`` (whose partial name is ``run.partial.mcap``).
+    """
+    path = Path(path)
+    return path.with_name(path.stem + PARTIAL_INFIX + path.suffix)
+
+
+def is_partial_path(path: str | Path) -> bool:
+    """Whether ``path`` is named like an unfinished file (``<stem>.partial<suffix>``).
+
+    Parameters
+    ----------
+    path : any file name.
+    """
+    return Path(path).stem.endswith(PARTIAL_INFIX)
+
+
+def final_path(partial: str | Path) -> Path:
+    """The final name of a partial file: ``run.partial.mcap`` -> ``run.mcap``.
+
+    Parameters
+    ----------
+    partial : a name for which ``is_partial_path`` holds.
+
+    Raises
+    ------
+    ValueError : ``partial`` is not a partial name.
+    """
+    partial = Path(partial)
+    if not is_partial_path(partial):
+        raise ValueError(f"{partial}: not a partial name (<stem>{PARTIAL_INFIX}<suffix>)")
+    return partial.with_name(partial.stem[: -len(PARTIAL_INFIX)] + partial.suffix)
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (POSIX; Windows has no directory fsync)."""
+    if os.name != "posix":
+        return
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def rename_finished(partial: str | Path, final: str | Path) -> None:
+    """Publish a finished file: fsync it, rename it to its final name, fsync the directory.
+
+    The data reach the disk before the rename does, so after a power cut the final
+    name holds either nothing or the whole file.
+
+    Parameters
+    ----------
+    partial : the finished file (closed by its writer).
+    final : its final name, in the same directory; must not exist.
+
+    Raises
+    ------
+    RecordingExistsError : ``final`` appeared while the file was written (it is not
+        overwritten; the finished file stays at ``partial``).
+    """
+    partial, final = Path(partial), Path(final)
+    with open(partial, "rb") as f:
+        os.fsync(f.fileno())
+    if final.exists():
+        raise RecordingExistsError(f"{final}: file appeared while it was written; it is not overwritten "
+                                   f"(the finished file is {partial})")
+    os.replace(partial, final)
+    _fsync_dir(final.parent)
+
+
+def _check_new(path: Path, what: str) -> None:
+    """Refuse a final name that is a partial name, exists, or whose partial file exists."""
+    if is_partial_path(path):
+        raise RecordingError(f"{path}: a {what}'s name must not end in {PARTIAL_INFIX}{path.suffix} "
+                             "(reserved for unfinished files)")
+    if path.exists():
+        raise RecordingExistsError(f"{path}: file exists; a {what} is never overwritten "
+                                   "(choose a new path or delete it)")
+    if partial_path(path).exists():
+        raise _partial_exists(path, what)
+
+
+def _partial_exists(path: Path, what: str) -> RecordingExistsError:
+    tmp = partial_path(path)
+    return RecordingExistsError(f"{path}: {tmp.name} exists, an unfinished {what} of this path (was a run "
+                                f"killed?); recover it with `harness recover {tmp} {path}` or delete it")
+
+
+def _create_partial(path: Path, what: str) -> Any:
+    """Open ``partial_path(path)`` for writing, refusing as ``_check_new`` does."""
+    _check_new(path, what)
+    try:
+        return open(partial_path(path), "xb")  # noqa: SIM115 (closed by the caller)
+    except FileExistsError:  # created since the check
+        raise _partial_exists(path, what) from None
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot create the {what} ({e.strerror})") from e
+
+
+def _start_writer(f: Any, *, profile: str, library: str, chunk_size_b: int) -> Writer:
+    """The MCAP writer of every file this module writes: zstd chunks, chunk and data-section CRCs."""
+    writer = Writer(f, chunk_size=chunk_size_b, compression=CompressionType.ZSTD,
+                    enable_crcs=True, enable_data_crcs=True)
+    writer.start(profile=profile, library=library)
+    return writer
+
+
 def _check_topic(topic: str) -> None:
     if not isinstance(topic, str) or not _TOPIC_RE.match(topic):
         raise ValueError(f"topic {topic!r}: must look like '/a/b' (letters, digits, '_', '-')")
@@ -427,6 +607,9 @@ class _SignalChannel:
 class McapRecorder:
     """Writes one run to a new MCAP file; use as a context manager.
 
+    The file is written as ``partial_path(path)`` and renamed to ``path`` by
+    ``close`` once finished (see the module docstring, crash consistency).
+
     Parameters
     ----------
     path : file to create; an existing file is never overwritten.
@@ -441,8 +624,9 @@ class McapRecorder:
 
     Raises
     ------
-    RecordingExistsError : ``path`` exists.
-    RecordingError : ``path``'s directory does not exist or cannot be written.
+    RecordingExistsError : ``path`` or ``partial_path(path)`` exists.
+    RecordingError : ``path``'s directory does not exist or cannot be written, or
+        ``path`` itself is a partial name.
     """
 
     def __init__(self, path: str | Path, *, geometry: TrussGeometry,
@@ -460,17 +644,13 @@ class McapRecorder:
                 raise ValueError(f"metadata name {name!r}: must be a non-empty str other than {FORMAT_METADATA!r}")
             initial[name] = _check_str_dict(f"metadata {name!r}", data)
         self.path = Path(path)
+        #: Where the file is until ``close`` renames it to ``path``.
+        self.partial_path = partial_path(self.path)
         self.geometry = geometry
         self._decimator = FrameDecimator(frame_rate_hz)
         self._magnification = float(foxglove_magnification)
         self._scene_template = self._make_scene_template()
-        try:
-            self._file = open(self.path, "xb")  # noqa: SIM115 (closed in close())
-        except FileExistsError:
-            raise RecordingExistsError(f"{self.path}: file exists; a recording is never overwritten "
-                                       "(choose a new path or delete it)") from None
-        except OSError as e:
-            raise RecordingError(f"{self.path}: cannot create the recording ({e.strerror})") from e
+        self._file = _create_partial(self.path, "recording")
         self._closed = False
         self._sequence: dict[int, int] = {}
         self._channels: dict[str, _SignalChannel] = {}
@@ -480,9 +660,7 @@ class McapRecorder:
         self._last_log_time_ns = 0
         self._message_count = 0
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size_b, compression=CompressionType.ZSTD,
-                                  enable_crcs=True, enable_data_crcs=True)
-            self._writer.start(profile="", library=library)
+            self._writer = _start_writer(self._file, profile="", library=library, chunk_size_b=chunk_size_b)
             self._schema_ids = {
                 cls.DESCRIPTOR.full_name: self._writer.register_schema(
                     name=cls.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
@@ -500,9 +678,11 @@ class McapRecorder:
             for name, data in initial.items():
                 self._writer.add_metadata(name, data)
                 self._metadata_names.add(name)
+            # a first chunk now (schemas, fixed channels, geometry): any partial file is recoverable
+            self._writer.flush()
         except BaseException:  # nothing useful was written: leave no file behind
             self._file.close()
-            self.path.unlink()
+            self.partial_path.unlink()
             raise
 
     # -- context manager
@@ -524,7 +704,11 @@ class McapRecorder:
         return self._message_count
 
     def close(self) -> None:
-        """Finish the file (summary, indexes, footer) and close it; idempotent."""
+        """Finish the file (summary, indexes, footer), close it and rename it to ``path``; idempotent.
+
+        If finishing fails (disk full, an interrupt inside ``finish``), the file is
+        closed and stays at ``partial_path``, and the error propagates.
+        """
         if self._closed:
             return
         self._closed = True
@@ -532,6 +716,7 @@ class McapRecorder:
             self._writer.finish()
         finally:
             self._file.close()
+        rename_finished(self.partial_path, self.path)  # fsync, rename, fsync of the directory
 
     # -- low level
 
@@ -734,12 +919,29 @@ def read_recording(path: str | Path) -> Recording:
 
     Raises
     ------
-    RecordingError : the file is missing, is not MCAP, is truncated or corrupt
+    RecordingError : the file is missing, is partial (a ``.partial.mcap`` name, or
+        no footer: the message names ``harness recover``), is not MCAP, is corrupt
         (CRC mismatch, undecodable record), or was not written by this module.
     """
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
+    if is_partial_path(path):
+        raise _partial_error(path, "its name marks a recording that was never closed: its writer was killed "
+                                   "or lost power")
+    return _read_path(path)
+
+
+def _partial_error(path: Path, reason: str) -> RecordingError:
+    suggest = final_path(path) if is_partial_path(path) else path.with_name(path.stem + ".recovered" + path.suffix)
+    if suggest.exists():
+        suggest = suggest.with_name(suggest.stem + ".recovered" + suggest.suffix)
+    return RecordingError(f"{path}: partial recording ({reason}); recover its complete chunks with "
+                          f"`harness recover {path} {suggest}`")
+
+
+def _read_path(path: Path) -> Recording:
+    """``read_recording`` without the name check (``recover_mcap`` reads back its partial output)."""
     try:
         with open(path, "rb") as f:
             return _read(f, path)
@@ -754,10 +956,13 @@ def _read(f: Any, path: Path) -> Recording:
     size = path.stat().st_size
     if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
         raise RecordingError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-    f.seek(size - len(_MCAP_MAGIC))
-    if size < 2 * len(_MCAP_MAGIC) or f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
-        raise RecordingError(f"{path}: truncated MCAP (no closing magic: the writer did not finish, "
-                             "e.g. the process was killed with SIGKILL or the disk filled up)")
+    tail_b = _RECORD_HEAD_B + _FOOTER_BODY_B + len(_MCAP_MAGIC)
+    f.seek(max(0, size - tail_b))
+    tail = f.read(tail_b)
+    if (size < len(_MCAP_MAGIC) + tail_b or tail[-len(_MCAP_MAGIC):] != _MCAP_MAGIC or tail[0] != Opcode.FOOTER
+            or int.from_bytes(tail[1:_RECORD_HEAD_B], "little") != _FOOTER_BODY_B):
+        raise _partial_error(path, "no MCAP footer: its writer never finished, e.g. it was killed, lost power "
+                                   "or filled the disk")
     f.seek(0)
     header: Header | None = None
     footer: Footer | None = None
@@ -876,3 +1081,332 @@ def _concat_blocks(path: Path, topic: str, msgs: list[Message], timeline: str) -
         raise RecordingError(f"{path}: {topic!r} sample times are not strictly increasing")
     return Signal(t_s=t_s, values=np.concatenate(vs), names=names, units=units, timeline=timeline,
                   n_blocks=len(blocks))
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+@dataclass(frozen=True, eq=False)
+class RecoveryReport:
+    """What ``recover_mcap`` kept of a partial recording, and what was lost.
+
+    Attributes
+    ----------
+    source : the partial file that was read.
+    out : the recovered recording that was written.
+    file_size_b : size of ``source``, bytes.
+    bytes_read_b : length of the prefix of ``source`` made of whole, valid records,
+        bytes (``file_size_b - bytes_read_b`` bytes were not used).
+    chunks_recovered : complete chunks (declared length present, CRC correct) read.
+    messages_recovered : messages written to ``out``.
+    topics : messages per topic in ``out``.
+    metadata_recovered : metadata records copied (the format record included).
+    attachments_recovered : attachments copied.
+    messages_dropped : messages of complete chunks left out to keep ``out``
+        consistent: the ``/truss/q`` block and Foxglove frames of one frame block cut
+        at the end of the last complete chunk.
+    finished : ``source`` had a whole data section (a DataEnd record): nothing was lost.
+    lost : where reading stopped and why, one line.
+    """
+
+    source: Path
+    out: Path
+    file_size_b: int
+    bytes_read_b: int
+    chunks_recovered: int
+    messages_recovered: int
+    topics: dict[str, int]
+    metadata_recovered: int
+    attachments_recovered: int
+    messages_dropped: int
+    finished: bool
+    lost: str
+
+    def describe(self) -> str:
+        """Several lines for a person: what was recovered, what was lost."""
+        topics = ", ".join(f"{t} {n}" for t, n in sorted(self.topics.items()))
+        lines = [f"recovered {self.out} from {self.source}",
+                 f"  read {self.bytes_read_b} of {self.file_size_b} bytes: {self.chunks_recovered} complete chunks, "
+                 f"{self.messages_recovered} messages, {self.metadata_recovered} metadata records, "
+                 f"{self.attachments_recovered} attachments",
+                 f"  messages per topic: {topics}",
+                 f"  lost: {self.lost}"]
+        if self.messages_dropped:
+            lines.append(f"  dropped {self.messages_dropped} messages of a truss-frame block cut at the last "
+                         "complete chunk")
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True, eq=False)
+class _Scan:
+    """The valid prefix of a partial file: its records in file order, chunks expanded."""
+
+    header: Header
+    records: list[Schema | Channel | Message | Metadata | Attachment]
+    chunks: int
+    bytes_read_b: int
+    file_size_b: int
+    finished: bool
+    lost: str
+
+
+def _record_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.title().replace("_", "")
+    except ValueError:
+        return f"unknown (opcode {opcode:#04x})"
+
+
+def _scan_partial(path: Path) -> _Scan:
+    """Frame the records of ``path`` one by one and keep the valid prefix (module docstring, recovery)."""
+    in_memory = "; the messages its writer still held (the chunk being filled) never reached the file"
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False, record_size_limit=None)
+        records_iter = reader.records
+        header: Header | None = None
+        kept: list[Any] = []
+        chunks, end, finished, lost = 0, len(_MCAP_MAGIC), False, ""
+        while True:
+            f.seek(end)
+            head = f.read(_RECORD_HEAD_B)
+            if not head:
+                lost = f"nothing cut: the file ends at byte {end}, between two records{in_memory}"
+                break
+            if len(head) < _RECORD_HEAD_B:
+                lost = f"a record cut in its first {len(head)} bytes at byte {end}{in_memory}"
+                break
+            opcode, length = head[0], int.from_bytes(head[1:], "little")
+            name = _record_name(opcode)
+            record_end = end + _RECORD_HEAD_B + length
+            if opcode not in _DATA_OPCODES or (opcode == Opcode.HEADER) != (header is None):
+                lost = (f"an unexpected {name} record at byte {end} (not part of a recording's data section: "
+                        f"damage, e.g. zeros a power cut left){in_memory}")
+                break
+            if record_end > size:
+                lost = (f"a truncated {name} record at byte {end}: {record_end - end} bytes declared, "
+                        f"{size - end} in the file{in_memory}")
+                break
+            f.seek(0 if header is None else end)  # the first next() reads the magic too
+            try:
+                record = next(records_iter)
+                if f.tell() != record_end:
+                    raise ValueError(f"parsed {f.tell() - end} bytes of {record_end - end}")
+                if isinstance(record, Chunk):
+                    parsed = breakup_chunk(record, validate_crc=True)  # CRC of the uncompressed records
+                elif isinstance(record, Attachment):
+                    f.seek(end + _RECORD_HEAD_B)
+                    body = f.read(length)
+                    crc = int.from_bytes(body[-4:], "little")
+                    if crc and zlib.crc32(body[:-4]) != crc:
+                        raise ValueError(f"attachment CRC {zlib.crc32(body[:-4]):#010x} != recorded {crc:#010x}")
+            except (McapError, struct.error, ValueError, zstandard.ZstdError, EOFError, StopIteration) as e:
+                lost = f"a corrupt {name} record at byte {end} ({type(e).__name__}: {e}){in_memory}"
+                break
+            end = record_end
+            if isinstance(record, Header):
+                header = record
+            elif isinstance(record, Chunk):
+                kept.extend(parsed)
+                chunks += 1
+            elif isinstance(record, DataEnd):
+                finished, lost = True, "nothing: the data section is complete (DataEnd record found)"
+                break
+            elif not isinstance(record, MessageIndex):  # indexes are rebuilt by the writer
+                kept.append(record)
+    if header is None:
+        raise RecordingError(f"{path}: nothing to recover: no MCAP header record ({lost})")
+    return _Scan(header=header, records=kept, chunks=chunks, bytes_read_b=end, file_size_b=size,
+                 finished=finished, lost=lost)
+
+
+def _drop_cut_frame_block(path: Path, records: list[Any]) -> tuple[list[Any], int]:
+    """Drop the last ``/truss/q`` block and its Foxglove frames if some of those frames are missing.
+
+    ``add_truss_frames`` writes one ``/truss/q`` message, then a ``/truss/nodes`` and a
+    ``/truss/scene`` message per frame; a chunk may end among them, and
+    ``read_recording`` requires one of each per frame.
+    """
+    topic_of = {r.id: r.topic for r in records if isinstance(r, Channel)}
+
+    def topic(r: Any) -> str | None:
+        return topic_of.get(r.channel_id) if isinstance(r, Message) else None
+
+    def counts(recs: list[Any]) -> tuple[int, int, int]:
+        try:
+            n_q = sum(len(SignalBlockMsg.FromString(r.data).t_s) for r in recs if topic(r) == TOPIC_FRAMES_Q)
+        except DecodeError as e:
+            raise RecordingError(f"{path}: corrupt {TOPIC_FRAMES_Q} message ({e})") from e
+        return (n_q, sum(topic(r) == TOPIC_NODES for r in recs), sum(topic(r) == TOPIC_SCENE for r in recs))
+
+    n_q, n_nodes, n_scene = counts(records)
+    if n_q == n_nodes == n_scene:
+        return records, 0
+    q_at = [i for i, r in enumerate(records) if topic(r) == TOPIC_FRAMES_Q]
+    last = q_at[-1] if q_at else -1
+    drop = {i for i, r in enumerate(records) if i == last or (i > last and topic(r) in (TOPIC_NODES, TOPIC_SCENE))}
+    kept = [r for i, r in enumerate(records) if i not in drop]
+    n_q, n_nodes, n_scene = counts(kept)
+    if not n_q == n_nodes == n_scene:
+        raise RecordingError(f"{path}: {n_nodes} {TOPIC_NODES} and {n_scene} {TOPIC_SCENE} messages for {n_q} "
+                             "truss frames, also before the last frame block: not a file McapRecorder wrote")
+    return kept, len(drop)
+
+
+def _recovery_tmp(out: Path) -> Path:
+    """Where ``recover_mcap`` writes ``out``: not ``partial_path(out)``, which is usually the source."""
+    return out.with_name(out.stem + ".recovered" + PARTIAL_INFIX + out.suffix)
+
+
+def _check_recovery_target(partial: Path, out: Path) -> None:
+    """``out`` must be a new final name; its partial name may exist only as the source itself."""
+    if is_partial_path(out):
+        raise RecordingError(f"{out}: the recovered file needs a final name, not a {PARTIAL_INFIX}{out.suffix} one")
+    if out.exists():
+        raise RecordingExistsError(f"{out}: file exists; a recording is never overwritten "
+                                   "(choose a new path or delete it)")
+    other = partial_path(out)
+    if other.exists() and not other.samefile(partial):  # a live recorder may be writing it
+        raise _partial_exists(out, "recording")
+
+
+def _write_records(source: Path, f: Any, header: Header, records: list[Any],
+                   recovery: dict[str, str] | None) -> None:
+    """Write ``records`` in order as a finished MCAP file, ids renumbered by the writer."""
+    writer = _start_writer(f, profile=header.profile, library=header.library, chunk_size_b=DEFAULT_CHUNK_SIZE_B)
+    schema_ids: dict[int, int] = {0: 0}
+    channel_ids: dict[int, int] = {}
+    for r in records:
+        if isinstance(r, Schema) and r.id not in schema_ids:
+            schema_ids[r.id] = writer.register_schema(name=r.name, encoding=r.encoding, data=r.data)
+        elif isinstance(r, Channel) and r.id not in channel_ids:
+            if r.schema_id not in schema_ids:
+                raise RecordingError(f"{source}: channel {r.topic!r} refers to schema {r.schema_id}, never defined")
+            channel_ids[r.id] = writer.register_channel(topic=r.topic, message_encoding=r.message_encoding,
+                                                        schema_id=schema_ids[r.schema_id], metadata=r.metadata)
+        elif isinstance(r, Message):
+            if r.channel_id not in channel_ids:
+                raise RecordingError(f"{source}: a message on channel {r.channel_id}, never defined")
+            writer.add_message(channel_id=channel_ids[r.channel_id], log_time=r.log_time, data=r.data,
+                               publish_time=r.publish_time, sequence=r.sequence)
+        elif isinstance(r, Metadata):
+            writer.add_metadata(r.name, dict(r.metadata))
+        elif isinstance(r, Attachment):
+            writer.add_attachment(create_time=r.create_time, log_time=r.log_time, name=r.name,
+                                  media_type=r.media_type, data=r.data)
+    if recovery is not None:
+        writer.add_metadata(RECOVERY_METADATA, recovery)
+    writer.finish()
+    f.flush()
+
+
+def recover_mcap(partial: str | Path, out: str | Path) -> RecoveryReport:
+    """Write the complete part of a partial recording as a new, finished recording.
+
+    How it works is in the module docstring (recovery): the records of ``partial``
+    are read in order up to the first cut or corrupt one; everything before it is
+    kept except MessageIndex records (the writer rebuilds all indexes) and a cut
+    frame block. ``out`` is written as ``<stem>.recovered.partial.mcap``, read back
+    with the checks of ``read_recording``, then renamed to ``out``. ``partial`` is
+    never changed or deleted. Recovering a finished file copies it.
+
+    Parameters
+    ----------
+    partial : the unfinished file, normally ``<stem>.partial.mcap`` left by a killed run.
+    out : the recovered recording to create: a final name, never overwritten; usually
+        ``final_path(partial)`` (``harness recover run.partial.mcap run.mcap``).
+
+    Returns
+    -------
+    What was recovered and lost; the same counts are in ``out``'s
+    ``RECOVERY_METADATA`` record.
+
+    Raises
+    ------
+    RecordingExistsError : ``out`` exists, or ``partial_path(out)`` exists and is not
+        ``partial`` (a recorder may be writing it).
+    RecordingError : ``partial`` is missing, not MCAP, not a moms-harness recording,
+        or holds no complete chunk (nothing to recover); or the result does not read
+        back (then no ``out`` is left).
+    """
+    partial, out = Path(partial), Path(out)
+    if not partial.is_file():
+        raise RecordingError(f"{partial}: no such file")
+    _check_recovery_target(partial, out)  # before reading a long file
+    scan = _scan_partial(partial)
+    records = scan.records
+    channels = {r.id: r for r in records if isinstance(r, Channel)}
+    has_geometry = any(isinstance(r, Message) and r.channel_id in channels
+                       and channels[r.channel_id].topic == TOPIC_GEOMETRY for r in records)
+    if not has_geometry and not scan.finished:
+        raise RecordingError(f"{partial}: nothing to recover: no complete chunk (the first holds the truss geometry); "
+                             f"reading stopped at {scan.lost}")
+    fmt = next((r for r in records if isinstance(r, Metadata) and r.name == FORMAT_METADATA), None)
+    if fmt is None or fmt.metadata.get("format") != FORMAT_NAME:
+        raise RecordingError(f"{partial}: not a moms-harness recording (no {FORMAT_METADATA!r} metadata record "
+                             f"before byte {scan.bytes_read_b}; MCAP library {scan.header.library!r})")
+    if not has_geometry:
+        raise RecordingError(f"{partial}: nothing to recover: no message on {TOPIC_GEOMETRY}")
+    records, dropped = _drop_cut_frame_block(partial, records)
+    messages = [r for r in records if isinstance(r, Message)]
+    topics: dict[str, int] = {}
+    for m in messages:
+        topics[channels[m.channel_id].topic] = topics.get(channels[m.channel_id].topic, 0) + 1
+    report = RecoveryReport(
+        source=partial, out=out, file_size_b=scan.file_size_b, bytes_read_b=scan.bytes_read_b,
+        chunks_recovered=scan.chunks, messages_recovered=len(messages), topics=topics,
+        metadata_recovered=sum(isinstance(r, Metadata) for r in records),
+        attachments_recovered=sum(isinstance(r, Attachment) for r in records),
+        messages_dropped=dropped, finished=scan.finished, lost=scan.lost)
+
+    recovery = {"source": partial.name, "source_size_b": str(report.file_size_b),
+                "bytes_read_b": str(report.bytes_read_b), "chunks_recovered": str(report.chunks_recovered),
+                "messages_recovered": str(report.messages_recovered), "messages_dropped": str(dropped),
+                "lost": report.lost}
+    if any(isinstance(r, Metadata) and r.name == RECOVERY_METADATA for r in records):
+        recovery = None  # a recovered file recovered again keeps its first account
+    _check_recovery_target(partial, out)
+    tmp = _recovery_tmp(out)
+    try:
+        f = open(tmp, "xb")  # noqa: SIM115 (closed below)
+    except FileExistsError:
+        raise RecordingExistsError(f"{out}: {tmp.name} exists: another recovery of this path is running or "
+                                   "was killed; delete it") from None
+    except OSError as e:
+        raise RecordingError(f"{out}: cannot create the recovered recording ({e.strerror})") from e
+    try:
+        _write_records(partial, f, scan.header, records, recovery)
+    except BaseException:  # KeyboardInterrupt included: leave no half-written output behind
+        f.close()
+        tmp.unlink()
+        raise
+    f.close()
+    try:
+        _read_path(tmp)
+    except RecordingError as e:
+        tmp.unlink()
+        raise RecordingError(f"{out}: the recovered file does not read back, removed ({e})") from e
+    rename_finished(tmp, out)
+    return report
+
+
+def recover_main(partial: str | Path, out: str | Path) -> int:
+    """``harness recover PARTIAL OUT.mcap``: recover, print the report, return the exit code.
+
+    Expected errors (missing or foreign file, nothing to recover, ``out`` exists)
+    print one line to stderr and return 2.
+
+    Parameters
+    ----------
+    partial : the unfinished recording (``<stem>.partial.mcap``).
+    out : the recovered recording to create.
+    """
+    try:
+        report = recover_mcap(partial, out)
+    except (RecordingError, OSError) as e:
+        print(f"harness: error: {e}", file=sys.stderr)
+        return 2
+    print(report.describe())
+    return 0

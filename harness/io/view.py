@@ -26,7 +26,14 @@ fixes each style parameter at the first flushed block where it is needed (a
 block of zeros draws the same whatever the scale). Record
 ``RunView.view_metadata()`` in the MCAP (metadata record ``VIEW_METADATA``) so a
 replay uses the same scales; without it ``replay`` chooses them from all
-recorded frames (same entities and rows, other scales). Live use::
+recorded frames (same entities and rows, other scales).
+
+In ``"save"`` mode the .rrd is written as ``<stem>.partial.rrd``
+(``harness.io.record.partial_path``) and renamed to its final name only by
+``Viewer.close``, after the stream is flushed and disconnected (which writes the
+RRD footer and closes the file): a killed run leaves only the partial file. It
+is not recovered; the view is rebuilt from the MCAP record (recovered with
+``harness recover`` if need be) by ``harness replay --save``. Live use::
 
     viewer = open_viewer("save", rrd_path=rrd, blueprint=default_blueprint(geometry, topics))
     with McapRecorder(mcap, geometry=geometry) as rec, \
@@ -71,7 +78,9 @@ from harness.io.record import (
     Recording,
     RecordingError,
     TrussGeometry,
+    partial_path,
     read_recording,
+    rename_finished,
 )
 
 APPLICATION_ID = "moms_harness"
@@ -620,8 +629,10 @@ class Viewer:
     rec : the stream to log to.
     mode : one of ``VIEWER_MODES``.
     url : ``"serve"``: the web-viewer URL to open; ``"spawn"``: the viewer's gRPC URL; else ``None``.
-    rrd_path : ``"save"``: the .rrd file; else ``None``.
+    rrd_path : ``"save"``: the .rrd file (its final name); else ``None``.
     server : ``"serve"``: the ``rerun`` server process (ended by ``close``); else ``None``.
+    partial_path : ``"save"``: where the .rrd is written until ``close`` renames it
+        to ``rrd_path`` (``harness.io.record.partial_path``); else ``None``.
     """
 
     rec: rr.RecordingStream
@@ -629,13 +640,30 @@ class Viewer:
     url: str | None
     rrd_path: Path | None
     server: subprocess.Popen | None = None
+    partial_path: Path | None = None
 
-    def close(self) -> None:
-        """Flush and disconnect (finalizes a .rrd footer); ends a ``serve`` server."""
+    def close(self, *, publish: bool = True) -> None:
+        """Flush and disconnect (finalizes a .rrd footer); ends a ``serve`` server.
+
+        In ``"save"`` mode the stream's file sink is flushed and closed by
+        ``disconnect``; only then is the finished file renamed from ``partial_path``
+        to ``rrd_path`` (fsync, rename, fsync of the directory). If flushing fails the
+        file stays at ``partial_path``. Closing again does nothing more.
+
+        Parameters
+        ----------
+        publish : ``False`` deletes the partial .rrd instead of renaming it (a view
+            that failed half-way, e.g. a replay that raised).
+        """
         try:
             if self.mode != "none":  # a disabled stream has nothing to flush (Rerun warns on disconnect)
                 self.rec.flush()
-                self.rec.disconnect()
+                self.rec.disconnect()  # ends the file sink: footer written, file closed
+            if self.partial_path is not None and self.partial_path.exists():
+                if publish:
+                    rename_finished(self.partial_path, self.rrd_path)
+                else:
+                    self.partial_path.unlink()
         finally:
             if self.server is not None and self.server.poll() is None:
                 self.server.terminate()
@@ -717,7 +745,8 @@ def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id
 
     Parameters
     ----------
-    mode : ``"save"`` (write ``rrd_path``; never overwrites), ``"spawn"`` (start a
+    mode : ``"save"`` (write ``rrd_path``, as ``partial_path(rrd_path)`` until
+        ``Viewer.close``; never overwrites), ``"spawn"`` (start a
         native viewer; needs a display), ``"serve"`` (start ``rerun --serve-web``
         bound to 127.0.0.1: a gRPC server on ``grpc_port`` and the web viewer over
         HTTP on ``web_port``; prints the URL to open), ``"none"`` (logging disabled).
@@ -730,8 +759,8 @@ def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id
     Raises
     ------
     ValueError : unknown mode, or ``"save"`` without ``rrd_path``.
-    ViewerError : ``rrd_path`` exists, ``"spawn"`` without a display, ``"serve"``
-        ports in use or server not starting.
+    ViewerError : ``rrd_path`` or its partial name exists, ``"spawn"`` without a
+        display, ``"serve"`` ports in use or server not starting.
     """
     if mode not in VIEWER_MODES:
         raise ValueError(f"viewer mode {mode!r}: must be one of {VIEWER_MODES}")
@@ -741,18 +770,23 @@ def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id
         raise ViewerError("cannot spawn a Rerun viewer: no display (DISPLAY/WAYLAND_DISPLAY unset); "
                           "use --save FILE.rrd and open it elsewhere, or --serve and a browser")
     path: Path | None = None
+    tmp: Path | None = None
     if mode == "save":
         path = Path(rrd_path)
+        tmp = partial_path(path)
         if path.exists():
             raise ViewerError(f"{path}: file exists; choose a new .rrd path or delete it")
+        if tmp.exists():
+            raise ViewerError(f"{path}: {tmp.name} exists, an unfinished .rrd of this path (was a run killed?); "
+                              "delete it (the view can be rebuilt from the MCAP record with harness replay)")
         if not path.parent.is_dir():
             raise ViewerError(f"{path}: directory {path.parent} does not exist")
     server = _start_server(grpc_port, web_port, server_memory_limit) if mode == "serve" else None
     rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=mode != "none")
-    viewer = Viewer(rec=rec, mode=mode, url=None, rrd_path=path, server=server)
+    viewer = Viewer(rec=rec, mode=mode, url=None, rrd_path=path, server=server, partial_path=tmp)
     try:
         if mode == "save":
-            rec.save(path, default_blueprint=blueprint)
+            rec.save(tmp, default_blueprint=blueprint)
         elif mode == "spawn":
             rec.spawn(port=grpc_port, default_blueprint=blueprint)
             viewer = Viewer(rec=rec, mode=mode, url=f"rerun+http://{LOCALHOST}:{grpc_port}/proxy", rrd_path=None)
@@ -763,7 +797,7 @@ def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id
             viewer = Viewer(rec=rec, mode=mode, url=url, rrd_path=None, server=server)
             print(f"Rerun web viewer: {url}", flush=True)
     except BaseException:
-        viewer.close()
+        viewer.close(publish=False)
         raise
     return viewer
 
@@ -879,8 +913,8 @@ def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = No
                          blueprint=blueprint, grpc_port=grpc_port, web_port=web_port)
     try:
         view_for_recording(viewer.rec, recording, plan)
-    except BaseException:
-        viewer.close()
+    except BaseException:  # Ctrl-C included: a half replay is not published
+        viewer.close(publish=False)
         raise
     if mode != "serve":
         viewer.close()
@@ -908,12 +942,12 @@ def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool
     """
     chosen = [m for m, on in (("save", save is not None), ("spawn", spawn), ("serve", serve)) if on]
     if len(chosen) != 1:
-        print("harness replay: choose exactly one of --save OUT.rrd, --spawn, --serve", file=sys.stderr)
+        print("harness: error: replay: choose exactly one of --save OUT.rrd, --spawn, --serve", file=sys.stderr)
         return 2
     try:
         viewer = replay(path, mode=chosen[0], rrd_path=save, grpc_port=grpc_port, web_port=web_port)
     except (RecordingError, ViewerError, OSError) as e:
-        print(f"harness replay: {e}", file=sys.stderr)
+        print(f"harness: error: {e}", file=sys.stderr)
         return 2
     if chosen[0] == "save":
         print(f"wrote {viewer.rrd_path}")

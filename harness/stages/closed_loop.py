@@ -28,6 +28,7 @@ import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import Case, ClosedLoopConfig, ControlConfig, parse_case
+from harness.progress import Reporter
 from harness.sim import closed_loop as sim
 from harness.stages.control import rom
 from harness.stages.identify import IdentifiedModel
@@ -41,8 +42,6 @@ from moms.types import StateSpace
 BURN_IN_TIME_CONSTANTS = 3.0
 #: Pass criterion: simulated within this many standard errors of the sampled analytic value.
 N_SE = 3.0
-#: Seconds between progress lines of a running case.
-PROGRESS_EVERY_S = 5.0
 SIMULATED = "simulated"
 DESIGN_FAILED = "design_failed"
 UNSTABLE = "unstable"
@@ -314,7 +313,7 @@ def _not_simulated(label: dict, status: str, *, failure: str, spectral_radius: f
 
 def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
              sink: Callable[[sim.LoopBlock], None] | None = None, cancel: CancelToken | None = None,
-             progress: Callable[[str], None] | None = None) -> CaseResult:
+             progress: Reporter | None = None) -> CaseResult:
     """Simulate a planned case against the MuJoCo truss and estimate its covariances.
 
     Parameters
@@ -325,7 +324,7 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     rng : Generator of the process and sensor noise (w first, then v, tick by tick).
     sink : called with every block (burn-in included), e.g. the MCAP/Rerun recorder.
     cancel : checked between blocks.
-    progress : called with a line every ``PROGRESS_EVERY_S`` seconds.
+    progress : counts the burn-in, then the measured simulated seconds (bar or lines with ETA).
     """
     period, truss = plan.period_s, plant.truss
     w = plan.design.continuous.weights
@@ -333,14 +332,24 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     noise = sim.NoiseSource(W=w.w_intensity * np.eye(n_u), V=w.v_intensity * np.eye(n_z), dt_s=period, rng=rng)
     stats = BatchStats(cfg.n_batches, plan.n_ticks // cfg.n_batches, truss.C_vel.shape[0], n_u)
     t0 = time.perf_counter()
-    last = [t0]
-    name = plan.case.name
+    name, burn = plan.case.name, plan.burn_ticks
+    counters = contextlib.ExitStack()
+    phase: dict[str, Callable[[int], None] | None] = {"burn": None, "measured": None}
 
     def tick_progress(done: int, total: int) -> None:
-        now = time.perf_counter()
-        if progress is not None and (now - last[0] > PROGRESS_EVERY_S or done == total):
-            last[0] = now
-            progress(f"{name}: {done * period:.1f}/{total * period:.1f} s simulated ({done / (now - t0):.0f} ticks/s)")
+        if progress is None:
+            return
+        if done <= burn and burn:
+            if phase["burn"] is None:
+                phase["burn"] = counters.enter_context(progress.counter(f"{name} burn-in", burn * period,
+                                                                        unit="s simulated", scale=period))
+            phase["burn"](done)
+            return
+        if phase["measured"] is None:
+            counters.close()  # the burn-in counter's last line
+            phase["measured"] = counters.enter_context(progress.counter(
+                f"{name} measured", plan.n_ticks * period, unit="s simulated", scale=period))
+        phase["measured"](done - burn)
 
     def on_block(b: sim.LoopBlock) -> None:
         if sink is not None:
@@ -348,8 +357,9 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
         if not b.burn_in:
             stats.add(b.t_s, b.y, b.u)
 
-    sim.simulate(plant.plant, plan.controller, noise, n_ticks=plan.n_ticks, burn_in_ticks=plan.burn_ticks,
-                 on_block=on_block, progress=tick_progress, cancel=cancel)
+    with counters:
+        sim.simulate(plant.plant, plan.controller, noise, n_ticks=plan.n_ticks, burn_in_ticks=plan.burn_ticks,
+                     on_block=on_block, progress=tick_progress, cancel=cancel)
     wall = time.perf_counter() - t0
     return _case_result(plan, truss, stats, wall)
 
@@ -392,7 +402,7 @@ def _no_sink(plan: CasePlan) -> Iterator[None]:
 def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfig, control_cfg: ControlConfig,
                 *, rngs: Callable[[str], np.random.Generator], sinks: SinkFactory | None = None,
                 on_case: Callable[[CaseResult], None] | None = None, cancel: CancelToken | None = None,
-                progress: Callable[[str], None] | None = None) -> ClosedLoopResult:
+                progress: Reporter | None = None) -> ClosedLoopResult:
     """Every configured case: plan, simulate (with a sink per simulated case), estimate.
 
     Parameters
@@ -405,7 +415,7 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
     sinks : per simulated case, a context manager yielding its block callback (recording).
     on_case : called with each case's result as soon as it is done (incremental artifacts).
     cancel : checked between blocks and cases.
-    progress : one-line messages.
+    progress : progress counters and one-line results.
     """
     truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     results = []
@@ -415,7 +425,7 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
         if isinstance(plan, CaseResult):
             if progress:
                 why = plan.failure if plan.status == DESIGN_FAILED else f"spectral radius {plan.spectral_radius:.6f}"
-                progress(f"{case.name}: {plan.status} ({why}); not simulated")
+                progress.line(f"{case.name}: {plan.status} ({why}); not simulated")
             res = plan
         else:
             with (sinks or _no_sink)(plan) as sink:
@@ -423,7 +433,7 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
                                progress=progress)
             if progress:
                 sy, su = res.rows[0], res.rows[1]
-                progress(f"{case.name}: sigma_y sim {sy.simulated:.5g} ± {sy.std_error:.2g} vs sampled "
+                progress.line(f"{case.name}: sigma_y sim {sy.simulated:.5g} ± {sy.std_error:.2g} vs sampled "
                          f"{sy.analytic_sampled:.5g} (continuous {sy.analytic_continuous:.5g}); sigma_u sim "
                          f"{su.simulated:.5g} ± {su.std_error:.2g} vs {su.analytic_sampled:.5g}; predicted SE "
                          f"{sy.predicted_std_error:.2g} / {su.predicted_std_error:.2g}; "

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import ControlConfig
+from harness.progress import Reporter
 from harness.report.claims import Claim, claims
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
@@ -96,7 +97,7 @@ def sweep_roms(model: IdentifiedModel, n_c: int, cfg: ControlConfig) -> list[tup
 
 
 def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
-            cancel: CancelToken | None = None, progress: Callable[[str], None] | None = None) -> ControlResult:
+            cancel: CancelToken | None = None, progress: Reporter | None = None) -> ControlResult:
     """Tables 1-2 and the LQG rho sweep of every ROM and both full-order references.
 
     Parameters
@@ -105,7 +106,7 @@ def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
     plant : the truth (designs are scored against it) and the feedback sets of the truss.
     cfg : ROM sizes and methods, weights and intensities (Eqs. 33, 35), rho grid.
     cancel : checked after every (ROM, feedback set) sweep.
-    progress : called with one line per sweep.
+    progress : counts the sweeps (a bar on a terminal, a line every few seconds in a log).
 
     Returns
     -------
@@ -124,15 +125,15 @@ def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
     jobs += [(FULL_IDENTIFIED, full, full.n_states), (FULL_TRUTH, truth_ss, truth_ss.n_states)]
     rows: list[SweepRow] = []
     n_jobs = len(jobs) * len(cfg.feedback_sets)
-    k = 0
-    for label, ss, n_c in jobs:
-        for fb in cfg.feedback_sets:
-            rows += lqg.sweep_rho(ss, truth_ss, method=label, feedback=plant.feedback_set(fb), rhos=rhos,
-                                  weights=weights)
-            k += 1
-            if progress:
-                progress(f"LQG sweep {k}/{n_jobs}: {label}, N_C = {n_c}, {fb}, {len(rhos)} rho")
-            if cancel is not None:
-                cancel.check()
+    count = (progress.counter(f"LQG sweeps ({len(rhos)} rho each)", n_jobs, unit="sweeps") if progress
+             else contextlib.nullcontext(lambda k: None))
+    with count as update:
+        for label, ss, _ in jobs:
+            for fb in cfg.feedback_sets:
+                rows += lqg.sweep_rho(ss, truth_ss, method=label, feedback=plant.feedback_set(fb), rhos=rhos,
+                                      weights=weights)
+                update(len(rows) // len(rhos))
+                if cancel is not None:
+                    cancel.check()
     return ControlResult(table1=tuple(t1), table2=tuple(t2), sweep=tuple(rows), rhos=rhos,
                          claims=claims(rows, t2, sizes=cfg.rom_sizes), rom_sizes=tuple(cfg.rom_sizes), roms=roms)

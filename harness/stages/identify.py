@@ -7,13 +7,13 @@ well the identification did; no choice depends on it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import IdentificationConfig
+from harness.progress import Reporter
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult
 from moms import cbsi, era, ranking, reduction
@@ -150,7 +150,7 @@ def sweep_orders(cfg: IdentificationConfig) -> list[int]:
 
 
 def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConfig, *,
-             cancel: CancelToken | None = None, progress: Callable[[str], None] | None = None) -> IdentifyResult:
+             cancel: CancelToken | None = None, progress: Reporter | None = None) -> IdentifyResult:
     """ERA order study on the noisy Markov parameters, CBSI at the chosen order, MOMS.
 
     Parameters
@@ -159,7 +159,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     plant : where the sensors sit (collocated rows) and, for ``TruthScore`` only, the truth.
     cfg : ERA order, Hankel size, order sweep.
     cancel : checked between the study and the final model.
-    progress : called with one-line messages.
+    progress : gets one-line messages.
 
     Returns
     -------
@@ -181,7 +181,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
         norms6.append(np.linalg.norm(kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
                       if md.n_modes >= n_sensors else np.nan)
     if progress:
-        progress(f"ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
+        progress.line(f"ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
                  f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
     last = norms[-1]
     converged = next(o for k, o in enumerate(orders) if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:]))

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import ImpulseConfig
+from harness.progress import Reporter
 from harness.sim.impulse import add_noise, simulate_impulses
 from harness.stages.plant import PlantResult
 from moms.sampling import discretize_zoh, markov_parameters
@@ -59,7 +59,7 @@ class ImpulseResult:
 
 
 def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator, seed: int,
-            cancel: CancelToken | None = None, progress: Callable[[str], None] | None = None) -> ImpulseResult:
+            cancel: CancelToken | None = None, progress: Reporter | None = None) -> ImpulseResult:
     """One impulse test per actuator on the MuJoCo truss, plus noise from ``rng``.
 
     Parameters
@@ -69,14 +69,14 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     rng : Generator of the measurement noise.
     seed : the run's seed, recorded with the data.
     cancel : checked between inputs and every few thousand samples.
-    progress : called with a one-line message per input.
+    progress : gets one line per input.
 
     Returns
     -------
     ``ImpulseResult``.
     """
     Y = simulate_impulses(plant.plant, sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s,
-                          progress=progress, cancel=cancel)
+                          progress=progress.line if progress else None, cancel=cancel)
     dt = 1.0 / cfg.sample_rate_hz
     truth_ss = plant.truth.second_order.state_space()
     exact = markov_parameters(discretize_zoh(truth_ss, dt), Y.shape[0])
