@@ -13,6 +13,7 @@ import contextlib
 import io
 import os
 import shutil
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
@@ -73,9 +74,10 @@ def symlink_to_run(d: Path) -> list[str]:
 
 
 def readonly_empty(d: Path) -> list[str]:
+    """Setup: an empty directory nobody may write to: mode 0500, and immutable for root (who ignores modes)."""
     (d / "ro").mkdir()
     (d / "ro").chmod(0o500)
-    return []
+    return ["immutable:ro"] if os.geteuid() == 0 else []
 
 
 def cwd_is_run(d: Path) -> list[str]:
@@ -184,9 +186,7 @@ def check_one_line(rc: int, err: str) -> None:
 
 
 @pytest.mark.parametrize("argv,setup", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_bad_input_is_one_line_and_touches_nothing(argv, setup, tmp_path, monkeypatch):
-    if argv[-1:] == ["ro"] and os.geteuid() == 0:
-        pytest.skip("root writes into read-only directories; the check is os.access, which root passes")
+def test_bad_input_is_one_line_and_touches_nothing(argv, setup, tmp_path, monkeypatch, request):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_SOCKET", raising=False)
@@ -197,6 +197,11 @@ def test_bad_input_is_one_line_and_touches_nothing(argv, setup, tmp_path, monkey
             monkeypatch.chdir(tmp_path / where)
         elif kind == "home":
             monkeypatch.setenv("HOME", str(tmp_path / where))
+        elif kind == "immutable":
+            target = tmp_path / where
+            if subprocess.run(["chattr", "+i", str(target)], capture_output=True).returncode != 0:
+                pytest.skip("running as root and chattr +i is not supported here: no directory is read-only to root")
+            request.addfinalizer(lambda t=target: subprocess.run(["chattr", "-i", str(t)], check=True))
     before = tree(tmp_path)
     rc, err = run_cli(argv)
     check_one_line(rc, err)
