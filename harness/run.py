@@ -226,7 +226,7 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     if m["status"] == "running":
         raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
     p = artifacts.load_plant(source, cfg)
-    ident = artifacts.load_identify(source)
+    ident = artifacts.load_result(source, "identify")
     check_cases(cfg, ident)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = source / SIMULATIONS / stamp

@@ -67,14 +67,14 @@ def test_plant_round_trip(written):
 
 @pytest.mark.parametrize("stage", ["impulse", "identify", "control", "closed_loop"])
 def test_result_round_trip(written, stage):
-    loaded = getattr(artifacts, f"load_{stage}")(written["run"].root)
+    loaded = artifacts.load_result(written["run"].root, stage)
     assert type(loaded) is type(written[stage])
     assert codec.equal(loaded, written[stage])
 
 
 def test_closed_loop_round_trip_holds_both_outcomes(written):
     """The small config has one simulated and one unstable case: both kinds survive the round trip."""
-    cases = artifacts.load_closed_loop(written["run"].root).cases
+    cases = artifacts.load_result(written["run"].root, "closed_loop").cases
     assert [c.status for c in cases] == ["simulated", "unstable"]
     assert cases[0].rows[0].quantity == "sigma_y" and cases[1].rows == ()
     assert cases[0].rows[2].predicted_std_error is None

@@ -2,7 +2,7 @@
 
 Each ``write_<stage>`` writes the files a user loads with numpy or a spreadsheet
 (``truth.npz``, ``markov.npz``, ``era.npz``, ``modal.npz``, ``moms.npz``, CSV tables)
-and the complete typed result; each ``load_<stage>`` rebuilds the result from the run
+and the complete typed result; ``load_plant`` and ``load_result`` rebuild the results from the run
 directory, equal to what was written (``harness.io.codec``). ``truth.npz`` and
 ``markov.npz`` are themselves the stored results (their keys are the result's fields);
 the identify, control and closed-loop results are in ``results/<stage>.npz``.
@@ -111,7 +111,10 @@ def load_plant(root: Path, cfg: Config | None = None) -> PlantResult:
     """
     cfg = load_config(root / CONFIG) if cfg is None else cfg
     truss, _ = model_for(cfg)
-    mjcf = (root / MODEL_XML).read_text()
+    try:
+        mjcf = (root / MODEL_XML).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise codec.CodecError(f"{root / MODEL_XML}: cannot be read ({exc})") from None
     truth = codec.load(root / TRUTH, TruthModel)
     return plant_result(cfg, truss, mjcf, plant_from_mjcf(cfg, truss, mjcf), truth)
 
@@ -131,22 +134,6 @@ def write_impulse(run: RunDir, res: ImpulseResult) -> None:
         arrays, m/s per N of the unit-sample pulse, with sample period ``dt_s`` in s.
     """
     codec.save(run.path(MARKOV), res)
-
-
-def load_impulse(root: Path) -> ImpulseResult:
-    """The impulse result of a run (markov.npz).
-
-    Parameters
-    ----------
-    root : pathlib.Path
-        The run directory, as written by a run (``RunDir.root``).
-
-    Returns
-    -------
-    harness.stages.impulse.ImpulseResult
-        The result read from ``<root>/markov.npz``.
-    """
-    return codec.load(root / MARKOV, ImpulseResult)
 
 
 # --------------------------------------------------------------------------- identify
@@ -227,22 +214,6 @@ def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
     return "\n".join([head, *rows]) + "\n"
 
 
-def load_identify(root: Path) -> IdentifyResult:
-    """The identify result of a run (results/identify.npz).
-
-    Parameters
-    ----------
-    root : pathlib.Path
-        The run directory, as written by a run (``RunDir.root``).
-
-    Returns
-    -------
-    harness.stages.identify.IdentifyResult
-        The result read from ``<root>/results/identify.npz``.
-    """
-    return codec.load(root / RESULTS / "identify.npz", IdentifyResult)
-
-
 # --------------------------------------------------------------------------- control
 
 
@@ -263,22 +234,6 @@ def write_control(run: RunDir, res: ControlResult) -> None:
         write_text(run.path(f"{name}.md"), table_to_markdown(rows))
     write_text(run.path("lqg.csv"), _csv(LQG_COLUMNS, list(res.sweep)))
     codec.save(result_path(run, "control"), res)
-
-
-def load_control(root: Path) -> ControlResult:
-    """The control result of a run (results/control.npz).
-
-    Parameters
-    ----------
-    root : pathlib.Path
-        The run directory, as written by a run (``RunDir.root``).
-
-    Returns
-    -------
-    harness.stages.control.ControlResult
-        The result read from ``<root>/results/control.npz``.
-    """
-    return codec.load(root / RESULTS / "control.npz", ControlResult)
 
 
 # --------------------------------------------------------------------------- closed loop
@@ -313,18 +268,35 @@ def write_closed_loop(run: RunDir, res: ClosedLoopResult) -> None:
     codec.save(result_path(run, "closed_loop"), res)
 
 
-def load_closed_loop(root: Path) -> ClosedLoopResult:
-    """The closed-loop result of a run (results/closed_loop.npz).
+#: Where each stage's complete result is stored, and its type (the plant is ``load_plant``).
+STORED_RESULTS = {
+    "impulse": (MARKOV, ImpulseResult),
+    "identify": (f"{RESULTS}/identify.npz", IdentifyResult),
+    "control": (f"{RESULTS}/control.npz", ControlResult),
+    "closed_loop": (f"{RESULTS}/closed_loop.npz", ClosedLoopResult),
+}
+
+
+def load_result(root: Path, stage: str) -> ImpulseResult | IdentifyResult | ControlResult | ClosedLoopResult:
+    """The stored result of ``stage`` of a run, equal to what was written.
 
     Parameters
     ----------
     root : pathlib.Path
-        The run directory, as written by a run (``RunDir.root``).
+        The run directory.
+    stage : str
+        One of ``STORED_RESULTS`` (``"impulse"``, ``"identify"``, ``"control"``, ``"closed_loop"``).
 
     Returns
     -------
-    harness.stages.closed_loop.ClosedLoopResult
-        The result read from ``<root>/results/closed_loop.npz``.
-    """
-    return codec.load(root / RESULTS / "closed_loop.npz", ClosedLoopResult)
+    The stage's result dataclass.
 
+    Raises
+    ------
+    harness.io.codec.CodecError
+        The file is missing, unreadable or holds another type.
+    """
+    if stage not in STORED_RESULTS:
+        raise ValueError(f"stage {stage!r}: stored results exist for {', '.join(STORED_RESULTS)}")
+    name, cls = STORED_RESULTS[stage]
+    return codec.load(root / name, cls)
