@@ -183,9 +183,14 @@ class ClosedLoopConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The whole experiment. ``seed`` seeds every random draw (via ``numpy.random.SeedSequence``)."""
+    """The whole experiment. ``seed`` seeds every random draw (via ``numpy.random.SeedSequence``).
+
+    ``workers``: processes for independent jobs (the LQG sweeps; ``harness.parallel``); 0 means
+    one per core. Results do not depend on it.
+    """
 
     seed: int = 20261213
+    workers: int = 0
     stages: tuple[str, ...] = ("plant", "impulse", "identify", "control", "closed_loop")
     truss: TrussConfig = field(default_factory=TrussConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
@@ -321,6 +326,8 @@ def validate(cfg: Config) -> None:
     if not 0 <= cfg.seed <= MAX_SEED:
         raise ConfigError(f"seed = {cfg.seed}: must be in 0 .. 2**63 - 1 = {MAX_SEED}")
     _finite_floats(cfg)
+    if cfg.workers < 0:
+        raise ConfigError(f"workers = {cfg.workers}: must be >= 0 (0: one per core)")
     for s in cfg.stages:
         if s not in STAGES:
             raise ConfigError(f"stages: {s!r} is not a stage; valid stages, in order: {', '.join(STAGES)}")

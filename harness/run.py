@@ -20,6 +20,7 @@ from pathlib import Path
 from harness.cancel import CancelToken
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
+from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, discard_replaced, new_run_dir, read_manifest,
                                write_manifest, write_text)
@@ -146,7 +147,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
-                ctl = control(ident.model, p, cfg.control, cancel=cancel, progress=inner)
+                ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
+                              progress=inner)
                 artifacts.write_control(run, ctl)
                 plots.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))

@@ -147,3 +147,9 @@ def test_codec_refuses_what_it_cannot_store_without_pickle(tmp_path):
         codec.save(tmp_path / "x.npz", _Leaf(np.array([object()]), 0j, "", None))
     with pytest.raises(TypeError, match="without pickling"):
         codec.save(tmp_path / "y.npz", _Leaf(np.array(2**70), 0j, "", None))
+
+
+def test_control_in_two_processes_equals_one(written):
+    """The sweeps on two worker processes give the same result, bit for bit (harness.parallel)."""
+    two = control(written["identify"].model, written["plant"], written["cfg"].control, workers=2)
+    assert codec.equal(two, written["control"])

@@ -9,12 +9,13 @@ import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import ControlConfig
+from harness.parallel import process_map
 from harness.progress import Reporter
 from harness.report.claims import Claim, claims
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
 from moms import lqg, reduction
-from moms.lqg import SweepRow
+from moms.lqg import FeedbackSet, LqgWeights, SweepRow
 from moms.reduction import ReducedModel, Table1Row, Table2Row
 from moms.types import StateSpace
 
@@ -96,7 +97,30 @@ def sweep_roms(model: IdentifiedModel, n_c: int, cfg: ControlConfig) -> list[tup
     return out
 
 
-def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
+@dataclass(frozen=True, eq=False)
+class SweepJob:
+    """One curve of the sweep: a ROM (or reference) against the truth, one feedback set, every rho."""
+
+    label: str
+    rom: StateSpace
+    truth: StateSpace
+    feedback: FeedbackSet
+    rhos: np.ndarray
+    weights: LqgWeights
+
+
+def run_sweep_job(job: SweepJob) -> tuple[SweepRow, ...]:
+    """``moms.lqg.sweep_rho`` of one job (a module-level function, so worker processes can run it).
+
+    Parameters
+    ----------
+    job : the curve to compute.
+    """
+    return lqg.sweep_rho(job.rom, job.truth, method=job.label, feedback=job.feedback, rhos=job.rhos,
+                         weights=job.weights)
+
+
+def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *, workers: int = 1,
             cancel: CancelToken | None = None, progress: Reporter | None = None) -> ControlResult:
     """Tables 1-2 and the LQG rho sweep of every ROM and both full-order references.
 
@@ -105,6 +129,8 @@ def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
     model : the identified model.
     plant : the truth (designs are scored against it) and the feedback sets of the truss.
     cfg : ROM sizes and methods, weights and intensities (Eqs. 33, 35), rho grid.
+    workers : processes for the sweeps (``harness.parallel``; 1: this process). The result does
+        not depend on it.
     cancel : checked after every (ROM, feedback set) sweep.
     progress : counts the sweeps (a bar on a terminal, a line every few seconds in a log).
 
@@ -123,17 +149,12 @@ def control(model: IdentifiedModel, plant: PlantResult, cfg: ControlConfig, *,
     jobs = [(r.label, r.system, r.n_c) for r in roms]
     full = reduction.full_order_model(modes).system
     jobs += [(FULL_IDENTIFIED, full, full.n_states), (FULL_TRUTH, truth_ss, truth_ss.n_states)]
-    rows: list[SweepRow] = []
-    n_jobs = len(jobs) * len(cfg.feedback_sets)
-    count = (progress.counter(f"LQG sweeps ({len(rhos)} rho each)", n_jobs, unit="sweeps") if progress
-             else contextlib.nullcontext(lambda k: None))
+    sweeps = [SweepJob(label=label, rom=ss, truth=truth_ss, feedback=plant.feedback_set(fb), rhos=rhos,
+                       weights=weights) for label, ss, _ in jobs for fb in cfg.feedback_sets]
+    count = (progress.counter(f"LQG sweeps ({len(rhos)} rho each, {workers} process(es))", len(sweeps),
+                              unit="sweeps") if progress else contextlib.nullcontext(lambda k: None))
     with count as update:
-        for label, ss, _ in jobs:
-            for fb in cfg.feedback_sets:
-                rows += lqg.sweep_rho(ss, truth_ss, method=label, feedback=plant.feedback_set(fb), rhos=rhos,
-                                      weights=weights)
-                update(len(rows) // len(rhos))
-                if cancel is not None:
-                    cancel.check()
+        curves = process_map(run_sweep_job, sweeps, workers=workers, cancel=cancel, done=update)
+    rows: list[SweepRow] = [r for c in curves for r in c]
     return ControlResult(table1=tuple(t1), table2=tuple(t2), sweep=tuple(rows), rhos=rhos,
                          claims=claims(rows, t2, sizes=cfg.rom_sizes), rom_sizes=tuple(cfg.rom_sizes), roms=roms)
