@@ -6,23 +6,24 @@ collocated, planned by ``harness.stages.closed_loop.plan_case`` from the exact m
 with the stage's defaults (rho = 0.1, 1 kHz, the paper's weights; noise W = 1,
 V = 0.01, Eq. 35, from the design). All cases run in this process,
 interleaved repeat by repeat (so drifts of this shared VM hit all alike), and
-the median of ``--repeat`` runs is reported:
+the median (and the best) of ``--repeat`` runs is reported, and the median over
+repeats of each case's time over the bare run of the same repeat ("paired"):
 
-* ``bare``: Python loop of ``mujoco.mj_step(m, d)``, one physics step per call,
-  no damping callback (MuJoCo alone).
-* ``bare + damping``: the same with ``harness.sim.plant.modal_damping`` installed
-  (the passive-force callback, evaluated at every RK4 stage). The damping is
-  part of the plant, so this is the fair baseline.
-* ``loop``: ``harness.sim.closed_loop.simulate`` (mj_forward per tick, controller,
-  noise, ``mj_step(nstep=10)``), blocks discarded.
+* ``bare``: ``mujoco.mj_step(m, d, nstep=10)`` once per 1 ms tick, no damping
+  callback: MuJoCo alone, undamped, the reference of every ratio.
+* ``bare + damping``: the same inside ``harness.sim.plant.modal_damping`` (the
+  native passive-force callback, evaluated at every RK4 stage): the plant alone.
+* ``loop``: ``harness.sim.closed_loop.simulate`` (damping, mj_forward per tick,
+  controller, noise, ``mj_step(nstep=10)``), blocks discarded.
 * ``loop + record``: the same with the stage's recording per block
   (``harness.io.recording.record_block``): MCAP (``McapRecorder``: six signal
   topics + 30 Hz truss frames) and the Rerun view (``RunView``) saved to an .rrd,
   as ``harness.io.recording.case_sinks`` does (without its attachments and metadata).
 
 Throughput is given as ticks/s (1 ms controller ticks) and physics steps/s (10
-per tick); ratios are physics steps/s over each baseline. Target: ``loop +
-record`` >= 0.6 x ``bare + damping``.
+per tick); ratios are physics steps/s over ``bare``. ``ratio_vs_bare`` (the
+acceptance number) is ``loop + record`` over ``bare``; target >= 0.9.
+``ratio_damped_vs_bare`` is ``bare + damping`` over ``bare`` (the damping's own cost).
 
 Usage::
 
@@ -48,7 +49,8 @@ DEFAULT_REPEAT = 5
 #: The benchmarked case (``<method>:<n_c>:<feedback>``, as in ``closed_loop.cases``).
 CASE = "MOMS:12:collocated"
 SEED = 20_261_213
-TARGET_RATIO = 0.6
+#: ``loop + record`` steps/s over ``bare`` steps/s (the issue's acceptance).
+TARGET_RATIO = 0.9
 
 
 def parse_args(argv):
@@ -118,8 +120,8 @@ def main(argv=None) -> int:
         d = mujoco.MjData(m)
         d.qvel[:] = 1e-3  # a moving state (the cost does not depend on it)
         t0 = time.perf_counter()
-        for _ in range(n_steps):
-            mujoco.mj_step(m, d)
+        for _ in range(n_ticks):
+            mujoco.mj_step(m, d, nstep=n_sub)
         return time.perf_counter() - t0
 
     def bare_damped(rep):
@@ -155,27 +157,42 @@ def main(argv=None) -> int:
     finally:
         shutil.rmtree(tmp)
     med = {name: float(np.median(t)) for name, t in times.items()}
+    best = {name: float(np.min(t)) for name, t in times.items()}
     steps_s = {name: n_steps / t for name, t in med.items()}
+    steps_s_best = {name: n_steps / t for name, t in best.items()}
+    ratios = {name: steps_s[name] / steps_s["bare"] for name in cases}
+    ratios_best = {name: steps_s_best[name] / steps_s_best["bare"] for name in cases}
+    # per repeat, each case over the bare run just before it: robust to slow drifts of the VM's load
+    ratios_paired = {name: float(np.median(np.array(times["bare"]) / np.array(t))) for name, t in times.items()}
 
     print(f"Closed-loop benchmark: {CASE} (N_C = {plan.n_c}), rho = {plan.rho:g}, T_c = {period * 1e3:g} ms; "
           f"{args.seconds:g} s simulated per run ({n_ticks} ticks, {n_steps} {cfg.physics.integrator} steps of "
-          f"{plant.timestep_s:g} s), median of {args.repeat}; MuJoCo {mujoco.__version__}, numpy {np.__version__}, "
-          f"BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}")
+          f"{plant.timestep_s:g} s), median (best) of {args.repeat}; MuJoCo {mujoco.__version__}, "
+          f"numpy {np.__version__}, BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}")
     print("  (ticks/s of the bare cases: physics steps / 10, the tick rate they would allow)")
-    print(f"  {'case':16s} {'median s':>9s} {'ticks/s':>9s} {'steps/s':>9s} {'x bare':>7s} {'x bare+damp':>11s} "
-          f"{'x realtime':>10s}")
+    print(f"  {'case':16s} {'median s':>9s} {'ticks/s':>9s} {'steps/s':>9s} {'x bare':>7s} {'x bare (best)':>13s} "
+          f"{'x bare (paired)':>15s} {'x realtime':>10s}")
     for name in cases:
         print(f"  {name:16s} {med[name]:9.3f} {n_ticks / med[name]:9.0f} {steps_s[name]:9.0f} "
-              f"{steps_s[name] / steps_s['bare']:7.2f} {steps_s[name] / steps_s['bare + damping']:11.2f} "
-              f"{args.seconds / med[name]:10.1f}")
-    ratio = steps_s["loop + record"] / steps_s["bare + damping"]
-    print(f"  loop + record / bare + damping = {ratio:.2f} (target >= {TARGET_RATIO}: "
-          f"{'met' if ratio >= TARGET_RATIO else 'NOT met'}); recordings {mb_per_run:.1f} MB per run (MCAP + .rrd)")
+              f"{ratios[name]:7.2f} {ratios_best[name]:13.2f} {ratios_paired[name]:15.2f} {args.seconds / med[name]:10.1f}")
+    ratio = ratios["loop + record"]
+    print(f"  loop + record / bare = {ratio:.2f} (best of {args.repeat}: {ratios_best['loop + record']:.2f}, "
+          f"paired: {ratios_paired['loop + record']:.2f}; target >= {TARGET_RATIO}: "
+          f"{'met' if ratio >= TARGET_RATIO else 'NOT met'}); bare + damping / bare = {ratios['bare + damping']:.2f} "
+          f"(best {ratios_best['bare + damping']:.2f}, paired {ratios_paired['bare + damping']:.2f}); "
+          f"recordings {mb_per_run:.1f} MB per run (MCAP + .rrd)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(dict(seconds=args.seconds, repeat=args.repeat, n_ticks=n_ticks, n_steps=n_steps,
-                           times_s=times, median_s=med, steps_per_s=steps_s, ratio_vs_bare_damped=ratio), fh,
-                      indent=1)
+                           times_s=times, median_s=med, best_s=best, steps_per_s=steps_s,
+                           steps_per_s_best=steps_s_best, ratios_vs_bare=ratios, ratios_vs_bare_best=ratios_best,
+                           ratios_vs_bare_paired=ratios_paired, ratio_vs_bare=ratio,
+                           ratio_vs_bare_best=ratios_best["loop + record"],
+                           ratio_vs_bare_paired=ratios_paired["loop + record"],
+                           ratio_damped_vs_bare=ratios["bare + damping"],
+                           ratio_damped_vs_bare_best=ratios_best["bare + damping"],
+                           ratio_damped_vs_bare_paired=ratios_paired["bare + damping"], target_ratio=TARGET_RATIO,
+                           recordings_mb_per_run=mb_per_run), fh, indent=1)
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover.
+"""The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover, run campaigns.
 
 Expected errors (bad config, existing output, bad MCAP file) print one line
 ``harness: error: ...`` and exit with code 2; an interrupted run exits 130.
@@ -11,6 +11,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from harness import campaign
 from harness.cancel import signals_cancel
 from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
 from harness.io.codec import CodecError
@@ -123,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("partial", help="the <name>.partial.mcap a killed run left")
     rc.add_argument("out", help="the MCAP file to write (never overwritten)")
     rc.set_defaults(func=cmd_recover)
+    campaign.add_parser(sub)
     return p
 
 

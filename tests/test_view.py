@@ -175,6 +175,7 @@ def test_entities_and_row_counts_follow_the_data(run, geometry):
         ("/truss/undeformed", True): 1, ("/truss/supports", True): 1, ("/truss/sensors", True): 1,
         ("/truss/legend/colors", True): 1, ("/truss/legend/labels", True): 1,
         (ENTITY_BARS, False): frames.size, (ENTITY_NODES, False): frames.size, (ENTITY_FORCES, False): frames.size,
+        (ENTITY_NODES, True): 1, (ENTITY_FORCES, True): 1,  # colour and size of nodes and arrows
         ("/signals/y", True): 1, ("/signals/y", False): N_SAMPLES,
         ("/signals/u", True): 1, ("/signals/u", False): N_SAMPLES,
         ("/signals/w", True): 1, ("/signals/w", False): N_SAMPLES,
@@ -255,6 +256,14 @@ def test_running_rms_against_direct_computation(run):
         assert c[(entity, True)]["SeriesLines:names"] == [[f"running RMS |{key}|", f"analytic RMS |{key}|"]]
     # sanity of the estimator on unit-variance white noise: sigma^2 -> width (6 channels)
     assert np.array(c[("/covariance/y", False)]["Scalars:scalars"])[-1, 0] ** 2 == pytest.approx(6, rel=0.1)
+
+
+def test_series_colours_are_distinct(run):
+    """Every signal's columns, and running vs analytic RMS, are drawn in different colours."""
+    c = rrd_content(run["dir"] / "replay.rrd")
+    for entity in ("/signals/y", "/signals/u", "/covariance/y", "/covariance/u"):
+        colors = c[(entity, True)]["SeriesLines:colors"][0]
+        assert len(colors) == len(c[(entity, True)]["SeriesLines:names"][0]) == len(set(colors)), entity
 
 
 def test_running_mean_square_is_blocking_independent():

@@ -16,10 +16,16 @@ What is drawn (entity paths in ``ENTITY_*``):
   tension; static colour legend under the truss); actuator forces as arrows at
   the actuated nodes; fixed supports and sensor nodes labelled (static).
   Rerun's 2-D views have y pointing down, so world (x, z) is drawn at (x, -z).
-* ``/signals/<name>``: every recorded signal as time series (names static).
+* ``/signals/<name>``: every recorded signal as time series (names and distinct
+  colours static).
 * ``/covariance/<name>``: for y and u, the running RMS of the vector,
   sqrt(mean_k |x_k|^2) = sqrt(trace of the running covariance estimate), against
-  the analytic (Lyapunov) value as a constant line.
+  the analytic (Lyapunov) value as a constant grey line, one view per quantity.
+
+Every colour reads on the viewer's light and dark themes (the web viewer follows
+the browser's, which is light in a headless Chromium). ``default_blueprint`` lays
+the truss across the top, fitted by its visual bounds, above y and u beside their
+running RMS; ``tests/test_browser.py`` checks it, served, in a real browser.
 
 The deformation scale cannot be known before the run, so a live ``RunView``
 fixes each style parameter at the first flushed block where it is needed (a
@@ -125,6 +131,7 @@ DEFAULT_FLUSH_EVERY_S = 1.0
 BAR_RADIUS_FRACTION = 0.012
 UNDEFORMED_RADIUS_FRACTION = 0.004
 NODE_RADIUS_FRACTION = 0.025
+MOVING_NODE_RADIUS_FRACTION = 0.015
 SUPPORT_RADIUS_FRACTION = 0.06
 ARROW_RADIUS_FRACTION = 0.015
 #: Colour legend: number of colour segments, offset below the truss in bays,
@@ -133,16 +140,35 @@ LEGEND_SEGMENTS = 33
 LEGEND_OFFSET_BAYS = 0.6
 LEGEND_LENGTH_FRACTION = 1.0 / 3.0
 LEGEND_RADIUS_FRACTION = 0.05
+#: Legend title centre, as a fraction of the span from the left end: right of the colour bar,
+#: so that it never overlaps the end labels (Rerun centres a label under its point).
+LEGEND_TITLE_FRACTION = 0.68
+#: Room kept under the legend for its labels, bays.
+LEGEND_LABEL_ROOM_BAYS = 0.2
 #: Empty space around the truss in the 2-D view, bays.
-VIEW_MARGIN_BAYS = 0.5
-#: Diverging strain colormap (blue, grey, red), RGB at -1, 0, +1 of the strain limit
-#: (end points of Moreland's cool-warm map).
-STRAIN_COLORMAP_RGB = np.array([[59, 76, 192], [221, 221, 221], [180, 4, 38]], dtype=float)
-UNDEFORMED_RGB = (150, 150, 150)
+VIEW_MARGIN_BAYS = 0.25
+#: Share of the viewport height given to the truss view (the plots share the rest): in a
+#: 16:9 window this panel is a little wider than the truss with its legend (~4:1), so the
+#: truss fills its height and most of its width instead of a thin strip.
+TRUSS_ROW_SHARE = 0.42
+#: Diverging strain colormap (blue, grey, red), RGB at -1, 0, +1 of the strain limit: the end
+#: points of Moreland's cool-warm map around a mid grey (his light grey centre vanishes on the
+#: web viewer's light theme; every colour here reads on light and dark backgrounds).
+STRAIN_COLORMAP_RGB = np.array([[59, 76, 192], [150, 150, 150], [180, 4, 38]], dtype=float)
+UNDEFORMED_RGB = (190, 190, 190)
 SUPPORT_RGB = (60, 60, 60)
-NODE_RGB = (40, 40, 40)
+NODE_RGB = (90, 90, 90)
 SENSOR_RGB = (0, 150, 0)
 FORCE_RGB = (255, 140, 0)
+#: Series colours of signal plots, cycled over the columns (Okabe & Ito's colour-blind-safe
+#: palette without black and yellow, which vanish on the dark and the light theme).
+SIGNAL_PALETTE_RGB = ((230, 159, 0), (86, 180, 233), (0, 158, 115), (0, 114, 178), (213, 94, 0),
+                      (204, 121, 167))
+#: Running RMS drawn bold in colour, the analytic value thin in grey (Rerun has no dashed lines).
+RUNNING_RMS_RGB, RUNNING_RMS_COLOUR_NAME = (86, 180, 233), "blue"
+ANALYTIC_RMS_RGB, ANALYTIC_RMS_COLOUR_NAME = (128, 128, 128), "grey"
+RUNNING_RMS_WIDTH_PX = 2.5
+ANALYTIC_RMS_WIDTH_PX = 1.5
 
 
 class ViewerError(RuntimeError):
@@ -267,9 +293,12 @@ class RunningMeanSquare:
 
 
 def log_geometry(rec: rr.RecordingStream, geometry: TrussGeometry) -> None:
-    """Static parts of the truss: undeformed bars, fixed supports, labelled sensor nodes."""
+    """Static parts of the truss: undeformed bars, fixed supports, labelled sensor nodes, and the
+    colour and size of the moving nodes (their positions come per frame)."""
     bay = geometry.bay_length_m
     xy = _screen(geometry.node_xy)
+    rec.log(ENTITY_NODES, rr.Points2D.from_fields(colors=NODE_RGB, radii=MOVING_NODE_RADIUS_FRACTION * bay),
+            static=True)
     rec.log(ENTITY_UNDEFORMED, rr.LineStrips2D(xy[geometry.bars], radii=UNDEFORMED_RADIUS_FRACTION * bay,
                                                colors=UNDEFORMED_RGB, draw_order=1.0), static=True)
     fixed = np.setdiff1d(np.arange(geometry.n_nodes), geometry.dof_node)
@@ -283,8 +312,15 @@ def log_geometry(rec: rr.RecordingStream, geometry: TrussGeometry) -> None:
                                             labels=list(geometry.sensor_names), draw_order=2.0), static=True)
 
 
+def log_force_style(rec: rr.RecordingStream, geometry: TrussGeometry) -> None:
+    """Static colour and width of the actuator force arrows (their vectors come per frame)."""
+    rec.log(ENTITY_FORCES, rr.Arrows2D.from_fields(colors=FORCE_RGB, radii=ARROW_RADIUS_FRACTION * geometry.bay_length_m),
+            static=True)
+
+
 def log_strain_legend(rec: rr.RecordingStream, geometry: TrussGeometry, style: TrussStyle) -> None:
-    """Static colour bar under the truss, labelled with the strain range and magnification."""
+    """Static colour bar under the truss: its end strains under its ends, the title (with the
+    magnification) to its right, so no two labels overlap."""
     bay = geometry.bay_length_m
     x0, x1 = float(geometry.node_xy[:, 0].min()), float(geometry.node_xy[:, 0].max())
     y = -float(geometry.node_xy[:, 1].min()) + LEGEND_OFFSET_BAYS * bay
@@ -296,15 +332,34 @@ def log_strain_legend(rec: rr.RecordingStream, geometry: TrussGeometry, style: T
     rec.log(ENTITY_LEGEND_COLORS, rr.LineStrips2D(strips, colors=colors, radii=LEGEND_RADIUS_FRACTION * bay), static=True)
     lim = style.strain_limit
     rec.log(ENTITY_LEGEND_LABELS, rr.Points2D(
-        [[x0, y], [x0 + width, y], [x0 + width / 2.0, y]], radii=0.0, labels=[
-            f"{-lim:.2e} compression", f"+{lim:.2e} tension",
-            f"axial strain (deformation drawn x{style.magnification:.3g})"]),
+        [[x0, y], [x0 + width, y], [x0 + LEGEND_TITLE_FRACTION * (x1 - x0), y]], radii=0.0, labels=[
+            f"\u2212{lim:.2e} compression", f"+{lim:.2e} tension",
+            f"colour: axial strain \u2014 deformation drawn \u00d7{style.magnification:.3g}"]),
         static=True)
 
 
 def log_signal_style(rec: rr.RecordingStream, entity: str, names: Sequence[str], units: Sequence[str]) -> None:
-    """Static series names (with units) of a time-series entity."""
-    rec.log(entity, rr.SeriesLines(names=[f"{n} [{u}]" for n, u in zip(names, units)]), static=True)
+    """Static series names (with units) and distinct colours (``SIGNAL_PALETTE_RGB``) of a time-series entity."""
+    colors = [SIGNAL_PALETTE_RGB[i % len(SIGNAL_PALETTE_RGB)] for i in range(len(names))]
+    rec.log(entity, rr.SeriesLines(names=[f"{n} [{u}]" for n, u in zip(names, units)], colors=colors),
+            static=True)
+
+
+def log_covariance_style(rec: rr.RecordingStream, entity: str, quantity: str, *, has_analytic: bool) -> None:
+    """Static series of a running-RMS entity: the running RMS in colour, the analytic value in grey.
+
+    Parameters
+    ----------
+    entity : e.g. ``"/covariance/y"``.
+    quantity : the signal's short name, e.g. ``"y"``.
+    has_analytic : whether ``log_covariance_block`` also sends the analytic value (second series).
+    """
+    names, colors, widths = [f"running RMS |{quantity}|"], [RUNNING_RMS_RGB], [RUNNING_RMS_WIDTH_PX]
+    if has_analytic:
+        names.append(f"analytic RMS |{quantity}|")
+        colors.append(ANALYTIC_RMS_RGB)
+        widths.append(ANALYTIC_RMS_WIDTH_PX)
+    rec.log(entity, rr.SeriesLines(names=names, colors=colors, widths=widths), static=True)
 
 
 def log_signal_block(rec: rr.RecordingStream, entity: str, t_s: np.ndarray, values: np.ndarray, *,
@@ -390,26 +445,42 @@ def covariance_entity(topic: str) -> str:
 # --------------------------------------------------------------------------- blueprint
 
 
-def default_blueprint(geometry: TrussGeometry, signal_topics: Sequence[str], *,
-                      covariance_topics: Sequence[str] = (TOPIC_Y, TOPIC_U),
-                      timeline: str = DEFAULT_TIMELINE) -> rrb.Blueprint:
-    """Layout: truss (2-D) beside y, u and running RMS plots; other signals in a second tab."""
+def truss_bounds(geometry: TrussGeometry) -> rrb.VisualBounds2D:
+    """Visual bounds of the truss view: the truss, its legend and labels, and a small margin (m)."""
     bay = geometry.bay_length_m
     xy = _screen(geometry.node_xy)
     margin = (SUPPORT_RADIUS_FRACTION + VIEW_MARGIN_BAYS) * bay
-    bounds = rrb.VisualBounds2D(
-        x_range=[float(xy[:, 0].min() - margin), float(xy[:, 0].max() + margin)],
-        y_range=[float(xy[:, 1].min() - margin), float(xy[:, 1].max() + LEGEND_OFFSET_BAYS * bay + margin)])
+    bottom = xy[:, 1].max() + (LEGEND_OFFSET_BAYS + LEGEND_LABEL_ROOM_BAYS) * bay
+    return rrb.VisualBounds2D(x_range=[float(xy[:, 0].min() - margin), float(xy[:, 0].max() + margin)],
+                              y_range=[float(xy[:, 1].min() - margin), float(bottom + margin)])
+
+
+def default_blueprint(geometry: TrussGeometry, signal_topics: Sequence[str], *,
+                      covariance_topics: Sequence[str] = (TOPIC_Y, TOPIC_U),
+                      timeline: str = DEFAULT_TIMELINE) -> rrb.Blueprint:
+    """Layout: the truss (2-D) across the top; under it y and u, each beside its running RMS
+    (one axis per quantity: their scales differ by 10x); other signals in a second tab.
+
+    The side panels start collapsed and the time panel shows only its controls, so the
+    views get the window.
+    """
     truss = rrb.Spatial2DView(origin=ENTITY_TRUSS, name="truss (world x-z; deformation magnified)",
-                              visual_bounds=bounds)
-    names = {TOPIC_Y: "y: sensor velocities", TOPIC_U: "u: actuator forces"}
-    plots = [rrb.TimeSeriesView(origin=t, name=names[t]) for t in (TOPIC_Y, TOPIC_U) if t in signal_topics]
-    if any(t in signal_topics for t in covariance_topics):
-        plots.append(rrb.TimeSeriesView(origin=ENTITY_COVARIANCE, name="running RMS vs analytic"))
-    main = rrb.Horizontal(truss, rrb.Vertical(*plots), column_shares=[3, 2], name="closed loop") if plots else truss
+                              visual_bounds=truss_bounds(geometry))
+    names = {TOPIC_Y: ("y: sensor velocities", "m/s"), TOPIC_U: ("u: actuator forces", "N")}
+    shown = [t for t in (TOPIC_Y, TOPIC_U) if t in signal_topics]
+    signals = [rrb.TimeSeriesView(origin=t, name=f"{names[t][0]} [{names[t][1]}]") for t in shown]
+    # two lines told apart by the title: a legend box would cover the estimate's start
+    rms = [rrb.TimeSeriesView(origin=covariance_entity(t), plot_legend=rrb.PlotLegend(visible=False),
+                              name=f"running RMS |{t.rsplit('/', 1)[-1]}| ({RUNNING_RMS_COLOUR_NAME}) "
+                                   f"vs analytic ({ANALYTIC_RMS_COLOUR_NAME}) [{names[t][1]}]")
+           for t in shown if t in covariance_topics]
+    columns = [rrb.Vertical(*views) for views in (signals, rms) if views]
+    main = (rrb.Vertical(truss, rrb.Horizontal(*columns), row_shares=[TRUSS_ROW_SHARE, 1.0 - TRUSS_ROW_SHARE],
+                         name="closed loop") if columns else truss)
     others = [rrb.TimeSeriesView(origin=t, name=t) for t in signal_topics if t not in (TOPIC_Y, TOPIC_U)]
     root = rrb.Tabs(main, rrb.Grid(*others, name="other signals")) if others else main
-    return rrb.Blueprint(root, rrb.TimePanel(timeline=timeline), collapse_panels=False)
+    return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(timeline=timeline, state="collapsed"))
 
 
 # --------------------------------------------------------------------------- run view
@@ -470,6 +541,7 @@ class RunView:
         self._truss_has_u: bool | None = None
         self._covariance: dict[str, tuple[RunningMeanSquare, FrameDecimator]] = {}
         self._legend_logged = False
+        self._force_style_logged = False
         log_geometry(rec, geometry)
 
     def __enter__(self) -> RunView:
@@ -524,9 +596,8 @@ class RunView:
             units = (units,) * width if isinstance(units, str) else tuple(units)
             log_signal_style(self.rec, topic, names, units)
             if topic in self._covariance_topics:
-                seg = topic.rsplit("/", 1)[-1]
-                series = [f"running RMS |{seg}|"] + ([f"analytic RMS |{seg}|"] if topic in self.analytic_rms else [])
-                self.rec.log(covariance_entity(topic), rr.SeriesLines(names=series), static=True)
+                log_covariance_style(self.rec, covariance_entity(topic), topic.rsplit("/", 1)[-1],
+                                     has_analytic=topic in self.analytic_rms)
                 self._covariance[topic] = (RunningMeanSquare(), FrameDecimator(self.covariance_rate_hz))
             buf = self._signals[topic] = _SignalBuffer(width=width, timeline=timeline)
         if t_s.size:
@@ -604,6 +675,9 @@ class RunView:
         if not self._legend_logged and self._magnification and self._strain_limit:
             log_strain_legend(self.rec, self.geometry, self.style)
             self._legend_logged = True
+        if uf is not None and not self._force_style_logged:
+            log_force_style(self.rec, self.geometry)
+            self._force_style_logged = True
         log_truss_block(self.rec, self.geometry, tf, qf, style=self.style, u=uf)
 
 
@@ -700,6 +774,8 @@ def _rerun_binary() -> str:
 
 def _check_port_free(port: int, what: str) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # as servers bind: connections of a server that just stopped (TIME_WAIT) do not hold the port
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((LOCALHOST, port))
         except OSError as e:

@@ -2,14 +2,19 @@
 
 MuJoCo is the dynamics. The truth model every later stage is scored against is
 read back from MuJoCo itself: M from ``mj_fullM``, K from central finite
-differences of MuJoCo's passive force ``qfrc_passive``, D from the damping
-tendons added here, B and C from the named actuators and sensors.
+differences of MuJoCo's passive force ``qfrc_passive``, D the same way with
+the damping callback installed, B and C from the named actuators and sensors.
 
 Damping. The paper's structure is proportionally damped, 0.1 % on every mode
 (Sec. V.A): D = M Phi diag(2 zeta omega) Phi^T M, a full 36 x 36 matrix. MuJoCo
 has no full damping matrix, so D enters as a passive-force callback
 (``mjcb_passive``: qfrc_passive -= D q'), which MuJoCo evaluates inside every
 RK4 stage, so the damping is integrated to the same 4th order as the rest.
+The callback is C (``harness/sim/_damping.c``, built when the package is
+installed): the bindings install a ctypes function pointer as the raw MuJoCo
+callback, so no Python runs in the physics loop (a Python callable cost
+~25-30 % of the step). Its matrix sits in one process-global slot, like
+``mjcb_passive`` itself.
 Two alternatives were measured and rejected (36-DOF truss, this machine):
 ``qfrc_applied = -D q'`` held over each step is first order in the damping and
 gave 2.4 % rms impulse-response error with RK4 at h = 1e-4 s (vs 0.09 % with the
@@ -26,8 +31,10 @@ a ``with`` block only and always removes it.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -43,6 +50,76 @@ FD_STEP_M = 1e-6
 MJ_INTEGRATORS = {"RK4": mujoco.mjtIntegrator.mjINT_RK4,
                   "Euler": mujoco.mjtIntegrator.mjINT_EULER,
                   "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
+#: The MuJoCo library in the ``mujoco`` package (Linux, macOS, Windows names); its
+#: ``mju_error`` is how the native callback reports a model it cannot damp.
+MJ_LIBRARY_GLOBS = ("libmujoco.so*", "libmujoco*.dylib", "mujoco.dll")
+REBUILD_HINT = "install the package with `python3 -m pip install -e .` (it compiles harness/sim/_damping.c)"
+
+
+@dataclass(frozen=True, eq=False)
+class NativeDamping:
+    """The C side of ``modal_damping`` (``harness/sim/_damping.c``), reached through ctypes.
+
+    Attributes
+    ----------
+    passive : ``harness_passive(const mjModel*, mjData*)``, the ``mjcb_passive`` callback;
+        a ctypes function pointer, which ``mujoco.set_mjcb_passive`` installs as the raw C
+        callback (no GIL, no Python per call).
+    set_matrix : ``harness_damping_set(const double* D, int n, error)``: copies the
+        row-major n x n D into the process's one slot; returns 0, -1 (n outside
+        1 .. ``max_dof``) or -2 (no memory).
+    clear : ``harness_damping_clear()``: empties the slot.
+    max_dof : the largest n the slot takes.
+    mju_error : MuJoCo's ``mju_error``, handed to ``set_matrix``: a model whose nv is not n
+        then raises ``mujoco.FatalError`` out of ``mj_step`` instead of reading past D.
+    """
+
+    passive: ctypes._CFuncPtr
+    set_matrix: ctypes._CFuncPtr
+    clear: ctypes._CFuncPtr
+    max_dof: int
+    mju_error: ctypes._CFuncPtr
+
+
+def load_native_damping() -> NativeDamping:
+    """Load the compiled callback and check it was built against the running MuJoCo.
+
+    Raises
+    ------
+    ImportError : the extension is not built (the package was not installed, or a
+        compiler was missing at install time), or it was built against other MuJoCo
+        headers (struct layout): both are fixed by reinstalling.
+    """
+    try:
+        from harness.sim import _damping  # lazy: a missing build is reported with its fix
+    except ImportError as exc:
+        raise ImportError(f"harness.sim._damping (the native modal-damping callback) is missing: {REBUILD_HINT}") \
+            from exc
+    lib = ctypes.CDLL(_damping.__file__)
+    lib.harness_mj_version.restype = ctypes.c_int
+    built, running = lib.harness_mj_version(), mujoco.mj_version()
+    if built != running:
+        raise ImportError(f"harness.sim._damping was built against MuJoCo headers {built}, "
+                          f"but MuJoCo {running} is running: {REBUILD_HINT}")
+    mj_dir = Path(mujoco.__file__).parent
+    found = [p for pattern in MJ_LIBRARY_GLOBS for p in sorted(mj_dir.glob(pattern))]
+    if not found:
+        raise ImportError(f"no MuJoCo library matching {MJ_LIBRARY_GLOBS} in {mj_dir}")
+    mju_error = ctypes.CDLL(str(found[0])).mju_error  # already loaded by mujoco: the same library
+    lib.harness_passive.restype = None
+    lib.harness_passive.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    lib.harness_damping_set.restype = ctypes.c_int
+    lib.harness_damping_set.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.c_int, ctypes.c_void_p]
+    lib.harness_damping_clear.restype = None
+    lib.harness_damping_clear.argtypes = []
+    lib.harness_damping_max_dof.restype = ctypes.c_int
+    return NativeDamping(passive=lib.harness_passive, set_matrix=lib.harness_damping_set,
+                         clear=lib.harness_damping_clear, max_dof=lib.harness_damping_max_dof(),
+                         mju_error=mju_error)
+
+
+#: Loaded once at import: a package without its extension fails here, with the fix in the message.
+NATIVE_DAMPING = load_native_damping()
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,26 +213,31 @@ def load_plant(mjcf: str, truss: Truss, *, zeta: float, timestep_s: float,
 
 @contextlib.contextmanager
 def modal_damping(plant: Plant) -> Iterator[None]:
-    """Within the block, MuJoCo applies qfrc_passive -= D q' at every force evaluation."""
+    """Within the block, MuJoCo applies qfrc_passive -= D q' at every force evaluation.
+
+    D is ``plant.damping_n_s_m`` (n_dof x n_dof, N s/m), applied by the native callback
+    ``NATIVE_DAMPING.passive`` to every model stepped in this process while the block
+    runs (``mjcb_passive`` is process-global); a model with another nv raises
+    ``mujoco.FatalError``. Blocks cannot nest.
+    """
     if mujoco.get_mjcb_passive() is not None:
         raise RuntimeError("an mjcb_passive callback is already installed; modal_damping blocks cannot nest")
-    D = plant.damping_n_s_m
-    buf = np.empty(D.shape[0])
-    # (data, qvel view, qfrc_passive view): building the two views costs ~1/5 of the callback,
-    # so they are kept while the same MjData is stepped (MuJoCo passes the same object each call)
-    views: list = [None, None, None]
-
-    def passive(m: mujoco.MjModel, d: mujoco.MjData) -> None:
-        if d is not views[0]:
-            views[:] = [d, d.qvel, d.qfrc_passive]
-        np.matmul(D, views[1], out=buf)
-        np.subtract(views[2], buf, out=views[2])
-
-    mujoco.set_mjcb_passive(passive)
+    native = NATIVE_DAMPING
+    D = np.ascontiguousarray(plant.damping_n_s_m, dtype=np.float64)
+    n = D.shape[0]
+    if D.shape != (n, n) or not 1 <= n <= native.max_dof:
+        raise ValueError(f"damping matrix of shape {D.shape}: must be n x n with 1 <= n <= {native.max_dof}")
+    if native.set_matrix(D.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), n,
+                         ctypes.cast(native.mju_error, ctypes.c_void_p)) != 0:
+        raise MemoryError(f"harness_damping_set: no memory for the {n} x {n} damping matrix")
     try:
-        yield
+        mujoco.set_mjcb_passive(native.passive)
+        try:
+            yield
+        finally:
+            mujoco.set_mjcb_passive(None)
     finally:
-        mujoco.set_mjcb_passive(None)
+        native.clear()
 
 
 def linearize(plant: Plant) -> TruthModel:
