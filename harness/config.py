@@ -163,21 +163,40 @@ class ControlConfig:
 class ClosedLoopConfig:
     """Time-domain closed loop in MuJoCo: cases as ``"<method>:<n_c>:<feedback>"``.
 
-    ``duration_s = 0`` (default) chooses the simulated time per case from the predicted
-    standard error (``moms.statistics``) so that sigma_y and sigma_u reach
-    ``target_rel_se``, capped at ``max_duration_s``; a positive value fixes it.
+    Every case also runs the exact linear sampled loop (the "twin") on the same noise;
+    the reported ``estimate`` is the analytic sampled value plus the paired MuJoCo - twin
+    difference (``harness.stages.closed_loop``).
+
+    ``duration_s = 0`` (default) chooses the simulated time per case: the longer of the
+    time at which the predicted standard error (``moms.statistics``) of MuJoCo's *own*
+    time averages of sigma_y and sigma_u reaches ``target_rel_se``, and ``n_batches``
+    batches of one slowest closed-loop time constant each (so that batch means see the
+    slowest mode's correlation; ``harness.stages.closed_loop.MIN_BATCH_TIME_CONSTANTS``),
+    capped at ``max_duration_s``; a positive value fixes it. ``target_rel_se`` is
+    therefore not the error of the combined estimate, which has no analytic prediction
+    (it is the variance of what MuJoCo adds to the linear truth): on the default truss
+    at the paper's noise level that error is ~1/200 of the plain one for sigma_y and
+    ~1/700 for sigma_u (measured), so the default cases (tau = 7 s: 70 s simulated)
+    reach a combined relative standard error of ~0.03 %, well inside 0.5 %.
     ``rho = 0.1`` is mid-range: sigma_y is half-way down its transition (Figs. 6-7).
-    ``burn_in_s`` is a minimum: the burn-in also covers three slowest closed-loop time constants.
+    ``start``: ``"stationary"`` draws the initial state of MuJoCo and the twin from the
+    loop's stationary distribution (no burn-in needed), ``"rest"`` starts at rest.
+    ``burn_in_s``: simulated but unused time before the measurement. From a
+    stationary start it is exactly this (default none); from rest it is a minimum,
+    extended to three slowest closed-loop time constants.
+    ``n_batches``: batch means; the batches (duration / n_batches) should be long
+    against the correlation time of |y|^2 (seconds for the truss's 0.1 %-damped modes).
     """
 
     cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")
     rho: float = 0.1
     controller_rate_hz: float = 1000.0
-    burn_in_s: float = 2.0
+    start: str = "stationary"
+    burn_in_s: float = 0.0
     duration_s: float = 0.0
-    target_rel_se: float = 0.022
+    target_rel_se: float = 0.07
     max_duration_s: float = 600.0
-    n_batches: int = 40
+    n_batches: int = 10
     rerun: str = "save"
 
 
@@ -438,6 +457,8 @@ def validate(cfg: Config) -> None:
     _positive("closed_loop.rho", cl.rho)
     _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
     integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
+    if cl.start not in ("stationary", "rest"):
+        raise ConfigError(f"closed_loop.start = {cl.start!r}: must be 'stationary' or 'rest'")
     if cl.burn_in_s < 0:
         raise ConfigError(f"closed_loop.burn_in_s = {cl.burn_in_s}: must be >= 0")
     if not 0 <= cl.duration_s <= MAX_SIMULATED_S:

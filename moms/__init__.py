@@ -43,7 +43,8 @@ from moms.reduction import (
 )
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import ModeMatch, match_modes
-from moms.statistics import TraceEstimatorVariance, trace_estimator_variance
+from moms.statistics import (PairedBatchMeans, TraceEstimatorVariance, paired_batch_means, stationary_draw,
+                             trace_estimator_variance)
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 __all__ = [
@@ -70,7 +71,7 @@ __all__ = [
     "evaluate_closed_loop", "evaluate_sampled_loop", "feedback_sets", "sampled_cost", "sweep_rho",
     "to_modal_coordinates",
     # moms.statistics
-    "TraceEstimatorVariance", "trace_estimator_variance",
+    "PairedBatchMeans", "TraceEstimatorVariance", "paired_batch_means", "stationary_draw", "trace_estimator_variance",
     # moms.scoring
     "ModeMatch", "match_modes",
 ]

@@ -21,16 +21,22 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent / "data"))
-from capture_reference import artifacts, run_reference  # noqa: E402
+from capture_reference import REFERENCE_TOML, artifacts, run_reference  # noqa: E402
 
 pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
 REFERENCE = Path(__file__).parent / "data" / "reference_short.npz"
 RTOL = 1e-12
 
 
+#: The reference configuration as today's harness reads it: the old main knew one closed-loop start (from
+#: rest, with a burn-in); today's default is a draw of the stationary distribution, so the test asks for rest.
+TODAY_TOML = REFERENCE_TOML.replace("[closed_loop]\n", '[closed_loop]\nstart = "rest"\n')
+
+
 @pytest.fixture(scope="module")
 def now(tmp_path_factory):
-    return artifacts(run_reference(tmp_path_factory.mktemp("reference")))
+    assert TODAY_TOML != REFERENCE_TOML
+    return artifacts(run_reference(tmp_path_factory.mktemp("reference"), TODAY_TOML))
 
 
 def test_every_reference_array_is_reproduced(now):

@@ -4,7 +4,11 @@ Oracles:
 * covariance.csv: its numbers are recomputed independently from the MCAP
   record (MCAP is the record): time averages of |y|^2, |u|^2 after the burn-in,
   batch means, the 3-SE criterion as an equation; the analytic columns from an
-  independent design and evaluation of the same case.
+  independent design and evaluation of the same case; the twin columns from an
+  independent recursion of the loop (``scipy.signal.dlsim`` of
+  ``lqg.assemble_sampled_loop`` of that design) driven by the recorded w and v
+  from rest (the fixture starts from rest, so the initial state is known), the
+  paired differences and the combined estimate as equations.
 * MCAP: ``rerun mcap check`` (an independent reader), message counts per
   channel from the MCAP summary against counts derived from the tick grid (one
   SignalBlock per <= 100 ticks per signal topic, the 30 Hz frame grid).
@@ -38,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.signal
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
@@ -61,8 +66,9 @@ PERIOD_S = 1e-3
 BLOCK_TICKS = 100
 FRAME_RATE_HZ = record.DEFAULT_FRAME_RATE_HZ
 COV_RATE_HZ = view.DEFAULT_COVARIANCE_RATE_HZ
-#: Stage settings: burn-in 0.45 s is not a multiple of the 0.1 s block, so the
-#: burn-in boundary splits a block (the counts below must account for it).
+#: Stage settings: start from rest with a burn-in of 0.45 s, not a multiple of the 0.1 s block,
+#: so the burn-in boundary splits a block (the counts below must account for it). (From a
+#: stationary start there is no burn-in by default: tests/test_twin.py.)
 RHO = 1e-3
 BURN_IN_S = 0.45
 DURATION_S = 2.0
@@ -131,7 +137,7 @@ def stage_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("closed_loop_stage")
     cfg = config_from_dict({"seed": 31337, "closed_loop": {
         "cases": [STABLE_CASE, UNSTABLE_CASE], "rho": RHO, "duration_s": DURATION_S, "burn_in_s": BURN_IN_S,
-        "n_batches": N_BATCHES, "rerun": "save"}})
+        "start": "rest", "n_batches": N_BATCHES, "rerun": "save"}})
     log: list[str] = []
     (out / "config.toml").write_text(to_toml(cfg))
     p = plant_stage(cfg)
@@ -153,7 +159,7 @@ def stage_run(tmp_path_factory):
         header, rows = reader.fieldnames, list(reader)
     name = "MOMS_nc12_hybrid"
     recording = record.read_recording(out / "closed_loop" / f"{name}.mcap")
-    # the stage extends the burn-in to 3 slowest closed-loop time constants when that is longer
+    # from rest the stage extends the burn-in to 3 slowest closed-loop time constants when that is longer
     burn_s = float(recording.metadata["case"]["burn_in_s"])
     tau = -1.0 / lqg.evaluate_sampled_loop(lqg.to_modal_coordinates(truth_ss), design).max_real_pole
     assert burn_s == pytest.approx(max(BURN_IN_S, closed_loop_stage.BURN_IN_TIME_CONSTANTS * tau), abs=PERIOD_S)
@@ -168,7 +174,8 @@ def test_covariance_csv_columns_and_rows(stage_run):
     case; none for the unstable one."""
     assert tuple(stage_run["header"]) == ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous",
                                           "analytic_sampled", "simulated", "std_error", "within_3se",
-                                          "predicted_std_error")
+                                          "predicted_std_error", "twin_simulated", "difference", "difference_se",
+                                          "estimate", "estimate_se", "within_3se_difference")
     truss = stage_run["truss"]
     rows = stage_run["rows"]
     assert [r["quantity"] for r in rows] == ["sigma_y", "sigma_u", *truss.sensor_names, *truss.actuator_names]
@@ -195,10 +202,16 @@ def test_unstable_case_reported_not_simulated(stage_run):
 
 def test_csv_numbers_recomputed_from_mcap(stage_run):
     """simulated / std_error / within_3se from the MCAP's y and u alone; analytic columns from an
-    independent design + evaluation; predicted SE from moms.statistics.
+    independent design + evaluation; predicted SE from moms.statistics; the twin columns from an
+    independent recursion of the sampled loop on the recorded w, v (from rest, burn-in included),
+    the differences, estimates and their 3-SE flags as equations.
 
     Tolerances: 1e-12 relative for sums of the same samples in another order;
-    analytic values are the same deterministic computation (1e-12).
+    analytic values are the same deterministic computation (1e-12); the twin's
+    samples come from another implementation of the same recursion (dlsim: other
+    operation order), whose rounding stays ~1e-15 relative per tick in a stable loop
+    (1e-9 on the sums; the differences are computed from two sums of nearly equal
+    size, so they get 1e-9 of the sum, not of themselves).
     """
     rec = stage_run["recording"]
     burn, n = stage_run["burn"], stage_run["n"]
@@ -210,6 +223,9 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
     loop = lqg.assemble_sampled_loop(truth_m, design)
     e = np.diag(np.r_[np.full(3, PAPER_WEIGHTS.w_intensity), np.full(6, PAPER_WEIGHTS.v_intensity)]) / PERIOD_S
     per_batch = n // N_BATCHES
+    noise = np.hstack([rec.signals[record.TOPIC_W].values, rec.signals[record.TOPIC_V].values])
+    _, twin_out, _ = scipy.signal.dlsim((loop.a, loop.b, loop.c, loop.d, PERIOD_S), noise)
+    twin_out = twin_out[burn:]
     for q, topic, analytic_c, analytic_s, sl in (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6)),
                                                  ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u,
                                                   slice(6, None))):
@@ -226,11 +242,26 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
         np.testing.assert_allclose(float(r["analytic_continuous"]), analytic_c, rtol=1e-12)
         pred = statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
         np.testing.assert_allclose(float(r["predicted_std_error"]), pred.standard_error(n), rtol=1e-10)
+        # twin: the same loop on the recorded noise
+        sq_twin = np.sum(twin_out[:, sl] ** 2, axis=1)
+        np.testing.assert_allclose(float(r["twin_simulated"]), sq_twin.mean(), rtol=1e-9)
+        d_batches = batches - sq_twin.reshape(N_BATCHES, per_batch).mean(axis=1)
+        np.testing.assert_allclose(float(r["difference"]), d_batches.mean(), rtol=0, atol=1e-9 * sq.mean())
+        np.testing.assert_allclose(float(r["difference_se"]), d_batches.std(ddof=1) / np.sqrt(N_BATCHES),
+                                   rtol=1e-6, atol=1e-9 * sq.mean())
+        assert float(r["estimate"]) == pytest.approx(float(r["analytic_sampled"]) + float(r["difference"]),
+                                                     rel=1e-12)
+        assert float(r["estimate_se"]) == float(r["difference_se"])
+        assert (r["within_3se_difference"] == "True") == (abs(float(r["difference"]))
+                                                          <= 3 * float(r["difference_se"]))
+        # the paired difference is far more precise than either average (same noise, nearly linear truss)
+        assert float(r["difference_se"]) < 0.1 * float(r["std_error"])
     truss = stage_run["truss"]
     for i, ch in enumerate(truss.sensor_names):
         np.testing.assert_allclose(float(rows[ch]["simulated"]),
                                    np.mean(rec.signals[record.TOPIC_Y].values[burn:, i] ** 2), rtol=1e-12)
         np.testing.assert_allclose(float(rows[ch]["analytic_sampled"]), samp.y_var[i], rtol=1e-12)
+        np.testing.assert_allclose(float(rows[ch]["twin_simulated"]), np.mean(twin_out[:, i] ** 2), rtol=1e-9)
 
 
 def test_mcap_structure_and_message_counts(stage_run, rerun_cli):

@@ -8,7 +8,13 @@ Oracles (no Lyapunov solver shared with the code under test unless stated):
 * the empirical variance of S_N over many independent seeded simulations of a
   3-state discrete system, against the exact finite-N variance (lag sum with
   the Bartlett weights 1 - l/N), within 3 standard errors of a sample variance;
-* similarity invariance (the statistics of s do not depend on the state basis).
+* similarity invariance (the statistics of s do not depend on the state basis);
+* paired batch means: the explicit formulas; a constant offset between the two series
+  is recovered exactly with zero standard error; over many seeded replicas of
+  correlated Gaussian batch means, the mean squared standard error of the difference
+  equals the exact variance of the paired mean (chi-square tolerance);
+* the stationary draw: sample covariance of many draws against the covariance
+  (Wishart standard errors), draws confined to the range of a singular covariance.
 """
 
 from __future__ import annotations
@@ -16,8 +22,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.stats
 
-from moms.statistics import trace_estimator_variance
+from moms.statistics import paired_batch_means, stationary_draw, trace_estimator_variance
 
 #: Lags in the brute-force sums: the slowest pole used here has |lambda| = 0.9,
 #: so the truncated tail is below 0.9^(2 * 2000) ~ 1e-183 of the first term.
@@ -188,3 +195,62 @@ def test_invalid_inputs():
         trace_estimator_variance(phi, gamma, h, j, e).samples_for(0.0)
     with pytest.raises(ValueError, match="Schur stable"):
         trace_estimator_variance(np.array([[1.0]]), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), np.eye(1))
+
+
+def test_paired_batch_means_explicit_and_offset():
+    """Means and SEs are the textbook batch-means formulas (rtol 1e-14); b = a - c gives difference c
+    with standard error 0 to rounding; lag-1 correlations of an alternating sequence are negative."""
+    rng = np.random.default_rng(21)
+    a = rng.standard_normal((12, 3)) + np.array([1.0, 2.0, 3.0])
+    offset = np.array([0.25, -1.5, 4.0])
+    got = paired_batch_means(a, a - offset)
+    np.testing.assert_allclose(got.mean_a, a.sum(axis=0) / 12, rtol=1e-14)
+    np.testing.assert_allclose(got.std_error_a, np.sqrt(((a - a.mean(axis=0)) ** 2).sum(axis=0) / 11 / 12), rtol=1e-14)
+    np.testing.assert_allclose(got.mean_b, (a - offset).mean(axis=0), rtol=1e-14)
+    np.testing.assert_allclose(got.difference, offset, rtol=1e-14)
+    np.testing.assert_allclose(got.difference_std_error, 0, atol=1e-14)
+    alternating = np.array([[1.0], [-1.0]] * 6)
+    assert paired_batch_means(alternating, 0 * alternating).lag1_corr_a[0] < -0.8
+    assert np.isnan(paired_batch_means(a[:2], a[:2]).lag1_corr_a).all()
+    with pytest.raises(ValueError, match="n_b >= 2"):
+        paired_batch_means(a[:1], a[:1])
+    with pytest.raises(ValueError, match="equal"):
+        paired_batch_means(a, a[:, :2])
+
+
+def test_paired_difference_se_is_unbiased():
+    """Batch means a_i = x_i, b_i = 0.99 x_i + 0.1 z_i (x, z iid N(0, 1), 10 batches), 4000 replicas:
+    the mean of SE(difference)^2 equals Var(a_i - b_i) / 10 = (0.01^2 + 0.1^2) / 10 exactly in
+    expectation; M (n_b - 1) SE^2 / sigma^2 is chi-square with M (n_b - 1) degrees of freedom, and we
+    accept its two-sided 99.9 % interval. The paired SE is ~10x below SE(a): the common part cancels."""
+    rng = np.random.default_rng(22)
+    m, n_b = 4000, 10
+    x, z = rng.standard_normal((2, m, n_b, 1))
+    se2 = np.array([paired_batch_means(x[i], 0.99 * x[i] + 0.1 * z[i]).difference_std_error[0] ** 2
+                    for i in range(m)])
+    var = (0.01**2 + 0.1**2) / n_b
+    dof = m * (n_b - 1)
+    lo, hi = scipy.stats.chi2.ppf([5e-4, 1 - 5e-4], dof) / dof
+    assert lo <= se2.mean() / var <= hi
+    se_a = paired_batch_means(x[0], x[0]).std_error_a[0]
+    assert np.sqrt(se2[0]) < 0.3 * se_a
+
+
+def test_stationary_draw_has_the_covariance():
+    """50000 draws of a rank-3 4x4 covariance: each sample covariance entry within 4 of its standard
+    error sqrt((C_ii C_jj + C_ij^2) / N) (Gaussian fourth moments); every draw orthogonal to the null
+    vector (1e-12 of its norm); an indefinite matrix is refused."""
+    rng = np.random.default_rng(23)
+    f = rng.standard_normal((4, 3))
+    cov = f @ f.T
+    null = np.linalg.svd(f.T)[2][-1]
+    n = 50_000
+    draws = np.array([stationary_draw(cov, rng) for _ in range(n)])
+    emp = draws.T @ draws / n
+    se = np.sqrt((np.outer(np.diag(cov), np.diag(cov)) + cov**2) / n)
+    assert np.all(np.abs(emp - cov) <= 4 * se)
+    assert np.max(np.abs(draws @ null)) <= 1e-12 * np.max(np.linalg.norm(draws, axis=1))
+    with pytest.raises(ValueError, match="not a covariance"):
+        stationary_draw(np.diag([1.0, -0.1]), rng)
+    with pytest.raises(ValueError, match="square"):
+        stationary_draw(np.ones((2, 3)), rng)

@@ -218,19 +218,36 @@ def plot_lqg_tradeoff(rows: Sequence[SweepRow], *, feedback: str, n_c: int, path
 
 
 def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row_y: CovarianceRow, row_u: CovarianceRow,
-                            path: Path, *, title: str) -> None:
-    """Running estimates of sigma_y and sigma_u converging toward the analytic values."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, tr, row, unit in ((axes[0], sy, row_y, "(m/s)$^2$"), (axes[1], su, row_u, "N$^2$")):
-        ax.plot(t_s, tr, color="tab:blue", lw=1, label="simulated (running mean)")
+                            path: Path, *, title: str, twin_sy: np.ndarray, twin_su: np.ndarray,
+                            estimate_sy: np.ndarray, estimate_su: np.ndarray) -> None:
+    """Running estimates of sigma_y and sigma_u: MuJoCo, its linear twin and the combined estimate.
+
+    Parameters
+    ----------
+    t_s : (n_blocks,) end time of each measured block, s.
+    sy, su : (n_blocks,) running MuJoCo sigma_y ((m/s)^2) and sigma_u (N^2).
+    row_y, row_u : the case's final sigma_y and sigma_u rows (analytic values, SEs).
+    path : PNG file written.
+    title : the case's name.
+    twin_sy, twin_su : (n_blocks,) running estimates of the linear twin (same noise).
+    estimate_sy, estimate_su : (n_blocks,) running combined estimates, (b) + MuJoCo - twin.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, tr, tw, est, row, unit in ((axes[0], sy, twin_sy, estimate_sy, row_y, "(m/s)$^2$"),
+                                       (axes[1], su, twin_su, estimate_su, row_u, "N$^2$")):
+        ax.plot(t_s, tr, color="tab:blue", lw=1, label="MuJoCo (c), running mean")
+        ax.plot(t_s, tw, color="tab:orange", lw=1, ls=":", label="linear twin (d), same noise")
+        ax.plot(t_s, est, color="tab:green", lw=2, zorder=5, label="estimate (b) + (c) - (d)")  # on top of (b)
         ax.axhline(row.analytic_sampled, color="k", lw=1, label="analytic, sampled loop (b)")
         ax.axhline(row.analytic_continuous, color="tab:red", ls="--", lw=1, label="analytic, continuous Eq. 38 (a)")
         se = row.std_error
-        ax.axhspan(row.simulated - 3 * se, row.simulated + 3 * se, color="tab:blue", alpha=0.15,
-                   label="final estimate ± 3 SE")
+        ax.axhspan(row.simulated - 3 * se, row.simulated + 3 * se, color="tab:blue", alpha=0.12,
+                   label="final (c) ± 3 SE")
+        ax.axhspan(row.estimate - 3 * row.estimate_se, row.estimate + 3 * row.estimate_se, color="tab:green",
+                   alpha=0.35, label="final estimate ± 3 SE")
         ax.set_xlabel("t, s")
         ax.set_ylabel(f"{row.quantity}, {unit}")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6)
     fig.suptitle(f"Running covariance estimates: {title}", fontsize=9)
     fig.tight_layout()
     _save(fig, path)

@@ -28,23 +28,49 @@ def identify_markdown(res: IdentifyResult) -> str:
 
 
 def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
-    """The closed-loop section: per case (a), (b), (c) ± SE of sigma_y and sigma_u."""
+    """The closed-loop section: per case (a), (b), MuJoCo (c) ± SE, its twin (d), (c) - (d) ± SE, the estimate."""
     cl = cfg.closed_loop
-    md = ["| case | quantity | (a) continuous | (b) sampled | (c) simulated ± SE (batch means) | predicted SE | "
-          "within 3 SE |", "|---|---|---|---|---|---|---|"]
+    md = ["| case | quantity | (a) continuous | (b) sampled | (c) MuJoCo ± SE | predicted SE | "
+          "(c) within 3 SE of (b) | (d) twin | (c) - (d) ± SE | within 3 SE | estimate (b) + (c) - (d) ± SE | "
+          "SE / estimate |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    findings, timing = [], []
     for case, c in zip(cl.cases, res.cases):
+        if not c.rows:
+            md.append(f"| {case} | {c.status} | | | | | | | | | | |")
+            continue
         for r in c.rows[:2]:
             md.append(f"| {case} | {r.quantity} | {r.analytic_continuous:.5g} | {r.analytic_sampled:.5g} | "
                       f"{r.simulated:.5g} ± {r.std_error:.2g} | {r.predicted_std_error:.2g} | "
-                      f"{'yes' if r.within_3se else 'NO'} |")
-    return ("Sampled-data LQG (current estimator, T_c = "
+                      f"{'yes' if r.within_3se else 'NO'} | {r.twin_simulated:.5g} | "
+                      f"{r.difference:+.2g} ± {r.difference_se:.2g} | {'yes' if r.within_3se_difference else 'NO'} | "
+                      f"{r.estimate:.6g} ± {r.estimate_se:.2g} | {100 * r.estimate_se / r.estimate:.3f} % |")
+        timing.append(f"{case}: {c.simulated_s:g} s simulated ({c.start} start, burn-in {c.burn_in_s:g} s) in "
+                      f"{c.wall_s:.1f} s wall, of which the twin {c.twin_wall_s:.2f} s")
+        if c.finding:
+            findings.append(f"- {case}: {c.finding}")
+    if cl.start == "stationary":
+        start = f"from a draw of the loop's stationary distribution (burn-in {cl.burn_in_s:g} s)"
+    else:
+        start = (f"from rest after a burn-in of at least {cl.burn_in_s:g} s and {BURN_IN_TIME_CONSTANTS:g} slowest "
+                 "closed-loop time constants")
+    length = (f"{cl.duration_s:g} s per case" if cl.duration_s > 0 else
+              f"long enough for a predicted relative standard error of MuJoCo's own averages of "
+              f"{100 * cl.target_rel_se:g} % (at most {cl.max_duration_s:g} s)")
+    text = ("Sampled-data LQG (current estimator, T_c = "
             f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
-            f"rho = {cl.rho:g}, simulated long enough for a predicted relative standard error of "
-            f"{100 * cl.target_rel_se:g} % (at most {cl.max_duration_s:g} s) after a burn-in of "
-            f"at least {cl.burn_in_s:g} s and {BURN_IN_TIME_CONSTANTS:g} slowest closed-loop time constants; "
-            f"standard errors by batch means over {cl.n_batches} batches. (a) is the paper's "
-            "continuous Eq. 38; (b) the discrete Lyapunov solution of the loop as implemented; "
-            "(c) MuJoCo.\n\n" + "\n".join(md) + "\n")
+            f"rho = {cl.rho:g}, simulated {length}, {start}; standard errors by batch means over "
+            f"{cl.n_batches} batches. (a) is the paper's continuous Eq. 38; (b) the discrete Lyapunov solution of "
+            "the loop as implemented; (c) MuJoCo; (d) the exact linear sampled loop (b) describes, driven by the same "
+            "noise from the same initial state. (c) - (d) is batch-paired, so the noise the two share cancels; the "
+            "estimate (b) + (c) - (d) is MuJoCo's value with the standard error of the difference only. Pass: "
+            "(c) within 3 SE of (b), and (c) - (d) within 3 of its SE; a significant difference is a finding about "
+            "the MuJoCo truss, listed below, not a failure.\n\n" + "\n".join(md) + "\n")
+    if timing:
+        text += "\n" + "; ".join(timing) + ".\n"
+        text += "\nFindings: " + ("none (MuJoCo and its linear twin agree within 3 SE in every simulated case).\n"
+                                  if not findings else "\n\n" + "\n".join(findings) + "\n")
+    return text
 
 
 def report_markdown(cfg: Config, identified: IdentifyResult, control: ControlResult,

@@ -92,8 +92,11 @@ def plot_control(run: RunDir, res: ControlResult, plant: PlantResult, cfg: Confi
 
 
 def plot_closed_loop(run: RunDir, res: ClosedLoopResult) -> None:
-    """closed_loop/<case>_covariance.png: running estimates against the analytic values."""
+    """closed_loop/<case>_covariance.png: running MuJoCo, twin and combined estimates against the analytic values."""
     for c in res.cases:
         if c.status == SIMULATED:
             figures.plot_running_covariance(c.trace_t_s, c.trace_sigma_y, c.trace_sigma_u, c.rows[0], c.rows[1],
-                                            run.path(f"closed_loop/{c.name}_covariance.png"), title=c.name)
+                                            run.path(f"closed_loop/{c.name}_covariance.png"), title=c.name,
+                                            twin_sy=c.trace_twin_sigma_y, twin_su=c.trace_twin_sigma_u,
+                                            estimate_sy=c.trace_estimate_sigma_y,
+                                            estimate_su=c.trace_estimate_sigma_u)

@@ -6,10 +6,39 @@ Per case (ROM method, N_C, feedback set, rho):
 (b) analytic, sampled: the loop actually run (ZOH truth at T_c, discrete controller,
     sampled noises), discrete Lyapunov (``moms.lqg.evaluate_sampled_loop``);
 (c) simulated: MuJoCo truss + discrete controller, sigma_y and sigma_u from the
-    tick samples after the burn-in, with a batch-means standard error.
+    tick samples after the burn-in, with a batch-means standard error;
+(d) twin: the exact sampled-data linear loop (b) simulates (``plan.loop``: ZOH truth +
+    the same discrete controller), driven by the *identical* w_k, v_k that MuJoCo gets
+    (each block's, so no second random stream) from the identical initial state.
 
-Pass criterion per case: |(c) - (b)| <= 3 standard errors. The gap (a) - (b) is
-the sampling effect (held disturbance, discrete controller), O(T_c^2).
+The twin removes the noise that (c) and (d) share: the paired difference
+(c) - (d), batch by batch, measures only what MuJoCo adds to the linear truth (its
+geometric nonlinearity and integration error), and
+
+    estimate = (b) + [(c) - (d)],   SE(estimate) = SE((c) - (d))
+
+is an unbiased estimate of MuJoCo's value whose standard error is ~1/200 of
+(c)'s for sigma_y and ~1/700 for sigma_u on the default truss at the paper's noise
+level (measured: spread over 50 seeded MuJoCo replicas of 20 s, MOMS:24:collocated):
+control variates with the analytic mean of the twin (``moms.statistics``).
+
+Start. ``start = "stationary"`` draws both loops' initial state [x(0); xi_0] from
+the stationary distribution N(0, X) of the sampled loop (X from
+``moms.lqg.evaluate_sampled_loop``, in the modal coordinates of the truth; mapped
+to MuJoCo's [q; q'] with the same similarity transform), from the case's named
+stream ``closed-loop/<case>/initial-state``. The samples are then stationary from
+tick 0 and no burn-in is needed (``burn_in_s``, default 0, still applies if set).
+X is the *linear* loop's covariance: MuJoCo's own stationary state differs by the
+nonlinearity (~1 %), and the MuJoCo - twin difference builds up from 0 at tick 0
+over ~tau; both transients bias the averages by ~(tau / 2) / T of effects that are
+themselves ~1e-2 (plain) and ~1e-4 (difference) of sigma, far below the standard errors.
+``start = "rest"`` starts at rest with a burn-in of at least
+``BURN_IN_TIME_CONSTANTS`` slowest closed-loop time constants.
+
+Pass criteria per case: |(c) - (b)| <= 3 SE(c), and |(c) - (d)| <= 3 SE((c) - (d)).
+A significant difference is reported as a finding (``CaseResult.finding``), not as
+a failure: it is a property of the MuJoCo truss that the linear analysis omits. The
+gap (a) - (b) is the sampling effect (held disturbance, discrete controller), O(T_c^2).
 
 The stage computes only. What the loop produces block by block goes to a *sink*
 that the caller injects (``harness.io.recording`` writes MCAP and Rerun from it);
@@ -38,13 +67,36 @@ from moms.lqg import ClosedLoopCovariance, SampledLoopCovariance, SampledLqgDesi
 from moms.statistics import TraceEstimatorVariance
 from moms.types import StateSpace
 
-#: Burn-in of at least this many slowest closed-loop time constants (see ``plan_case``).
+#: Burn-in of a start from rest: at least this many slowest closed-loop time constants (see ``plan_case``).
 BURN_IN_TIME_CONSTANTS = 3.0
+#: Automatic length: every batch at least this many slowest closed-loop time constants tau long.
+#: |y|^2 and the MuJoCo - twin difference carry the envelope of the slowest (0.1 %-damped, nearly
+#: uncontrolled) mode, correlated over ~tau / 2; shorter batches make batch means underestimate the
+#: standard error. Measured: 50 MuJoCo replicas of 20 s in 10 batches (0.28 tau, the default case
+#: MOMS:24:collocated): rms batch SE / replica spread 0.66 (difference, sigma_y), 0.68 (plain). 100
+#: replicas of the default length (10 batches of 1 tau, 70 s) with a perturbed linear loop (K x
+#: (1 + 1e-4), whose difference has the structure of MuJoCo's) for MuJoCo: replica variance / mean
+#: SE^2 = 1.17 (difference, sigma_y), 1.15 (difference, sigma_u), 1.25 and 0.87 (plain sigma_y,
+#: sigma_u), each +-0.28 (2 sigma): the SEs are within ~10 %; 2 tau batches gain ~5 % for twice the time.
+MIN_BATCH_TIME_CONSTANTS = 1.0
 #: Pass criterion: simulated within this many standard errors of the sampled analytic value.
 N_SE = 3.0
 SIMULATED = "simulated"
 DESIGN_FAILED = "design_failed"
 UNSTABLE = "unstable"
+#: Initial states (``ClosedLoopConfig.start``).
+START_STATIONARY = "stationary"
+START_REST = "rest"
+#: Suffix of the case's named random stream of the stationary initial state.
+INITIAL_STATE_STREAM = "initial-state"
+#: Likely cause of a significant MuJoCo - twin difference, for the finding text.
+#: Measured on MOMS:24:collocated: MuJoCo - twin is 1.1 % rms of y sample by sample at the paper's W
+#: and 0.083 % with both noises scaled by 1e-2 (displacements 100x smaller), so ~0.08 % is the
+#: amplitude-independent integration part (RK4 at h = 1e-4 s vs exact ZOH) and the rest the geometric one.
+DIFFERENCE_CAUSE = ("likely the bars' geometric nonlinearity (MuJoCo's tendon forces act along the deformed bar "
+                    "directions; the truth is their linearization at rest, an O(|q| / L) relative error that grows "
+                    "with the noise level W: ~1 % of y sample by sample at the paper's W) rather than the RK4 "
+                    "integration error (amplitude-independent, ~0.08 % of y sample by sample)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,6 +116,9 @@ class CasePlan:
     predicted_y, predicted_u : predicted variance of the sigma_y / sigma_u time averages.
     n_ticks, burn_ticks : measured and burn-in ticks.
     slowest_time_constant_s : -1 / max Re(pole) of the sampled loop, s.
+    start : ``"stationary"`` or ``"rest"`` (module docstring).
+    modal_to_physical : (n, n) T with [q; q'] = T x for the truth state x of ``loop``
+        (the transform of ``moms.lqg.to_modal_coordinates``).
     """
 
     case: Case
@@ -82,6 +137,8 @@ class CasePlan:
     n_ticks: int
     burn_ticks: int
     slowest_time_constant_s: float
+    start: str
+    modal_to_physical: np.ndarray
 
     @property
     def controller(self) -> sim.DiscreteController:
@@ -90,6 +147,39 @@ class CasePlan:
         return sim.DiscreteController(a=c.a, b=c.b, c=c.c, d=c.d, dt_s=self.period_s,
                                       feedback_rows=np.array(self.feedback_rows))
 
+    def initial_state(self, rng: np.random.Generator | None) -> np.ndarray:
+        """The loop's state [x(0); xi_0] at tick 0 (``loop`` coordinates).
+
+        Parameters
+        ----------
+        rng : draws N(0, X) (``moms.statistics.stationary_draw``) for a stationary start;
+            unused (may be None) for a start from rest.
+
+        Returns
+        -------
+        (n + n_c,) array: zeros from rest, else the draw.
+        """
+        if self.start == START_REST:
+            return np.zeros(self.loop.n_states)
+        if rng is None:
+            raise ValueError("start = 'stationary' needs a Generator for the initial state")
+        return statistics.stationary_draw(self.sampled.X, rng)
+
+    def physical_state(self, s0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """MuJoCo's initial conditions of a loop state.
+
+        Parameters
+        ----------
+        s0 : (n + n_c,) loop state [x; xi] (x in the truth's modal coordinates).
+
+        Returns
+        -------
+        q0 : (n_dof,) displacements, m; v0 : (n_dof,) velocities, m/s; xi0 : (n_c,) controller state.
+        """
+        n = self.modal_to_physical.shape[0]
+        x = self.modal_to_physical @ s0[:n]
+        return x[:n // 2], x[n // 2:], s0[n:]
+
 
 @dataclass(frozen=True)
 class CovarianceRow:
@@ -97,6 +187,13 @@ class CovarianceRow:
 
     ``quantity`` is ``sigma_y``, ``sigma_u`` (traces, (m/s)^2 and N^2) or a sensor / actuator
     name (its variance). ``predicted_std_error`` is ``None`` for the per-channel rows.
+    ``simulated`` ± ``std_error`` is MuJoCo's time average (c); ``twin_simulated`` the
+    linear twin's (d) over the same ticks and noise; ``difference`` ± ``difference_se``
+    their paired difference (c) - (d) (batch means of the per-batch differences);
+    ``estimate`` = ``analytic_sampled`` + ``difference`` ± ``estimate_se`` (=
+    ``difference_se``) the combined estimate of MuJoCo's value. ``within_3se`` is
+    |(c) - (b)| <= 3 ``std_error``, ``within_3se_difference`` |difference| <= 3
+    ``difference_se``.
     """
 
     method: str
@@ -110,10 +207,17 @@ class CovarianceRow:
     std_error: float
     within_3se: bool
     predicted_std_error: float | None
+    twin_simulated: float
+    difference: float
+    difference_se: float
+    estimate: float
+    estimate_se: float
+    within_3se_difference: bool
 
 
 COVARIANCE_COLUMNS = ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous", "analytic_sampled",
-                      "simulated", "std_error", "within_3se", "predicted_std_error")
+                      "simulated", "std_error", "within_3se", "predicted_std_error", "twin_simulated", "difference",
+                      "difference_se", "estimate", "estimate_se", "within_3se_difference")
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,11 +231,20 @@ class CaseResult:
     failure : the design failure message, else ``""``.
     spectral_radius : of the sampled loop (NaN if the design failed).
     rows : covariance rows (sigma_y, sigma_u, then per sensor and actuator); empty unless simulated.
+    start : initial state, ``"stationary"`` or ``"rest"`` (``""`` if not simulated).
     simulated_s, burn_in_s : measured and burn-in simulated time, s.
     slowest_time_constant_s : of the sampled loop, s.
-    wall_s, ticks_per_s : wall time of the simulation and its speed.
+    wall_s, ticks_per_s : wall time of the simulation (MuJoCo and twin) and its speed.
+    twin_wall_s : the part of ``wall_s`` spent in the linear twin, s.
     batch_lag1_corr : lag-1 correlation of the sigma_y batch means (near 0: batches long enough).
-    trace_t_s, trace_sigma_y, trace_sigma_u : running estimates after each block (figure).
+    batch_lag1_corr_difference : the same for the sigma_y MuJoCo - twin differences.
+    finding : a significant MuJoCo - twin difference of sigma_y or sigma_u (size, likely
+        cause), else ``""``; a property of the plant, not a failure.
+    trace_t_s : (n_blocks,) end time of each measured block, s.
+    trace_sigma_y, trace_sigma_u : (n_blocks,) running MuJoCo estimates after each block.
+    trace_twin_sigma_y, trace_twin_sigma_u : (n_blocks,) running twin estimates.
+    trace_estimate_sigma_y, trace_estimate_sigma_u : (n_blocks,) running combined estimates,
+        (b) + running MuJoCo - running twin.
     """
 
     name: str
@@ -143,15 +256,23 @@ class CaseResult:
     failure: str
     spectral_radius: float
     rows: tuple[CovarianceRow, ...]
+    start: str
     simulated_s: float
     burn_in_s: float
     slowest_time_constant_s: float
     wall_s: float
     ticks_per_s: float
+    twin_wall_s: float
     batch_lag1_corr: float
+    batch_lag1_corr_difference: float
+    finding: str
     trace_t_s: np.ndarray
     trace_sigma_y: np.ndarray
     trace_sigma_u: np.ndarray
+    trace_twin_sigma_y: np.ndarray
+    trace_twin_sigma_u: np.ndarray
+    trace_estimate_sigma_y: np.ndarray
+    trace_estimate_sigma_u: np.ndarray
 
     def summary(self) -> dict[str, object]:
         """JSON-able key figures (manifest)."""
@@ -161,15 +282,22 @@ class CaseResult:
         if self.status == UNSTABLE:
             return {**label, "status": self.status, "spectral_radius": self.spectral_radius}
         sy, su = self.rows[0], self.rows[1]
-        keys = ("analytic_continuous", "analytic_sampled", "simulated", "std_error")
-        return {**label, "status": self.status, "wall_s": self.wall_s, "ticks_per_s": self.ticks_per_s,
+        keys = ("analytic_continuous", "analytic_sampled", "simulated", "std_error", "twin_simulated", "difference",
+                "difference_se", "estimate", "estimate_se")
+        return {**label, "status": self.status, "start": self.start, "wall_s": self.wall_s,
+                "twin_wall_s": self.twin_wall_s, "ticks_per_s": self.ticks_per_s,
                 "sigma_y": {k: getattr(sy, k) for k in keys}, "sigma_u": {k: getattr(su, k) for k in keys},
                 "rel_se_sigma_y": sy.std_error / sy.simulated, "rel_se_sigma_u": su.std_error / su.simulated,
+                "rel_se_estimate_sigma_y": sy.estimate_se / sy.estimate,
+                "rel_se_estimate_sigma_u": su.estimate_se / su.estimate,
                 "predicted_rel_se_sigma_y": sy.predicted_std_error / sy.analytic_sampled,
                 "predicted_rel_se_sigma_u": su.predicted_std_error / su.analytic_sampled,
                 "simulated_s": self.simulated_s, "burn_in_s": self.burn_in_s,
                 "slowest_time_constant_s": self.slowest_time_constant_s,
-                "within_3se": bool(sy.within_3se and su.within_3se), "batch_lag1_corr": self.batch_lag1_corr}
+                "within_3se": bool(sy.within_3se and su.within_3se),
+                "within_3se_difference": bool(sy.within_3se_difference and su.within_3se_difference),
+                "finding": self.finding, "batch_lag1_corr": self.batch_lag1_corr,
+                "batch_lag1_corr_difference": self.batch_lag1_corr_difference}
 
 
 @dataclass(frozen=True, eq=False)
@@ -188,8 +316,12 @@ class ClosedLoopResult:
         return [c.summary() for c in self.cases]
 
 
+#: Sources of the paired batch sums (``BatchStats``): MuJoCo, then the linear twin.
+SOURCES = ("mujoco", "twin")
+
+
 class BatchStats:
-    """Per-channel sums of squares in equal batches after the burn-in (batch means).
+    """Per-channel sums of squares of MuJoCo and of the twin in equal batches after the burn-in.
 
     Parameters
     ----------
@@ -198,57 +330,59 @@ class BatchStats:
     """
 
     def __init__(self, n_batches: int, batch_ticks: int, n_y: int, n_u: int) -> None:
-        self.n_batches, self.batch_ticks = n_batches, batch_ticks
-        self.sum_y = np.zeros((n_batches, n_y))
-        self.sum_u = np.zeros((n_batches, n_u))
+        self.n_batches, self.batch_ticks, self.n_y = n_batches, batch_ticks, n_y
+        # [source, batch, channel]: channels are the sensors, then the actuators
+        self.sums = np.zeros((len(SOURCES), n_batches, n_y + n_u))
         self.count = 0
         self.trace_t: list[float] = []
-        self.trace_sy: list[float] = []
-        self.trace_su: list[float] = []
+        self.trace: list[np.ndarray] = []  # per block: (source, {sigma_y, sigma_u}) running means
 
-    def add(self, t: np.ndarray, y: np.ndarray, u: np.ndarray) -> None:
-        """Add the ticks of one block: t (n,) s, y (n, n_y) m/s, u (n, n_u) N.
+    def add(self, t: np.ndarray, y: np.ndarray, u: np.ndarray, y_twin: np.ndarray, u_twin: np.ndarray) -> None:
+        """Add the ticks of one block, MuJoCo's and the twin's.
 
         Squares of y and u are summed per channel into the batch of each tick
-        (``batch_ticks`` ticks per batch, counted from the first added tick), and the
-        running sigma_y, sigma_u estimates at ``t[-1]`` are appended to the traces.
+        (``batch_ticks`` ticks per batch, counted from the first added tick; ticks
+        past the last batch are dropped), and the running sigma_y, sigma_u
+        estimates of both at ``t[-1]`` are appended to the traces.
 
         Parameters
         ----------
         t : (n,) array
             Tick times of the block, s; only ``t[-1]`` is kept (``trace_t``).
-        y : (n, n_y) array
-            All velocity sensors at the ticks, m/s.
-        u : (n, n_u) array
-            Actuator forces at the ticks, N.
+        y, y_twin : (n, n_y) arrays
+            All velocity sensors at the ticks, m/s (MuJoCo, twin).
+        u, u_twin : (n, n_u) arrays
+            Actuator forces at the ticks, N (MuJoCo, twin).
         """
         idx = (self.count + np.arange(len(t))) // self.batch_ticks
-        np.add.at(self.sum_y, idx, y**2)
-        np.add.at(self.sum_u, idx, u**2)
+        keep = idx < self.n_batches
+        for i, (yy, uu) in enumerate(((y, u), (y_twin, u_twin))):
+            np.add.at(self.sums[i], idx[keep], np.hstack([yy, uu])[keep] ** 2)
         self.count += len(t)
         self.trace_t.append(float(t[-1]))
-        self.trace_sy.append(float(self.sum_y.sum() / self.count))
-        self.trace_su.append(float(self.sum_u.sum() / self.count))
+        n = min(self.count, self.n_batches * self.batch_ticks)
+        tot = self.sums.sum(axis=1)
+        self.trace.append(np.stack([tot[:, :self.n_y].sum(axis=1), tot[:, self.n_y:].sum(axis=1)], axis=1) / n)
 
     @property
     def complete_batches(self) -> int:
-        return self.count // self.batch_ticks
+        return min(self.count // self.batch_ticks, self.n_batches)
 
-    def estimates(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per quantity: (estimate, standard error) from the complete batches."""
+    def estimates(self) -> statistics.PairedBatchMeans:
+        """Paired batch means of MuJoCo (a) and the twin (b) over the complete batches.
+
+        Returns
+        -------
+        moms.statistics.PairedBatchMeans
+            (2 + n_y + n_u,) arrays: sigma_y ((m/s)^2), sigma_u (N^2), then each sensor's
+            and actuator's variance.
+        """
         nb = self.complete_batches
-        by = self.sum_y[:nb] / self.batch_ticks
-        bu = self.sum_u[:nb] / self.batch_ticks
-        out = {}
-        for name, b in (("sigma_y", by.sum(axis=1)), ("sigma_u", bu.sum(axis=1))):
-            out[name] = (b.mean(), b.std(ddof=1) / np.sqrt(nb))
-        out["y_var"] = (by.mean(axis=0), by.std(axis=0, ddof=1) / np.sqrt(nb))
-        out["u_var"] = (bu.mean(axis=0), bu.std(axis=0, ddof=1) / np.sqrt(nb))
-        # lag-1 correlation of the batch means of sigma_y: near 0 if batches are long enough
-        b = by.sum(axis=1) - by.sum(axis=1).mean()
-        out["batch_lag1_corr"] = (np.array(float(b[1:] @ b[:-1] / (b @ b))) if nb > 2 else np.array(np.nan),
-                                  np.array(np.nan))
-        return out
+        means = self.sums[:, :nb] / self.batch_ticks
+        sy = means[:, :, :self.n_y].sum(axis=2, keepdims=True)
+        su = means[:, :, self.n_y:].sum(axis=2, keepdims=True)
+        q = np.concatenate([sy, su, means], axis=2)
+        return statistics.paired_batch_means(q[0], q[1])
 
 
 #: A sink factory: given a plan, a context manager yielding the per-block callback.
@@ -259,14 +393,24 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
               control_cfg: ControlConfig, *, truth_modal: StateSpace) -> CasePlan | CaseResult:
     """Design and analyse a case and choose its length; a ``CaseResult`` if it cannot be simulated.
 
+    Length: ``cfg.duration_s`` if > 0, else the longer of (i) the predicted standard
+    error of MuJoCo's own time averages (``moms.statistics.trace_estimator_variance``
+    of the loop) reaching ``cfg.target_rel_se`` for sigma_y and sigma_u and (ii)
+    ``cfg.n_batches`` batches of ``MIN_BATCH_TIME_CONSTANTS`` slowest closed-loop time
+    constants, capped at ``cfg.max_duration_s``. The combined estimate's error (the
+    MuJoCo - twin difference) has no analytic prediction; it is a small fraction of
+    (i) (module docstring). Burn-in: ``cfg.burn_in_s`` from a stationary start; from
+    rest, at least ``BURN_IN_TIME_CONSTANTS`` slowest closed-loop time constants.
+
     Parameters
     ----------
     case : the case.
     model : the identified model (the ROM is built from it).
     plant : feedback sets and sizes of the truss.
-    cfg : closed-loop settings (rho, controller rate, lengths, batches).
+    cfg : closed-loop settings (rho, controller rate, lengths, batches, start).
     control_cfg : weights and intensities (Eqs. 33, 35) and the MT-MSM ordering.
-    truth_modal : the continuous truth in modal coordinates (accurate Lyapunov solutions).
+    truth_modal : the continuous truth in modal coordinates (accurate Lyapunov solutions),
+        ``moms.lqg.to_modal_coordinates`` of the plant's truth (checked).
     """
     period = 1.0 / cfg.controller_rate_hz
     r = rom(model, case.method, case.n_c, msm_equation=control_cfg.msm_equation)
@@ -287,41 +431,68 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
     n_y = plant.truss.C_vel.shape[0]
     pred = {q: statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
             for q, sl in (("sigma_y", slice(0, n_y)), ("sigma_u", slice(n_y, None)))}
+    tau = -1.0 / samp.max_real_pole
     if cfg.duration_s > 0:
         n_req = int(round(cfg.duration_s / period))
     else:
-        n_req = min(max(p.samples_for(cfg.target_rel_se) for p in pred.values()),
+        n_batch_floor = int(np.ceil(cfg.n_batches * MIN_BATCH_TIME_CONSTANTS * tau / period))
+        n_req = min(max(*(p.samples_for(cfg.target_rel_se) for p in pred.values()), n_batch_floor),
                     int(round(cfg.max_duration_s / period)))
     n_ticks = max(n_req // cfg.n_batches, 1) * cfg.n_batches
-    # The loop starts at rest: its covariance approaches the stationary one as exp(-2 t / tau) for the
-    # slowest closed-loop pole. BURN_IN_TIME_CONSTANTS tau leaves a deficit of e^-6 = 0.25 %, i.e. a bias
-    # of the time average below 0.25 % * (tau / 2) / T, negligible against the standard error.
-    tau = -1.0 / samp.max_real_pole
-    burn = int(round(max(cfg.burn_in_s, BURN_IN_TIME_CONSTANTS * tau) / period))
+    if cfg.start == START_REST:
+        # From rest the covariance approaches the stationary one as exp(-2 t / tau) for the slowest
+        # closed-loop pole. BURN_IN_TIME_CONSTANTS tau leaves a deficit of e^-6 = 0.25 %, i.e. a bias
+        # of the time average below 0.25 % * (tau / 2) / T, negligible against the standard error.
+        burn = int(round(max(cfg.burn_in_s, BURN_IN_TIME_CONSTANTS * tau) / period))
+    else:
+        burn = int(round(cfg.burn_in_s / period))  # stationary from tick 0: only an explicit burn-in
     return CasePlan(case=case, method_label=label["method_label"], n_c=label["n_c"], rho=cfg.rho, period_s=period,
                     rom=r.system, design=design, feedback_rows=tuple(fb.rows), continuous=cont, sampled=samp,
                     loop=loop, predicted_y=pred["sigma_y"], predicted_u=pred["sigma_u"], n_ticks=n_ticks,
-                    burn_ticks=burn, slowest_time_constant_s=tau)
+                    burn_ticks=burn, slowest_time_constant_s=tau, start=cfg.start,
+                    modal_to_physical=_modal_to_physical(plant, truth_modal))
+
+
+def _modal_to_physical(plant: PlantResult, truth_modal: StateSpace) -> np.ndarray:
+    """T with [q; q'] = T x_modal: the transform ``lqg.to_modal_coordinates`` applies to the truth.
+
+    ``moms.lqg`` keeps the transform private; it is recomputed here (deterministic) and
+    checked against ``truth_modal``, so a truth in other coordinates is refused rather
+    than started from a wrong physical state.
+    """
+    truth = plant.truth.second_order.state_space()
+    t, t_inv = lqg._modal_transform(truth.a)
+    scale = max(np.abs(truth_modal.b).max(), np.abs(truth_modal.c).max())
+    err = max(np.abs(t_inv @ truth.b - truth_modal.b).max(), np.abs(truth.c @ t - truth_modal.c).max())
+    if not err <= 1e-9 * scale:
+        raise ValueError(f"truth_modal differs from lqg.to_modal_coordinates(plant truth) by {err:.3g} "
+                         f"(scale {scale:.3g}): pass that model")
+    return t
 
 
 def _not_simulated(label: dict, status: str, *, failure: str, spectral_radius: float) -> CaseResult:
     empty = np.zeros(0)
     return CaseResult(**label, status=status, failure=failure, spectral_radius=float(spectral_radius), rows=(),
-                      simulated_s=0.0, burn_in_s=0.0, slowest_time_constant_s=np.nan, wall_s=0.0, ticks_per_s=0.0,
-                      batch_lag1_corr=np.nan, trace_t_s=empty, trace_sigma_y=empty, trace_sigma_u=empty)
+                      start="", simulated_s=0.0, burn_in_s=0.0, slowest_time_constant_s=np.nan, wall_s=0.0,
+                      ticks_per_s=0.0, twin_wall_s=0.0, batch_lag1_corr=np.nan, batch_lag1_corr_difference=np.nan,
+                      finding="", trace_t_s=empty, trace_sigma_y=empty, trace_sigma_u=empty, trace_twin_sigma_y=empty,
+                      trace_twin_sigma_u=empty, trace_estimate_sigma_y=empty, trace_estimate_sigma_u=empty)
 
 
 def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
-             sink: Callable[[sim.LoopBlock], None] | None = None, cancel: CancelToken | None = None,
-             progress: Reporter | None = None) -> CaseResult:
-    """Simulate a planned case against the MuJoCo truss and estimate its covariances.
+             initial_rng: np.random.Generator | None = None, sink: Callable[[sim.LoopBlock], None] | None = None,
+             cancel: CancelToken | None = None, progress: Reporter | None = None) -> CaseResult:
+    """Simulate a planned case against the MuJoCo truss and its linear twin; estimate the covariances.
 
     Parameters
     ----------
     plan : from ``plan_case``.
     plant : the MuJoCo plant.
     cfg : closed-loop settings (number of batches).
-    rng : Generator of the process and sensor noise (w first, then v, tick by tick).
+    rng : Generator of the process and sensor noise (w first, then v, tick by tick);
+        the twin gets the same draws.
+    initial_rng : Generator of the stationary initial state (needed if ``plan.start`` is
+        ``"stationary"``); MuJoCo and the twin start from the same draw.
     sink : called with every block (burn-in included), e.g. the MCAP/Rerun recorder.
     cancel : checked between blocks.
     progress : counts the burn-in, then the measured simulated seconds (bar or lines with ETA).
@@ -329,9 +500,14 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     period, truss = plan.period_s, plant.truss
     w = plan.design.continuous.weights
     n_u, n_z = truss.B_force.shape[1], len(plan.feedback_rows)
+    n_y = truss.C_vel.shape[0]
     noise = sim.NoiseSource(W=w.w_intensity * np.eye(n_u), V=w.v_intensity * np.eye(n_z), dt_s=period, rng=rng)
-    stats = BatchStats(cfg.n_batches, plan.n_ticks // cfg.n_batches, truss.C_vel.shape[0], n_u)
+    s0 = plan.initial_state(initial_rng)
+    q0, v0, xi0 = plan.physical_state(s0)
+    twin = sim.LinearTwin(plan.loop, n_y=n_y, s0=s0)
+    stats = BatchStats(cfg.n_batches, plan.n_ticks // cfg.n_batches, n_y, n_u)
     t0 = time.perf_counter()
+    twin_wall = [0.0]
     name, burn = plan.case.name, plan.burn_ticks
     counters = contextlib.ExitStack()
     phase: dict[str, Callable[[int], None] | None] = {"burn": None, "measured": None}
@@ -354,44 +530,74 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     def on_block(b: sim.LoopBlock) -> None:
         if sink is not None:
             sink(b)
+        tw = time.perf_counter()
+        y_twin, u_twin = twin.step(b.w, b.v)  # the same noise, burn-in included: the loops stay paired
         if not b.burn_in:
-            stats.add(b.t_s, b.y, b.u)
+            stats.add(b.t_s, b.y, b.u, y_twin, u_twin)
+        twin_wall[0] += time.perf_counter() - tw
 
     with counters:
         sim.simulate(plant.plant, plan.controller, noise, n_ticks=plan.n_ticks, burn_in_ticks=plan.burn_ticks,
-                     on_block=on_block, progress=tick_progress, cancel=cancel)
+                     on_block=on_block, progress=tick_progress, cancel=cancel, q0=q0, v0=v0, xi0=xi0)
     wall = time.perf_counter() - t0
-    return _case_result(plan, truss, stats, wall)
+    return _case_result(plan, truss, stats, wall, twin_wall[0])
 
 
-def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float) -> CaseResult:
+def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wall: float) -> CaseResult:
     est = stats.estimates()
     cont, samp = plan.continuous, plan.sampled
     label = dict(method=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback, rho=plan.rho)
+    quantities = [("sigma_y", cont.sigma_y, samp.sigma_y, plan.predicted_y),
+                  ("sigma_u", cont.sigma_u, samp.sigma_u, plan.predicted_u)]
+    quantities += [(ch, float(cont.y_var[i]), float(samp.y_var[i]), None) for i, ch in enumerate(truss.sensor_names)]
+    quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), None)
+                   for i, ch in enumerate(truss.actuator_names)]
     rows = []
-    for q, a_val, b_val, p in (("sigma_y", cont.sigma_y, samp.sigma_y, plan.predicted_y),
-                               ("sigma_u", cont.sigma_u, samp.sigma_u, plan.predicted_u)):
-        sim_v, se = est[q]
+    for i, (q, a_val, b_val, p) in enumerate(quantities):
+        sim_v, se = float(est.mean_a[i]), float(est.std_error_a[i])
+        diff, diff_se = float(est.difference[i]), float(est.difference_std_error[i])
         rows.append(CovarianceRow(**label, quantity=q, analytic_continuous=a_val, analytic_sampled=b_val,
-                                  simulated=float(sim_v), std_error=float(se),
-                                  within_3se=bool(abs(sim_v - b_val) <= N_SE * se),
-                                  predicted_std_error=p.standard_error(stats.count)))
-    for q, chan, a_arr, b_arr in (("y_var", truss.sensor_names, cont.y_var, samp.y_var),
-                                  ("u_var", truss.actuator_names, cont.u_var, samp.u_var)):
-        sim_v, se = est[q]
-        for i, ch in enumerate(chan):
-            rows.append(CovarianceRow(**label, quantity=ch, analytic_continuous=float(a_arr[i]),
-                                      analytic_sampled=float(b_arr[i]), simulated=float(sim_v[i]),
-                                      std_error=float(se[i]), within_3se=bool(abs(sim_v[i] - b_arr[i]) <= N_SE * se[i]),
-                                      predicted_std_error=None))
+                                  simulated=sim_v, std_error=se, within_3se=bool(abs(sim_v - b_val) <= N_SE * se),
+                                  predicted_std_error=None if p is None else p.standard_error(
+                                      stats.complete_batches * stats.batch_ticks),
+                                  twin_simulated=float(est.mean_b[i]), difference=diff, difference_se=diff_se,
+                                  estimate=b_val + diff, estimate_se=diff_se,
+                                  within_3se_difference=bool(abs(diff) <= N_SE * diff_se)))
+    trace = np.array(stats.trace)  # (n_blocks, source, quantity)
     period = plan.period_s
     return CaseResult(name=plan.case.name, method_label=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback,
                       rho=plan.rho, status=SIMULATED, failure="", spectral_radius=plan.sampled.spectral_radius,
-                      rows=tuple(rows), simulated_s=plan.n_ticks * period, burn_in_s=plan.burn_ticks * period,
-                      slowest_time_constant_s=plan.slowest_time_constant_s, wall_s=wall,
-                      ticks_per_s=(plan.n_ticks + plan.burn_ticks) / wall,
-                      batch_lag1_corr=float(est["batch_lag1_corr"][0]), trace_t_s=np.array(stats.trace_t),
-                      trace_sigma_y=np.array(stats.trace_sy), trace_sigma_u=np.array(stats.trace_su))
+                      rows=tuple(rows), start=plan.start, simulated_s=plan.n_ticks * period,
+                      burn_in_s=plan.burn_ticks * period, slowest_time_constant_s=plan.slowest_time_constant_s,
+                      wall_s=wall, ticks_per_s=(plan.n_ticks + plan.burn_ticks) / wall, twin_wall_s=twin_wall,
+                      batch_lag1_corr=float(est.lag1_corr_a[0]),
+                      batch_lag1_corr_difference=float(est.lag1_corr_difference[0]),
+                      finding=_finding(rows[:2], batch_s=stats.batch_ticks * period,
+                                       tau_s=plan.slowest_time_constant_s),
+                      trace_t_s=np.array(stats.trace_t), trace_sigma_y=trace[:, 0, 0], trace_sigma_u=trace[:, 0, 1],
+                      trace_twin_sigma_y=trace[:, 1, 0], trace_twin_sigma_u=trace[:, 1, 1],
+                      trace_estimate_sigma_y=samp.sigma_y + trace[:, 0, 0] - trace[:, 1, 0],
+                      trace_estimate_sigma_u=samp.sigma_u + trace[:, 0, 1] - trace[:, 1, 1])
+
+
+def _finding(rows: list[CovarianceRow], *, batch_s: float, tau_s: float) -> str:
+    """The significant MuJoCo - twin differences of sigma_y / sigma_u as a sentence, else ``""``.
+
+    Batches shorter than ``MIN_BATCH_TIME_CONSTANTS`` slowest time constants (a fixed short
+    ``duration_s``) underestimate the standard error; the sentence then says so.
+    """
+    parts = [f"{r.quantity} MuJoCo - twin = {100 * r.difference / r.analytic_sampled:+.3g} % of (b) "
+             f"(± {100 * r.difference_se / r.analytic_sampled:.2g} %, {abs(r.difference) / r.difference_se:.1f} SE)"
+             for r in rows if not r.within_3se_difference]
+    if not parts:
+        return ""
+    text = ("MuJoCo differs significantly from its linear twin: " + "; ".join(parts) + f"; {DIFFERENCE_CAUSE}. "
+            "The combined estimate includes it; (b) does not.")
+    if batch_s < MIN_BATCH_TIME_CONSTANTS * tau_s:
+        text += (f" Caution: batches of {batch_s:.3g} s are shorter than the slowest closed-loop time constant "
+                 f"({tau_s:.3g} s), so the standard error is likely underestimated and the difference may not be "
+                 "significant (use the automatic length, duration_s = 0).")
+    return text
 
 
 @contextlib.contextmanager
@@ -411,7 +617,9 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
     plant : the MuJoCo plant and its truth.
     cfg : closed-loop settings; the cases are ``cfg.cases``.
     control_cfg : weights and intensities and the MT-MSM ordering.
-    rngs : Generator by stream name; case ``c`` draws from ``rngs(f"closed-loop/{c.name}")``.
+    rngs : Generator by stream name; case ``c`` draws its noise from
+        ``rngs(f"closed-loop/{c.name}")`` and its stationary initial state from
+        ``rngs(f"closed-loop/{c.name}/initial-state")``.
     sinks : per simulated case, a context manager yielding its block callback (recording).
     on_case : called with each case's result as soon as it is done (incremental artifacts).
     cancel : checked between blocks and cases.
@@ -428,16 +636,22 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
                 progress.line(f"{case.name}: {plan.status} ({why}); not simulated")
             res = plan
         else:
+            stream = f"closed-loop/{case.name}"
             with (sinks or _no_sink)(plan) as sink:
-                res = run_case(plan, plant, cfg, rng=rngs(f"closed-loop/{case.name}"), sink=sink, cancel=cancel,
-                               progress=progress)
+                res = run_case(plan, plant, cfg, rng=rngs(stream), initial_rng=rngs(f"{stream}/{INITIAL_STATE_STREAM}"),
+                               sink=sink, cancel=cancel, progress=progress)
             if progress:
                 sy, su = res.rows[0], res.rows[1]
-                progress.line(f"{case.name}: sigma_y sim {sy.simulated:.5g} ± {sy.std_error:.2g} vs sampled "
-                         f"{sy.analytic_sampled:.5g} (continuous {sy.analytic_continuous:.5g}); sigma_u sim "
-                         f"{su.simulated:.5g} ± {su.std_error:.2g} vs {su.analytic_sampled:.5g}; predicted SE "
-                         f"{sy.predicted_std_error:.2g} / {su.predicted_std_error:.2g}; "
-                         f"{res.simulated_s:.0f} s simulated in {res.wall_s:.1f} s wall")
+                progress.line(f"{case.name}: sigma_y MuJoCo {sy.simulated:.5g} ± {sy.std_error:.2g}, twin "
+                              f"{sy.twin_simulated:.5g}, difference {sy.difference:+.2g} ± {sy.difference_se:.2g}, "
+                              f"estimate {sy.estimate:.5g} ± {sy.estimate_se:.2g} vs sampled "
+                              f"{sy.analytic_sampled:.5g} (continuous {sy.analytic_continuous:.5g}); sigma_u MuJoCo "
+                              f"{su.simulated:.5g} ± "
+                              f"{su.std_error:.2g}, estimate {su.estimate:.5g} ± {su.estimate_se:.2g} vs "
+                              f"{su.analytic_sampled:.5g}; {res.simulated_s:g} s simulated ({res.start} start) in "
+                              f"{res.wall_s:.1f} s wall (twin {res.twin_wall_s:.2f} s)")
+                if res.finding:
+                    progress.line(f"{case.name}: finding: {res.finding}")
         results.append(res)
         if on_case is not None:
             on_case(res)

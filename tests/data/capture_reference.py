@@ -82,12 +82,12 @@ def artifacts(run_dir: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def run_reference(tmp: Path) -> Path:
-    """``harness run`` of ``REFERENCE_TOML`` into ``tmp/run``; returns the run directory."""
+def run_reference(tmp: Path, toml: str = REFERENCE_TOML) -> Path:
+    """``harness run`` of ``toml`` (default ``REFERENCE_TOML``) into ``tmp/run``; returns the run directory."""
     from harness import cli
 
     cfg = tmp / "reference.toml"
-    cfg.write_text(REFERENCE_TOML)
+    cfg.write_text(toml)
     out = tmp / "run"
     rc = cli.main(["run", "--config", str(cfg), "--out", str(out)])
     if rc != 0:
