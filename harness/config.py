@@ -186,6 +186,9 @@ class ClosedLoopConfig:
     extended to three slowest closed-loop time constants.
     ``n_batches``: batch means; the batches (duration / n_batches) should be long
     against the correlation time of |y|^2 (seconds for the truss's 0.1 %-damped modes).
+    ``rerun``: ``"none"`` (default: the MCAP is the record; ``harness replay X.mcap --save X.rrd``
+    writes the Rerun file on demand, the same view), ``"save"`` (an .rrd beside each MCAP, about
+    +30 MB per case), ``"spawn"`` or ``"serve"`` (live viewers).
     """
 
     cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")
@@ -197,7 +200,7 @@ class ClosedLoopConfig:
     target_rel_se: float = 0.07
     max_duration_s: float = 600.0
     n_batches: int = 10
-    rerun: str = "save"
+    rerun: str = "none"
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,11 @@
 
 Timing, per controller tick k (period T_c, an integer multiple n_sub of the physics step h):
 
-1. ``mj_forward``; the sensors give the exact velocities at t_k = k T_c
-   (``sensordata`` after ``mj_step`` would lag one physics step).
+1. The sensors give the exact velocities at t_k = k T_c: the truss's sensors are
+   jointvel sensors, whose reading is exactly ``qvel`` at their DOF, so they are read
+   from the state (``sensordata`` after ``mj_step`` would lag one physics step, and an
+   ``mj_forward`` per tick only to refresh it costs ~2.5 % of the loop; RK4's
+   ``mj_step`` begins with its own).
 2. Measurement z_k = (feedback rows of the sensors) + v_k, v_k ~ N(0, V / T_c).
 3. Controller: u_k = C_k x_k + D_k z_k, then x_{k+1} = A_k x_k + B_k z_k.
    With D_k != 0 the control uses the measurement of the same tick (no
@@ -156,7 +159,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     d = mujoco.MjData(m)
     n_sub = integer_ratio("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
     rows = np.asarray(controller.feedback_rows)
-    sens = plant.sensor_adr
+    sens = plant.sensor_dof
     act = plant.actuator_ids
     ak, bk, ck, dk = controller.a, controller.b, controller.c, controller.d
     x = _initial("xi0", xi0, ak.shape[0])
@@ -177,8 +180,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             xs = np.empty((n, ak.shape[0]))
             q = np.empty((n, m.nq))
             for k in range(n):
-                mujoco.mj_forward(m, d)
-                y[k] = d.sensordata[sens]
+                y[k] = d.qvel[sens]
                 q[k] = d.qpos
                 z[k] = y[k, rows] + v[k]
                 xs[k] = x

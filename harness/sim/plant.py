@@ -133,6 +133,7 @@ class Plant:
     zeta : (n_dof,) modal damping ratios applied (0 for rigid-body modes).
     damping_n_s_m : (n_dof, n_dof) damping matrix D applied by ``modal_damping``.
     dof_adr, actuator_ids, sensor_adr : MuJoCo indices found by name.
+    sensor_dof : (n_y,) DOF of each (jointvel) sensor: its reading is exactly ``qvel[sensor_dof]``.
     """
 
     model: mujoco.MjModel
@@ -142,6 +143,7 @@ class Plant:
     dof_adr: np.ndarray
     actuator_ids: np.ndarray
     sensor_adr: np.ndarray
+    sensor_dof: np.ndarray
 
     @property
     def timestep_s(self) -> float:
@@ -206,9 +208,13 @@ def load_plant(mjcf: str, truss: Truss, *, zeta: float, timestep_s: float,
         raise RuntimeError("MuJoCo DOF order differs from the truss DOF order")
     act = np.array([model.actuator(a).id for a in truss.actuator_names])
     sens = np.array([model.sensor(s).adr[0] for s in truss.sensor_names])
+    for s in truss.sensor_names:
+        if model.sensor(s).type[0] != mujoco.mjtSensor.mjSENS_JOINTVEL:
+            raise RuntimeError(f"sensor {s!r} is not a jointvel sensor; the truss has velocity sensors only")
+    sensor_dof = np.array([model.jnt_dofadr[model.sensor(s).objid[0]] for s in truss.sensor_names])
     return Plant(model=model, truss=truss, zeta=zetas,
                  damping_n_s_m=modal_damping_matrix(truss.M, phi, omega, zetas),
-                 dof_adr=dof_adr, actuator_ids=act, sensor_adr=sens)
+                 dof_adr=dof_adr, actuator_ids=act, sensor_adr=sens, sensor_dof=sensor_dof)
 
 
 @contextlib.contextmanager
