@@ -149,7 +149,6 @@ stages = ["plant", "impulse", "identify", "control", "closed_loop"]
 
 [base]
 control.n_rho = 21
-closed_loop.duration_s = 20.0
 """
 
 
