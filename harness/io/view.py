@@ -542,7 +542,11 @@ class RunView:
         self._covariance: dict[str, tuple[RunningMeanSquare, FrameDecimator]] = {}
         self._legend_logged = False
         self._force_style_logged = False
-        log_geometry(rec, geometry)
+        # a disabled stream (viewer mode "none") only computes the view metadata: Rerun warns on every
+        # call to one, and sending costs ~8 % of the loop for nothing
+        self._sending = rec.is_enabled()
+        if self._sending:
+            log_geometry(rec, geometry)
 
     def __enter__(self) -> RunView:
         return self
@@ -594,10 +598,12 @@ class RunView:
         self._check_times(topic, t_s)
         if buf is None:
             units = (units,) * width if isinstance(units, str) else tuple(units)
-            log_signal_style(self.rec, topic, names, units)
+            if self._sending:
+                log_signal_style(self.rec, topic, names, units)
             if topic in self._covariance_topics:
-                log_covariance_style(self.rec, covariance_entity(topic), topic.rsplit("/", 1)[-1],
-                                     has_analytic=topic in self.analytic_rms)
+                if self._sending:
+                    log_covariance_style(self.rec, covariance_entity(topic), topic.rsplit("/", 1)[-1],
+                                         has_analytic=topic in self.analytic_rms)
                 self._covariance[topic] = (RunningMeanSquare(), FrameDecimator(self.covariance_rate_hz))
             buf = self._signals[topic] = _SignalBuffer(width=width, timeline=timeline)
         if t_s.size:
@@ -651,13 +657,15 @@ class RunView:
         t_s, values = np.concatenate(buf.t), np.concatenate(buf.v)
         buf.t.clear()
         buf.v.clear()
-        log_signal_block(self.rec, topic, t_s, values, timeline=buf.timeline)
+        if self._sending:
+            log_signal_block(self.rec, topic, t_s, values, timeline=buf.timeline)
         if topic in self._covariance:
             acc, decimator = self._covariance[topic]
             rms = acc.update(values)
             idx = decimator.select(t_s)
-            log_covariance_block(self.rec, covariance_entity(topic), t_s[idx], rms[idx],
-                                 analytic=self.analytic_rms.get(topic), timeline=buf.timeline)
+            if self._sending:
+                log_covariance_block(self.rec, covariance_entity(topic), t_s[idx], rms[idx],
+                                     analytic=self.analytic_rms.get(topic), timeline=buf.timeline)
 
     def _flush_truss(self) -> None:
         if not self._truss:
@@ -672,6 +680,8 @@ class RunView:
             self._strain_limit = _auto_strain_limit(self.geometry, qf)
         if self._force_scale is None:
             self._force_scale = _auto_force_scale(self.geometry, uf)
+        if not self._sending:
+            return
         if not self._legend_logged and self._magnification and self._strain_limit:
             log_strain_legend(self.rec, self.geometry, self.style)
             self._legend_logged = True
