@@ -464,8 +464,9 @@ def run_cell(cell_id: str, cfg: Config, cell_dir: str, log_path: str) -> CellOut
 
         try:
             d = Path(cell_dir)
-            if d.exists() and not lock_is_held(d):
-                shutil.rmtree(d)
+            if d.exists() and not lock_is_held(d) and read_manifest(d) is not None:
+                # anything else there is left alone, and run_experiment refuses the non-empty directory
+                shutil.rmtree(d)  # safe: an unfinished cell of this campaign (holds this harness's manifest)
             run_experiment(cfg, out=d, progress=Reporter(write))
             status, error = COMPLETE, None
         except Exception as exc:  # noqa: BLE001 (a cell's failure is data: recorded, never fatal)

@@ -682,7 +682,7 @@ class McapRecorder:
             self._writer.flush()
         except BaseException:  # nothing useful was written: leave no file behind
             self._file.close()
-            self.partial_path.unlink()
+            self.partial_path.unlink()  # safe: this recorder created it (opened exclusively above)
             raise
 
     # -- context manager
@@ -1380,13 +1380,13 @@ def recover_mcap(partial: str | Path, out: str | Path) -> RecoveryReport:
         _write_records(partial, f, scan.header, records, recovery)
     except BaseException:  # KeyboardInterrupt included: leave no half-written output behind
         f.close()
-        tmp.unlink()
+        tmp.unlink()  # safe: created by the exclusive open above
         raise
     f.close()
     try:
         _read_path(tmp)
     except RecordingError as e:
-        tmp.unlink()
+        tmp.unlink()  # safe: created by the exclusive open above
         raise RecordingError(f"{out}: the recovered file does not read back, removed ({e})") from e
     rename_finished(tmp, out)
     return report

@@ -77,7 +77,7 @@ def save_npz(path: Path, **arrays: object) -> None:
     try:
         np.savez(tmp, **arrays)
     except BaseException:  # KeyboardInterrupt included: never leave the temporary behind
-        tmp.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)  # safe: the temporary this call was writing
         raise
     os.replace(tmp, path)
 
@@ -94,7 +94,7 @@ def write_bytes(path: Path, data: bytes) -> None:
     try:
         tmp.write_bytes(data)
     except BaseException:  # as in save_npz
-        tmp.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)  # safe: the temporary this call was writing
         raise
     os.replace(tmp, path)
 
@@ -313,7 +313,7 @@ def discard_replaced(replaced: Path | None) -> None:
     replaced : the moved-aside directory, or ``None``.
     """
     if replaced is not None and read_manifest(replaced) is not None and not foreign_files(replaced):
-        shutil.rmtree(replaced)
+        shutil.rmtree(replaced)  # safe: a run of this harness that --force moved aside, nothing foreign in it
 
 
 def write_manifest(run: RunDir, *, status: str, seed: int, stages: Sequence[str], done: Sequence[str],

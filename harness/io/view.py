@@ -747,7 +747,7 @@ class Viewer:
                 if publish:
                     rename_finished(self.partial_path, self.rrd_path)
                 else:
-                    self.partial_path.unlink()
+                    self.partial_path.unlink()  # safe: this viewer's .partial.rrd (open_viewer refused an existing one)
         finally:
             if self.server is not None and self.server.poll() is None:
                 self.server.terminate()

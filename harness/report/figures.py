@@ -32,7 +32,7 @@ def _save(fig: plt.Figure, path: Path) -> None:
         fig.savefig(tmp, dpi=DPI, format="png")
         os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)  # safe: the temporary this call wrote (renamed already on success)
         plt.close(fig)
 
 
