@@ -293,29 +293,31 @@ def test_simulate_impulses_with_a_cancelled_token_raises_before_finishing(plant)
     with pytest.raises(Cancelled):
         impulse.simulate_impulses(plant, sample_rate_hz=1000.0, duration_s=30.0, progress=messages.append,
                                   cancel=token)
-    assert messages == [] and time.monotonic() - t0 < 1.0  # not one input simulated (each takes ~15 s)
+    assert messages == [] and time.monotonic() - t0 < 1.0  # not one chunk simulated (the record takes ~20 s)
 
 
 @pytest.mark.mujoco
-def test_simulate_impulses_stops_between_inputs(plant):
+def test_simulate_impulses_stops_between_chunks(plant):
     from harness.sim import impulse
 
     token = CancelToken()
-    messages = []
+    done = []
 
-    def progress(line):
-        messages.append(line)
-        token.cancel()  # after the first input
+    def progress(samples_done):
+        done.append(samples_done)
+        token.cancel()  # after the first chunk
 
     with pytest.raises(Cancelled):
-        impulse.simulate_impulses(plant, sample_rate_hz=1000.0, duration_s=0.2, progress=progress, cancel=token)
-    assert len(messages) == 1 and messages[0].startswith("impulse test 1/3")
+        impulse.simulate_impulses(plant, sample_rate_hz=1000.0, duration_s=0.2, chunk_samples=50, progress=progress,
+                                  cancel=token)
+    assert done == [50]
 
 
 @pytest.mark.mujoco
 def test_real_sigterm_stops_simulate_impulses_within_one_check_interval(plant):
-    """SIGTERM from a timer thread 0.3 s into a 30 s (~45 s wall) impulse test: Cancelled within one
-    CANCEL_CHECK_SAMPLES interval (measured ~0.5 s of wall time; bound 4x that plus the handler latency)."""
+    """SIGTERM from a timer thread 0.3 s into a 30 s (~20 s wall) impulse test: Cancelled within one
+    CANCEL_CHECK_SAMPLES chunk (3 inputs on 2 threads at ~0.5 ms per sample each: ~0.75 s of wall time;
+    bound 4x that plus the handler latency)."""
     from harness.sim import impulse
 
     timer = threading.Timer(0.3, os.kill, args=(os.getpid(), signal.SIGTERM))
@@ -328,5 +330,5 @@ def test_real_sigterm_stops_simulate_impulses_within_one_check_interval(plant):
         finally:
             timer.cancel()
         elapsed = time.monotonic() - t0
-    per_check_s = impulse.CANCEL_CHECK_SAMPLES * 0.5e-3
+    per_check_s = impulse.CANCEL_CHECK_SAMPLES * 0.75e-3
     assert 0.3 <= elapsed < 0.3 + 4 * per_check_s + HANDLER_LATENCY_S

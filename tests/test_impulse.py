@@ -1,11 +1,12 @@
-"""harness.sim.impulse: MuJoCo impulse tests vs the exact ZOH discretization; noise statistics."""
+"""harness.sim.impulse: MuJoCo impulse tests vs the exact ZOH discretization; rollout vs the stepwise
+reference; noise statistics."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from harness.sim.impulse import add_noise, simulate_impulses
+from harness.sim.impulse import add_noise, simulate_impulses, simulate_impulses_stepwise
 from moms.sampling import discretize_zoh, markov_parameters
 
 #: Per-channel rms error of MuJoCo (RK4, h = 1e-4 s, damping evaluated at every stage) vs the
@@ -15,6 +16,15 @@ from moms.sampling import discretize_zoh, markov_parameters
 #: top modes' share of the velocity response that gives ~9e-4 (measured). The issue's target is 0.1 %.
 ZOH_RTOL = 1e-3
 SAMPLE_RATE_HZ = 1000.0
+#: The rollout path against the stepwise reference: the issue asks for 1e-12 relative (max abs
+#: difference over the max abs response); the two compute the same mj_step sequence from the same
+#: states, so they are checked bitwise as well (see the harness.sim.impulse docstring).
+STEPWISE_RTOL = 1e-12
+#: A short record for the path comparisons (0.3 s: 301 samples, ~0.4 s of stepwise wall time for 3
+#: inputs), cut into chunks of 7 samples so that 43 chunk restarts, including a last chunk of one
+#: sample period plus the reading step, are crossed.
+SHORT_S = 0.3
+SHORT_CHUNK = 7
 
 
 @pytest.fixture(scope="module")
@@ -39,10 +49,54 @@ def test_impulse_response_reciprocity(clean):
     assert asym < ZOH_RTOL * np.abs(coll).max()
 
 
+@pytest.fixture(scope="module")
+def stepwise(plant):
+    return simulate_impulses_stepwise(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=SHORT_S)
+
+
 @pytest.mark.mujoco
-def test_bad_sample_rate_is_rejected(plant):
+def test_rollout_equals_the_stepwise_reference(plant, stepwise):
+    assert stepwise.shape == (301, 6, 3) and np.abs(stepwise).max(axis=0).min() > 0  # a response on every channel
+    done = []
+    got = simulate_impulses(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=SHORT_S, threads=2,
+                            chunk_samples=SHORT_CHUNK, progress=done.append)
+    assert done == [*range(SHORT_CHUNK, 301, SHORT_CHUNK), 301]
+    rel = np.abs(got - stepwise).max() / np.abs(stepwise).max()
+    assert rel <= STEPWISE_RTOL, f"rollout vs stepwise: {rel:.2e} relative"
+    np.testing.assert_array_equal(got, stepwise)
+
+
+@pytest.mark.mujoco
+def test_rollout_does_not_depend_on_the_thread_count_or_chunks(plant, stepwise):
+    # 1 thread: the rollouts run one after another on the calling thread; 2: two pool threads share three
+    # rollouts; 3: one thread each (more threads than this machine's 2 cores). Whole record in one chunk.
+    for threads in (1, 2, 3):
+        got = simulate_impulses(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=SHORT_S, threads=threads,
+                                chunk_samples=10_000)
+        np.testing.assert_array_equal(got, stepwise, err_msg=f"threads = {threads}")
+
+
+@pytest.mark.mujoco
+def test_rollout_at_another_sample_rate_equals_the_stepwise_reference(plant):
+    # 250 Hz: 40 physics steps per sample; chunks of 4 samples
+    ref = simulate_impulses_stepwise(plant, sample_rate_hz=250.0, duration_s=0.1)
+    got = simulate_impulses(plant, sample_rate_hz=250.0, duration_s=0.1, threads=2, chunk_samples=4)
+    assert ref.shape == (26, 6, 3)
+    np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.mujoco
+@pytest.mark.parametrize("simulate", [simulate_impulses, simulate_impulses_stepwise])
+def test_bad_sample_rate_is_rejected(plant, simulate):
     with pytest.raises(ValueError, match="integer"):
-        simulate_impulses(plant, sample_rate_hz=1500.0, duration_s=0.1)
+        simulate(plant, sample_rate_hz=1500.0, duration_s=0.1)
+
+
+@pytest.mark.mujoco
+@pytest.mark.parametrize("knobs", [{"threads": 0}, {"chunk_samples": 0}])
+def test_bad_threads_or_chunk_is_rejected(plant, knobs):
+    with pytest.raises(ValueError, match=">= 1"):
+        simulate_impulses(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=0.01, **knobs)
 
 
 def _fake_clean(rng):

@@ -3,10 +3,38 @@
 Convention (the same as ``moms.sampling``): on input j a *unit-sample pulse*,
 u_j = 1 N held over the first sample period [0, dt) and 0 after (ZOH), all
 other inputs 0, the structure at rest at t = 0. Every sensor is read at
-t_k = k dt, k = 0 .. n_t - 1, after ``mj_forward`` so that ``sensordata``
-belongs to the current state (after ``mj_step`` it lags one physics step).
-Then Y[k, :, j] is exactly the k-th Markov parameter of the ZOH discretization:
-Y_0 = D = 0 (velocity outputs), Y_k = C A_d^(k-1) B_d.
+t_k = k dt, k = 0 .. n_t - 1, from the state after k n_sub physics steps
+(n_sub = dt / h). Then Y[k, :, j] is exactly the k-th Markov parameter of the
+ZOH discretization: Y_0 = D = 0 (velocity outputs), Y_k = C A_d^(k-1) B_d.
+
+Two implementations of that one convention, giving the same bits:
+
+* ``simulate_impulses`` (the harness's): all inputs in ``mujoco.rollout`` calls,
+  one rollout per input, on a pool of C threads (one ``MjData`` per thread), the
+  whole physics loop in C without the GIL. ``mj_step`` evaluates the sensors
+  (inside its ``mj_forward``) for the state it starts from, before integrating,
+  so the ``sensordata`` that rollout stores after global step s belongs to the
+  state after s steps: sample k is rollout step k n_sub. The record is rolled out
+  for (n_t - 1) n_sub + 1 steps; the last one only produces sample n_t - 1.
+* ``simulate_impulses_stepwise`` (the reference): one input after another, a
+  Python loop of ``mj_forward`` (read ``sensordata``), set ``ctrl``,
+  ``mj_step(nstep=n_sub)`` per sample.
+
+Why the bits agree: both compute every step as one ``mj_step`` from the same
+state and control (the stepwise path's extra ``mj_forward`` per sample writes
+only derived quantities, which ``mj_step`` recomputes from the state; the truss
+has no constraints, so the solver warm start that rollout zeroes at each call
+is never read), and the damping callback is the same C function, which keeps no
+per-call state (``harness/sim/_damping.c``), so threads cannot change a result.
+``tests/test_impulse.py`` checks the equality bitwise, over chunk boundaries
+and for 1, 2 and 3 threads.
+
+Cancellation and progress. Rollout runs in C and cannot look at a
+``CancelToken``, so the record is rolled out in chunks of ``chunk_samples``
+samples (all inputs at once); between chunks the token is checked and progress
+reported. A chunk restarts from the full physics state (``mjSTATE_FULLPHYSICS``:
+time, qpos, qvel, act) that the previous chunk ended with, which continues the
+trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -15,44 +43,125 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 from harness.cancel import CancelToken
 from harness.config import integer_ratio
+from harness.parallel import default_workers
 from harness.sim.plant import Plant, modal_damping
 
 #: Pulse amplitude, N (unit-sample pulse: impulse of 1 N x dt).
 PULSE_N = 1.0
-#: Samples between cancellation checks: 1 s of a 1 kHz test, ~0.5 s of wall time
-#: (measured 0.48 ms per sample of 10 physics steps), so a cancelled test stops
-#: within a second; the check itself costs ~0.1 us.
+#: Samples per chunk, i.e. between cancellation checks and progress reports: 1 s of a
+#: 1 kHz test. A chunk of the three default tests (3 x 10^4 RK4 steps of the damped truss)
+#: took ~0.7 s of wall time on 2 threads here (~0.5 s per 1000 samples of one input
+#: serially), so a cancelled run stops within about a second; a chunk boundary costs one
+#: rollout call (thread hand-off, the state and control arrays), ~1 ms.
 CANCEL_CHECK_SAMPLES = 1000
+#: The state a chunk hands to the next (everything ``mj_step`` reads that is not a user input).
+FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
-def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
-                      progress: Callable[[str], None] | None = None,
+def default_threads(n_inputs: int) -> int:
+    """Rollout threads by default: one per input, at most one per core this process may use.
+
+    Parameters
+    ----------
+    n_inputs : number of impulse tests (one rollout each).
+    """
+    return max(1, min(n_inputs, default_workers()))
+
+
+def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float, threads: int | None = None,
+                      chunk_samples: int = CANCEL_CHECK_SAMPLES,
+                      progress: Callable[[int], None] | None = None,
                       cancel: CancelToken | None = None) -> np.ndarray:
-    """Noise-free impulse responses of every actuator to every sensor.
+    """Noise-free impulse responses of every actuator to every sensor, all inputs at once in C.
+
+    One ``mujoco.rollout`` rollout per input (the unit-sample pulse of the module
+    docstring), on ``threads`` C threads with the native modal damping installed;
+    the same bits as ``simulate_impulses_stepwise``.
 
     Parameters
     ----------
     plant : the MuJoCo truss.
-    sample_rate_hz : sensor sample rate; the physics step must divide its period.
-    duration_s : record length; n_t = round(duration_s * sample_rate_hz) + 1 samples.
+    sample_rate_hz : sensor sample rate, Hz; the physics step must divide its period.
+    duration_s : record length, s; n_t = round(duration_s * sample_rate_hz) + 1 samples.
+    threads : rollout threads, >= 1 (default ``default_threads``); the result does not depend on it.
+    chunk_samples : samples per rollout call, >= 1 (cancellation and progress granularity).
+    progress : called after each chunk with the number of samples done (of n_t, every input).
+    cancel : checked before each chunk.
+
+    Returns
+    -------
+    (n_t, n_y, n_u) array of Markov parameters, m/s per N of the pulse.
+
+    Raises
+    ------
+    harness.cancel.Cancelled : ``cancel`` was requested (no partial result is returned).
+    ValueError : the sample period is not a whole number of physics steps, or
+        ``threads`` / ``chunk_samples`` < 1.
+    """
+    m = plant.model
+    n_sub, n_t = _sampling(plant, sample_rate_hz, duration_s)
+    n_u = len(plant.actuator_ids)
+    threads = default_threads(n_u) if threads is None else threads
+    if threads < 1 or chunk_samples < 1:
+        raise ValueError(f"threads = {threads}, chunk_samples = {chunk_samples}: both must be >= 1")
+    n_steps = (n_t - 1) * n_sub + 1  # step k n_sub reads sample k; the last step only reads
+    d0 = mujoco.MjData(m)
+    state = np.empty((n_u, mujoco.mj_stateSize(m, FULL_STATE)))
+    mujoco.mj_getState(m, d0, state[0], FULL_STATE)  # the model at rest at t = 0 (as mj_resetData)
+    state[1:] = state[0]
+    data = [d0] + [mujoco.MjData(m) for _ in range(threads - 1)]
+    Y = np.empty((n_t, len(plant.sensor_adr), n_u))
+    # nthread = 0: the rollout runs on the calling thread (one MjData)
+    with modal_damping(plant), mj_rollout.Rollout(nthread=threads if threads > 1 else 0) as pool:
+        for k0 in range(0, n_t, chunk_samples):
+            if cancel is not None:
+                cancel.check()
+            k1 = min(k0 + chunk_samples, n_t)
+            s0, s1 = k0 * n_sub, min(k1 * n_sub, n_steps)
+            ctrl = np.zeros((n_u, s1 - s0, m.nu))
+            pulse_steps = max(0, min(n_sub, s1) - s0)  # global steps 0 .. n_sub - 1 carry the pulse
+            ctrl[np.arange(n_u), :pulse_steps, plant.actuator_ids] = PULSE_N
+            states, sensordata = pool.rollout(m, data, state, ctrl)
+            Y[k0:k1] = sensordata[:, ::n_sub, plant.sensor_adr].transpose(1, 2, 0)
+            state = np.ascontiguousarray(states[:, -1, :])
+            if progress:
+                progress(k1)
+    return Y
+
+
+def simulate_impulses_stepwise(plant: Plant, *, sample_rate_hz: float, duration_s: float,
+                               progress: Callable[[str], None] | None = None,
+                               cancel: CancelToken | None = None) -> np.ndarray:
+    """The reference of ``simulate_impulses``: one input after another, a Python loop per sample.
+
+    Per sample k: ``mj_forward`` (so that ``sensordata`` belongs to the current
+    state; after ``mj_step`` it lags one physics step), read the sensors, set the
+    pulse (1 N for k = 0, else 0), ``mj_step(nstep=n_sub)``. Not used by the
+    harness's stages; ``tests/test_impulse.py`` and ``benchmarks/bench_impulse.py``
+    compare ``simulate_impulses`` with it.
+
+    Parameters
+    ----------
+    plant : the MuJoCo truss.
+    sample_rate_hz : sensor sample rate, Hz; the physics step must divide its period.
+    duration_s : record length, s; n_t = round(duration_s * sample_rate_hz) + 1 samples.
     progress : called with a one-line message per input.
     cancel : checked before each input and every ``CANCEL_CHECK_SAMPLES`` samples.
 
     Returns
     -------
-    (n_t, n_y, n_u) array of Markov parameters, m/s.
+    (n_t, n_y, n_u) array of Markov parameters, m/s per N of the pulse.
 
     Raises
     ------
     harness.cancel.Cancelled : ``cancel`` was requested (no partial result is returned).
     """
     m = plant.model
-    dt = 1.0 / sample_rate_hz
-    n_sub = integer_ratio("impulse.sample_rate_hz", dt, plant.timestep_s)
-    n_t = int(round(duration_s * sample_rate_hz)) + 1
+    n_sub, n_t = _sampling(plant, sample_rate_hz, duration_s)
     n_u = len(plant.actuator_ids)
     Y = np.empty((n_t, len(plant.sensor_adr), n_u))
     d = mujoco.MjData(m)
@@ -70,6 +179,12 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
                 progress(f"impulse test {j + 1}/{n_u}: input {plant.truss.actuator_names[j]}, "
                          f"{n_t} samples, {(n_t - 1) * n_sub} physics steps")
     return Y
+
+
+def _sampling(plant: Plant, sample_rate_hz: float, duration_s: float) -> tuple[int, int]:
+    """(n_sub, n_t): physics steps per sample period and samples in the record."""
+    n_sub = integer_ratio("impulse.sample_rate_hz", 1.0 / sample_rate_hz, plant.timestep_s)
+    return n_sub, int(round(duration_s * sample_rate_hz)) + 1
 
 
 def add_noise(Y_clean: np.ndarray, *, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
