@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.sim import truss as truss_mod
+from moms import rigid as rigid_mod
 from moms.lqg import FEEDBACK_NAMES, LqgWeights, feedback_sets
 from moms.reduction import ROM_METHODS
 
@@ -343,6 +344,33 @@ def integer_ratio(key: str, numerator_s: float, denominator_s: float) -> int:
     return n
 
 
+def _check_free_free(cfg: Config, t: truss_mod.Truss) -> None:
+    """A free-free truss (no fixed nodes): the inputs must reach every rigid-body motion; no closed loop.
+
+    The rigid-body motions come from the geometry (x and z translation, in-plane rotation of
+    the node set, ``moms.rigid.planar_rigid_shapes``): physics of the configured structure.
+    ERA sees a rigid-body mode only if some input excites it (rank of the rigid modes' input
+    matrix, ``moms.rigid.unreached_rigid_motion``): checked when the stages identify (the
+    plant and impulse stages simulate any free-free truss). The closed loop is refused: with
+    velocity-only feedback (Eqs. 30-35) no force restrains the rigid-body displacements, so
+    in MuJoCo the truss's position and attitude random-walk under the disturbance, and a
+    finite rotation turns the bars against the world-frame slide joints and actuator forces,
+    which the linear truth and the compensator do not model.
+    """
+    shapes = rigid_mod.planar_rigid_shapes(t.node_xy, t.dof_node, t.dof_dir)
+    centre = np.unique(t.node_xy[t.dof_node], axis=0).mean(axis=0)
+    missing = rigid_mod.unreached_rigid_motion(shapes[t.actuator_dof], centre)
+    if missing is not None and "identify" in cfg.stages:
+        raise ConfigError(f"truss.actuators = {list(cfg.truss.actuators)}: with truss.fixed_nodes = [] (free-free) "
+                          f"no input reaches the rigid-body {missing}, so it cannot be identified; add an actuator "
+                          f"that moves it (e.g. a horizontal one, '<node>_x')")
+    if "closed_loop" in cfg.stages and cfg.closed_loop.cases:
+        raise ConfigError(f"closed_loop.cases = {list(cfg.closed_loop.cases)}: a free-free truss (truss.fixed_nodes = "
+                          "[]) cannot run in the closed loop: velocity feedback does not restrain its rigid-body "
+                          "displacements, so it drifts and turns (leaving the linear model); end the stages with "
+                          "\"control\" or set closed_loop.cases = []")
+
+
 def validate(cfg: Config) -> None:
     """Check every value that can be checked before work starts; raise ConfigError."""
     if not 0 <= cfg.seed <= MAX_SEED:
@@ -361,11 +389,8 @@ def validate(cfg: Config) -> None:
         t = truss_mod.build_truss(spec)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    if not cfg.truss.fixed_nodes and "identify" in cfg.stages:
-        raise ConfigError("truss.fixed_nodes = [] (free-free) runs the stages plant and impulse only: its rigid-body "
-                          "modes are real poles that ERA/CBSI reject, and Eq. 29 needs a nonsingular A; set "
-                          "stages = [\"plant\", \"impulse\"] (the rigid-body MOMS form, Eq. 15, is in "
-                          "moms.mass_stiffness for exact modes)")
+    if not cfg.truss.fixed_nodes:
+        _check_free_free(cfg, t)
     ph = cfg.physics
     if not 0 < ph.zeta < 1:
         raise ConfigError(f"physics.zeta = {ph.zeta}: must be in (0, 1); undamped modes never decay, so ERA cannot "
