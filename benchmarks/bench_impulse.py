@@ -1,0 +1,186 @@
+"""Benchmark: the impulse tests in ``mujoco.rollout`` against the stepwise loop and a bare ``mj_step`` loop.
+
+Model: the 36-DOF truss as the harness runs it (``harness.stages.plant`` with the
+default config: RK4, h = 1e-4 s, 0.1 % modal damping); the default impulse
+config (3 inputs, 1 kHz, ``--seconds`` of record, default 10 s: 3 x 100 001 RK4
+steps). All cases run in this process, interleaved repeat by repeat (so drifts
+of this shared VM's load hit all alike); the median (and the best) of
+``--repeat`` runs is reported, and per repeat each case's time over the bare
+run of the same repeat ("paired"):
+
+* ``bare``: ``mujoco.mj_step(m, d, nstep=n_sub)`` once per sample, one input after
+  another, on one thread, no damping callback: MuJoCo alone, undamped, the same
+  steps as the tests (the reference of ``ratio_vs_bare``).
+* ``bare + damping``: the same inside ``harness.sim.plant.modal_damping``.
+* ``stepwise``: ``harness.sim.impulse.simulate_impulses_stepwise`` (the former
+  harness path: a Python loop of mj_forward, read, set ctrl, ``mj_step(nstep=n_sub)``).
+* ``rollout, 1 thread``: ``simulate_impulses(threads=1)``: the C loop alone.
+* ``rollout``: ``simulate_impulses`` with its default threads (one per input, at
+  most one per core): what the stage runs.
+* ``stage, stepwise`` / ``stage``: the whole impulse stage (``harness.stages.impulse.impulse``:
+  tests, exact ZOH Markov parameters of the truth, noise), with the stepwise
+  simulation patched in (the stage before) and as it is (after).
+
+Each run's result is compared with the stepwise one (bitwise, and the max relative
+difference is reported). Ratios are speed ratios: time of the reference over the
+case's time (> 1: the case is faster). ``ratio_vs_bare`` = bare / rollout,
+``ratio_vs_stepwise`` = stepwise / rollout, ``stage_ratio`` = stage before / stage after.
+Timings on a shared machine: the load average before and after is reported.
+
+Usage::
+
+    python benchmarks/bench_impulse.py                        # 10 s records, 5 repeats
+    python benchmarks/bench_impulse.py --seconds 2 --repeat 3 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from unittest import mock
+
+import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is imported)
+
+DEFAULT_REPEAT = 5
+SEED = 20_261_216
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=None,
+                   help="record length, s (default: the config's impulse.duration_s)")
+    p.add_argument("--repeat", type=int, default=DEFAULT_REPEAT, help="repeats per case (default %(default)s)")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    import dataclasses
+
+    import mujoco
+    import numpy as np
+
+    from harness.config import Config
+    from harness.sim import impulse as sim
+    from harness.sim.plant import modal_damping
+    from harness.stages import impulse as stage
+    from harness.stages.plant import plant as plant_stage
+
+    cfg = Config()
+    icfg = cfg.impulse if args.seconds is None else dataclasses.replace(cfg.impulse, duration_s=args.seconds)
+    p = plant_stage(cfg)
+    plant, m = p.plant, p.plant.model
+    rate, seconds = icfg.sample_rate_hz, icfg.duration_s
+    n_sub = round(1.0 / rate / plant.timestep_s)
+    n_t = int(round(seconds * rate)) + 1
+    n_u = len(plant.actuator_ids)
+    n_steps = n_u * (n_t - 1) * n_sub  # the tests' integrating steps (rollout takes one more per input)
+    threads = sim.default_threads(n_u)
+    reference = sim.simulate_impulses_stepwise(plant, sample_rate_hz=rate, duration_s=seconds)
+    diffs = {}
+
+    def check(name, Y):
+        same = bool(np.array_equal(Y, reference))
+        rel = float(np.abs(Y - reference).max() / np.abs(reference).max())
+        prev = diffs.get(name, (True, 0.0))
+        diffs[name] = (prev[0] and same, max(prev[1], rel))
+
+    def bare():
+        d = mujoco.MjData(m)
+        t0 = time.perf_counter()
+        for act in plant.actuator_ids:
+            mujoco.mj_resetData(m, d)
+            d.ctrl[act] = sim.PULSE_N
+            for k in range(n_t - 1):
+                mujoco.mj_step(m, d, nstep=n_sub)
+                d.ctrl[act] = 0.0
+        return time.perf_counter() - t0
+
+    def bare_damped():
+        with modal_damping(plant):
+            return bare()
+
+    def timed(name, f):
+        def run():
+            t0 = time.perf_counter()
+            Y = f()
+            dt = time.perf_counter() - t0
+            check(name, Y)
+            return dt
+        return run
+
+    def stepwise_as_stage_calls(plant_, *, sample_rate_hz, duration_s, threads, progress, cancel):
+        return sim.simulate_impulses_stepwise(plant_, sample_rate_hz=sample_rate_hz, duration_s=duration_s)
+
+    def stage_run():
+        return stage.impulse(p, icfg, rng=np.random.default_rng(SEED), seed=SEED).Y_clean
+
+    def stage_stepwise():
+        with mock.patch.object(stage, "simulate_impulses", stepwise_as_stage_calls):
+            return stage_run()
+
+    cases = {
+        "bare": bare,
+        "bare + damping": bare_damped,
+        "stepwise": timed("stepwise", lambda: sim.simulate_impulses_stepwise(plant, sample_rate_hz=rate,
+                                                                             duration_s=seconds)),
+        "rollout, 1 thread": timed("rollout, 1 thread", lambda: sim.simulate_impulses(
+            plant, sample_rate_hz=rate, duration_s=seconds, threads=1)),
+        "rollout": timed("rollout", lambda: sim.simulate_impulses(plant, sample_rate_hz=rate, duration_s=seconds)),
+        "stage, stepwise": timed("stage, stepwise", stage_stepwise),
+        "stage": timed("stage", stage_run),
+    }
+    load_before = os.getloadavg()
+    times = {name: [] for name in cases}
+    for _ in range(args.repeat):
+        for name, f in cases.items():
+            times[name].append(f())
+    load_after = os.getloadavg()
+    med = {name: float(np.median(t)) for name, t in times.items()}
+    best = {name: float(np.min(t)) for name, t in times.items()}
+    steps_s = {name: n_steps / t for name, t in med.items()}
+    vs_bare = {name: med["bare"] / t for name, t in med.items()}
+    vs_bare_best = {name: best["bare"] / t for name, t in best.items()}
+    vs_bare_paired = {name: float(np.median(np.array(times["bare"]) / np.array(t))) for name, t in times.items()}
+    vs_stepwise = {name: med["stepwise"] / t for name, t in med.items()}
+    stage_ratio = med["stage, stepwise"] / med["stage"]
+    stage_ratio_paired = float(np.median(np.array(times["stage, stepwise"]) / np.array(times["stage"])))
+
+    print(f"Impulse benchmark: {n_u} inputs x {n_t} samples at {rate:g} Hz ({seconds:g} s), {n_steps} "
+          f"{cfg.physics.integrator} steps of {plant.timestep_s:g} s in all; rollout on {threads} threads; "
+          f"median (best) of {args.repeat}; MuJoCo {mujoco.__version__}, numpy {np.__version__}, "
+          f"{os.cpu_count()} CPUs, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+    print(f"  {'case':18s} {'median s':>9s} {'best s':>8s} {'steps/s':>9s} {'x bare':>7s} {'x bare (paired)':>15s} "
+          f"{'x stepwise':>10s}  same bits as stepwise")
+    for name in cases:
+        same = diffs.get(name)
+        same_txt = "-" if same is None else ("yes" if same[0] else f"NO (max rel diff {same[1]:.1e})")
+        print(f"  {name:18s} {med[name]:9.3f} {best[name]:8.3f} {steps_s[name]:9.0f} {vs_bare[name]:7.2f} "
+              f"{vs_bare_paired[name]:15.2f} {vs_stepwise[name]:10.2f}  {same_txt}")
+    print(f"  rollout: {vs_bare['rollout']:.2f} x the bare loop's speed, {vs_stepwise['rollout']:.2f} x the stepwise "
+          f"path's; impulse stage {med['stage, stepwise']:.2f} s -> {med['stage']:.2f} s ({stage_ratio:.2f} x, "
+          f"paired {stage_ratio_paired:.2f} x)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(dict(seconds=seconds, sample_rate_hz=rate, n_inputs=n_u, n_samples=n_t, n_steps=n_steps,
+                           threads=threads, repeat=args.repeat, cpus=os.cpu_count(),
+                           load_average_before=load_before, load_average_after=load_after,
+                           times_s=times, median_s=med, best_s=best, steps_per_s=steps_s,
+                           speed_vs_bare=vs_bare, speed_vs_bare_best=vs_bare_best, speed_vs_bare_paired=vs_bare_paired,
+                           speed_vs_stepwise=vs_stepwise,
+                           ratio_vs_bare=vs_bare["rollout"], ratio_vs_bare_paired=vs_bare_paired["rollout"],
+                           ratio_vs_stepwise=vs_stepwise["rollout"],
+                           ratio_1thread_vs_stepwise=vs_stepwise["rollout, 1 thread"],
+                           stage_before_s=med["stage, stepwise"], stage_after_s=med["stage"],
+                           stage_ratio=stage_ratio, stage_ratio_paired=stage_ratio_paired,
+                           same_bits_as_stepwise={k: v[0] for k, v in diffs.items()},
+                           max_rel_diff_vs_stepwise={k: v[1] for k, v in diffs.items()}), fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
