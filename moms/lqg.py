@@ -51,6 +51,25 @@ but 10-20x longer with OpenBLAS's default threading on these small matrices
 (128 s measured); callers running sweeps should set ``OPENBLAS_NUM_THREADS=1``
 before numpy is imported (and parallelize over processes if at all).
 
+Rigid-body modes (free-free structures)
+---------------------------------------
+With force inputs and velocity outputs a rigid-body displacement is unobservable and
+its eigenvalue is 0: it is neither detectable (Q_x = C^T Q C does not weigh it, so the
+regulator CARE has an imaginary-axis Hamiltonian eigenvalue and no stabilizing
+solution) nor does it have a stationary covariance (it random-walks under w, so
+Eq. 38 has no solution). It also influences no output, no measurement, no feedback and
+no force. Every design and score here therefore works on the *velocity-minimal*
+realization (``remove_rigid_displacements``): the unobservable part of the
+zero-eigenvalue subspace is removed (exactly; the transfer functions are unchanged),
+which for a rigid-body mode leaves its one velocity state eta_r' with A = 0, observable
+and controllable. The same reduction is applied to every ROM and to the full-order
+truth, so the designs (Eqs. 32-35) and the scores (Eqs. 36-40) are those of the
+input-output behaviour; models without eigenvalues near 0 are passed through unchanged
+(bit for bit). The rigid-body velocities then are regulated like the elastic modes (the
+LQR damps them); the rigid-body *positions* are not controlled by velocity feedback and
+drift in a time-domain simulation, which is why the harness refuses free-free closed
+loops (``harness.config``). The sampled-data functions below do not apply this reduction.
+
 Sampled-data controller (for the time-domain loop at period T_c)
 -----------------------------------------------------------------
 Timing convention ("current" estimator, no computational delay): at tick
@@ -103,6 +122,7 @@ import control as ct
 import numpy as np
 import scipy.linalg
 
+from moms.rigid import RIGID_MAX_HZ
 from moms.sampling import discretize_zoh
 from moms.types import StateSpace
 
@@ -117,6 +137,11 @@ DESIGN_FAILED = "design_failed"
 #: Exceptions a Riccati solver raises when no stabilizing solution is found:
 #: slycot's ``SlycotArithmeticError`` is an ``ArithmeticError``; scipy raises
 #: ``LinAlgError``/``ValueError``.
+#: A direction of the zero-eigenvalue subspace is unobservable if its singular value in the
+#: observability matrix of that subspace is below this fraction of the largest (rigid-body
+#: displacements of the truss: ~1e-16 relative, velocities ~1).
+UNOBSERVABLE_RTOL = 1e-8
+
 _RICCATI_ERRORS = (ValueError, np.linalg.LinAlgError, ArithmeticError)
 
 
@@ -453,6 +478,51 @@ def to_modal_coordinates(ss: StateSpace) -> StateSpace:
     return StateSpace(a=t_inv @ ss.a @ t, b=t_inv @ ss.b, c=ss.c @ t, d=ss.d, dt_s=ss.dt_s)
 
 
+def remove_rigid_displacements(ss: StateSpace, *, max_hz: float = RIGID_MAX_HZ) -> StateSpace:
+    """Velocity-minimal realization: the unobservable part of the near-zero-eigenvalue subspace removed.
+
+    The eigenvalues with |lambda| < 2 pi ``max_hz`` (rigid-body modes) are moved first by
+    an ordered real Schur form, A Z1 = Z1 T11; the unobservable subspace of (T11, C Z1),
+    the null space N of [C Z1; C Z1 T11; ...; C Z1 T11^(k-1)] (singular values below
+    ``UNOBSERVABLE_RTOL`` of the largest), mapped back by Z1, is A-invariant and in
+    ker C. With W an orthonormal basis of its complement, (W^T A W, W^T B, C W, D) has
+    the same transfer function (the removed coordinates feed nothing). For a force-input,
+    velocity-output structure this removes exactly the rigid-body displacements
+    (module docstring).
+
+    Parameters
+    ----------
+    ss : StateSpace
+        Continuous model.
+    max_hz : float
+        Bound of the rigid-body band, Hz (default ``moms.rigid.RIGID_MAX_HZ``).
+
+    Returns
+    -------
+    StateSpace
+        ``ss`` itself when no eigenvalue is in the band or nothing is unobservable there;
+        else the reduced model (n - d states, same inputs and outputs).
+    """
+    bound = 2 * np.pi * max_hz
+    if not np.any(np.abs(np.linalg.eigvals(ss.a)) < bound):
+        return ss
+    t, z, k = scipy.linalg.schur(ss.a, output="real", sort=lambda re, im: bool(np.hypot(re, im) < bound))
+    t11, c1 = t[:k, :k], ss.c @ z[:, :k]
+    blocks = [c1]
+    for _ in range(k - 1):
+        blocks.append(blocks[-1] @ t11)
+    _, sv, vt = np.linalg.svd(np.vstack(blocks))
+    sv_full = np.zeros(k)
+    sv_full[:sv.size] = sv
+    null = vt[sv_full <= UNOBSERVABLE_RTOL * sv_full.max()].T if sv_full.max() > 0 else np.eye(k)
+    d = null.shape[1]
+    if d == 0:
+        return ss
+    q, _ = np.linalg.qr(z[:, :k] @ null, mode="complete")
+    w = q[:, d:]
+    return StateSpace(a=w.T @ ss.a @ w, b=w.T @ ss.b, c=ss.c @ w, d=ss.d, dt_s=ss.dt_s)
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -529,6 +599,8 @@ def design_lqg(rom: StateSpace, *, feedback: FeedbackSet, rho: float, weights: L
     LqgDesign
         A Riccati equation without a stabilizing solution (e.g. at extreme rho, or
         an unstabilizable ROM) gives ``ok = False`` and NaN gains, not an exception.
+        Designed on ``remove_rigid_displacements(rom)`` (``rom`` itself without
+        rigid-body modes), which is the design's ``rom``.
 
     Raises
     ------
@@ -539,6 +611,7 @@ def design_lqg(rom: StateSpace, *, feedback: FeedbackSet, rho: float, weights: L
         If ``feedback`` is not a ``FeedbackSet`` or ``weights`` not an ``LqgWeights``.
     """
     _check_continuous(rom, "rom")
+    rom = remove_rigid_displacements(rom)
     t, t_inv = _modal_transform(rom.a)
     return _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, weights=weights)
 
@@ -641,7 +714,15 @@ def evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCova
     -------
     ClosedLoopCovariance
         Unstable loops and failed designs are recorded (sigma = inf), never raised.
+        The truth enters as ``remove_rigid_displacements(truth)`` (itself without
+        rigid-body modes): rigid-body positions have no stationary covariance and are
+        seen by no output.
     """
+    _check_continuous(truth, "truth")
+    return _evaluate_closed_loop(remove_rigid_displacements(truth), design)
+
+
+def _evaluate_closed_loop(truth: StateSpace, design: LqgDesign) -> ClosedLoopCovariance:
     n_x = truth.n_states + design.rom.n_states
     n_y, n_u = truth.n_outputs, truth.n_inputs
     if not design.ok:
@@ -685,7 +766,8 @@ def sweep_rho(rom: StateSpace, truth: StateSpace, *, method: str, feedback: Feed
         Continuous ROM (see ``design_lqg``); n_c = rom.n_states.
     truth : StateSpace
         Continuous full-order model with the ROM's inputs and outputs; transformed
-        once to modal coordinates (``to_modal_coordinates``).
+        once to modal coordinates (``to_modal_coordinates``). ROM and truth enter
+        as their velocity-minimal realizations (``remove_rigid_displacements``).
     method : str
         Label of the ROM method, copied into every row.
     feedback : FeedbackSet
@@ -707,13 +789,15 @@ def sweep_rho(rom: StateSpace, truth: StateSpace, *, method: str, feedback: Feed
     rhos = np.asarray(rhos, dtype=float)
     if rhos.ndim != 1 or rhos.size == 0:
         raise ValueError(f"rhos has shape {rhos.shape}: must be a non-empty 1-D sequence")
-    truth_m = to_modal_coordinates(truth)
+    n_c = rom.n_states
+    rom = remove_rigid_displacements(rom)
+    truth_m = to_modal_coordinates(remove_rigid_displacements(truth))
     t, t_inv = _modal_transform(rom.a)
     rows = []
     for rho in rhos:
         design = _design_lqg(rom, t, t_inv, feedback=feedback, rho=rho, weights=weights)
-        cov = evaluate_closed_loop(truth_m, design)
-        rows.append(SweepRow(method=method, n_c=rom.n_states, feedback=design.feedback, rho=float(rho),
+        cov = _evaluate_closed_loop(truth_m, design)
+        rows.append(SweepRow(method=method, n_c=n_c, feedback=design.feedback, rho=float(rho),
                              sigma_y=cov.sigma_y, sigma_u=cov.sigma_u, stable=cov.stable,
                              max_real_pole=cov.max_real_pole, status=cov.status,
                              riccati_residual=max(design.regulator_residual, design.estimator_residual),

@@ -10,6 +10,15 @@ ROM builders (all continuous, velocity outputs of every sensor, D = 0):
   normal-mode model (python-control ``balred``, SLICOT AB09AD).
 
 ``build_rom`` dispatches on the configuration's method names (``ROM_METHODS``).
+
+Rigid-body modes (free-free structures; omega < ``moms.mass_stiffness.RIGID_OMEGA_RAD_S``)
+are kept by every ROM: the modal truncations keep them before ranking the elastic modes
+(their measures are NaN, "not ranked"), MOMS keeps them in q_m (Eq. 15: q_m restrains every
+rigid-body motion), and balanced truncation, which cannot balance poles at s = 0 (the
+Gramians do not exist), keeps the rigid part (2 n_r states) and balances the elastic part
+to N_C - 2 n_r states. Static completeness (Eq. 29) is then that of the *elastic* receptance
+(``static_receptance``): the rigid-body part of H_d(s) is a double pole at 0 with no value
+at s = 0.
 Static completeness (Eq. 29) and the rows of Tables 1-2 are built from these; the
 table *text* (Markdown, CSV) is in ``harness.report.tables``.
 
@@ -28,9 +37,11 @@ from typing import ClassVar, Sequence
 
 import control
 import numpy as np
+import scipy.linalg
 
-from moms.mass_stiffness import MomsModel, build_moms
+from moms.mass_stiffness import RIGID_OMEGA_RAD_S, MomsModel, build_moms
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
+from moms.rigid import RIGID_MAX_HZ
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 #: Method labels, as in the seed's Table 2.
@@ -182,14 +193,60 @@ def moms_rom(moms: MomsModel, n_c: int, *, n_z: int = 0) -> ReducedModel:
                         measure=ranking.normalized[res], ranking=ranking)
 
 
+def rigid_mask(modes: NormalModes) -> np.ndarray:
+    """(N,) bool, True for the rigid-body modes (omega < ``RIGID_OMEGA_RAD_S``, as Eq. 15).
+
+    Parameters
+    ----------
+    modes : NormalModes
+        Normal modes (N modes).
+    """
+    return np.asarray(modes.omega_rad_s, dtype=float) < RIGID_OMEGA_RAD_S
+
+
+def rigid_first(name: str, measure: np.ndarray, rigid: np.ndarray) -> Ranking:
+    """Ranking over all candidates with the rigid-body ones first (always kept), then the rest by measure.
+
+    Parameters
+    ----------
+    name : str
+        Label of the measure.
+    measure : (n,) array
+        The measure of each candidate; entries of rigid candidates are ignored (they
+        may be NaN or inf, e.g. Eq. 28 at omega = 0), the others finite and >= 0.
+    rigid : (n,) bool
+        True for the rigid-body candidates.
+
+    Returns
+    -------
+    Ranking
+        ``measure`` and ``normalized`` are NaN ("not ranked") at the rigid candidates,
+        ``normalized`` is relative to the largest elastic measure, and ``order`` lists the
+        rigid candidates (ascending index) before the elastic ones (largest first). With no
+        rigid candidate this is ``rank_by(name, measure)``.
+    """
+    rigid = np.asarray(rigid, dtype=bool)
+    if not rigid.any():
+        return rank_by(name, measure)
+    measure = np.asarray(measure, dtype=float)
+    flex = np.flatnonzero(~rigid)
+    sub = rank_by(name, measure[flex])
+    full = np.full(measure.shape, np.nan)
+    norm = np.full(measure.shape, np.nan)
+    full[flex], norm[flex] = sub.measure, sub.normalized
+    order = np.concatenate([np.flatnonzero(rigid), flex[sub.order]])
+    return Ranking(name=f"{name}; rigid-body modes first", measure=full, normalized=norm, order=order)
+
+
 def modal_truncation(modes: NormalModes, n_c: int, *, ranking: Ranking, method: str) -> ReducedModel:
     """Modal truncation: keep the N_C/2 top-ranked normal modes.
 
     Parameters
     ----------
     modes : ``NormalModes`` (N modes).
-    n_c : ROM order N_C, even, in [2, 2N].
-    ranking : ``Ranking`` over the N modes.
+    n_c : ROM order N_C, even, in [2, 2N]; at least 2 n_r with n_r rigid-body modes.
+    ranking : ``Ranking`` over the N modes; with rigid-body modes it must rank them first
+        (``rigid_first``), so that every ROM keeps them.
     method : label stored in the result.
 
     Returns
@@ -198,7 +255,12 @@ def modal_truncation(modes: NormalModes, n_c: int, *, ranking: Ranking, method: 
     """
     if ranking.measure.shape != (modes.n_modes,):
         raise ValueError(f"ranking has {ranking.measure.size} candidates; must have N = {modes.n_modes}")
-    _check_order(n_c, 2 * modes.n_modes, "modal truncation")
+    rigid = rigid_mask(modes)
+    n_r = int(rigid.sum())
+    _check_order(n_c, 2 * modes.n_modes, "modal truncation", n_min=max(2, 2 * n_r))
+    if n_r and not np.all(rigid[ranking.order[:n_r]]):
+        raise ValueError(f"ranking {ranking.name!r} does not rank the {n_r} rigid-body modes first: a ROM must "
+                         "keep them (use moms.reduction.rigid_first)")
     keep = np.sort(ranking.top(n_c // 2))
     return ReducedModel(method=method, n_c=int(n_c), system=normal_mode_state_space(modes, mode_indices=keep),
                         retained=keep, measure=ranking.normalized[keep], ranking=ranking)
@@ -215,7 +277,8 @@ def mt_msv_rom(modes: NormalModes, n_c: int, *, msv: np.ndarray) -> ReducedModel
         ROM order N_C, even, in [2, 2N].
     msv : (N,) array
         Modal singular values of the identified modes (from the ERA, Juang 1994
-        eq. 5.50), any positive scale.
+        eq. 5.50), any positive scale; entries of rigid-body modes are ignored (they are
+        always kept; ``rigid_first``).
 
     Returns
     -------
@@ -225,7 +288,9 @@ def mt_msv_rom(modes: NormalModes, n_c: int, *, msv: np.ndarray) -> ReducedModel
     msv = np.asarray(msv, dtype=float)
     if msv.shape != (modes.n_modes,):
         raise ValueError(f"msv has shape {msv.shape}; must be ({modes.n_modes},), one per mode")
-    return modal_truncation(modes, n_c, ranking=msv_ranking(msv), method=METHOD_MT_MSV)
+    rigid = rigid_mask(modes)
+    ranking = rigid_first("modal singular value (MSV)", msv, rigid) if rigid.any() else msv_ranking(msv)
+    return modal_truncation(modes, n_c, ranking=ranking, method=METHOD_MT_MSV)
 
 
 def mt_msm_rom(modes: NormalModes, n_c: int, *, equation: int = 28) -> ReducedModel:
@@ -234,7 +299,8 @@ def mt_msm_rom(modes: NormalModes, n_c: int, *, equation: int = 28) -> ReducedMo
     Parameters
     ----------
     modes : NormalModes
-        Identified normal modes (N modes); omega > 0 for Eq. (28).
+        Identified normal modes (N modes); elastic omega > 0 for Eq. (28); rigid-body
+        modes are always kept (``msm_ranking``).
     n_c : int
         ROM order N_C, even, in [2, 2N].
     equation : int
@@ -245,8 +311,32 @@ def mt_msm_rom(modes: NormalModes, n_c: int, *, equation: int = 28) -> ReducedMo
     ReducedModel
         Method ``METHOD_MT_MSM``; ``retained`` are mode indices, ascending.
     """
-    ranking = mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=equation)
-    return modal_truncation(modes, n_c, ranking=ranking, method=METHOD_MT_MSM)
+    return modal_truncation(modes, n_c, ranking=msm_ranking(modes, equation=equation), method=METHOD_MT_MSM)
+
+
+def msm_ranking(modes: NormalModes, *, equation: int = 28) -> Ranking:
+    """Mode-shape-magnitude ranking (Eqs. 27-28) with the rigid-body modes first (``rigid_first``).
+
+    Parameters
+    ----------
+    modes : NormalModes
+        Normal modes (N modes); the elastic ones have omega > 0 (Eq. 28 divides by omega^2).
+    equation : int
+        27 or 28.
+
+    Returns
+    -------
+    Ranking
+        Over the N modes.
+    """
+    rigid = rigid_mask(modes)
+    if not rigid.any():
+        return mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=equation)
+    flex = np.flatnonzero(~rigid)
+    sub = mode_shape_magnitude(modes.phi_inputs[:, flex], modes.omega_rad_s[flex], equation=equation)
+    measure = np.full(modes.n_modes, np.nan)
+    measure[flex] = sub.measure
+    return rigid_first(sub.name, measure, rigid)
 
 
 def balanced_rom(modes: NormalModes, n_c: int) -> ReducedModel:
@@ -257,21 +347,30 @@ def balanced_rom(modes: NormalModes, n_c: int) -> ReducedModel:
     ``control.hankel_singular_values``. The error bound is
     ||G - G_r||_inf <= 2 sum_{i > N_C} sigma_i.
 
+    With n_r rigid-body modes (poles at s = 0, where the Gramians do not exist) the rigid
+    part, 2 n_r normal-mode states, is kept exactly and only the elastic part is balanced,
+    to N_C - 2 n_r states: G_r = G_rigid + (G_elastic)_balanced, and the bound holds for the
+    elastic part.
+
     Parameters
     ----------
     modes : ``NormalModes``; the normal-mode model must be asymptotically stable.
-    n_c : ROM order N_C, even, in [2, 2N] and at most the minimal order that SLICOT
-        finds at its default tolerance.
+    n_c : ROM order N_C, even, in [2, 2N] (with rigid-body modes [2 n_r + 2, 2N]) and at
+        most the minimal order that SLICOT finds at its default tolerance.
 
     Returns
     -------
     ReducedModel (method ``"Balanced Reduction"``); ``retained`` = arange(N_C) and
-    ``measure`` the normalized Hankel singular values of the kept balanced states.
+    ``measure`` the normalized Hankel singular values of the kept balanced states
+    (NaN for the kept rigid-body states, which come first).
 
     Raises
     ------
     ValueError : unstable model, or balred returned fewer than N_C states.
     """
+    rigid = rigid_mask(modes)
+    if rigid.any():
+        return _balanced_with_rigid(modes, n_c, rigid)
     full = normal_mode_state_space(modes)
     _check_order(n_c, full.n_states, "balanced truncation")
     eig = np.linalg.eigvals(full.a)
@@ -295,6 +394,29 @@ def balanced_rom(modes: NormalModes, n_c: int) -> ReducedModel:
     system = StateSpace(a=np.asarray(red.A), b=np.asarray(red.B), c=np.asarray(red.C), d=np.asarray(red.D))
     return ReducedModel(method=METHOD_BR, n_c=int(n_c), system=system, retained=kept,
                         measure=ranking.normalized[kept], ranking=ranking)
+
+
+def _balanced_with_rigid(modes: NormalModes, n_c: int, rigid: np.ndarray) -> ReducedModel:
+    """Rigid part kept (2 n_r states), elastic part balanced to N_C - 2 n_r states; block diagonal."""
+    n_r = int(rigid.sum())
+    _check_order(n_c, 2 * modes.n_modes, "balanced truncation with rigid-body modes", n_min=2 * n_r + 2)
+    rig = normal_mode_state_space(modes, mode_indices=np.flatnonzero(rigid))
+    flex = np.flatnonzero(~rigid)
+    elastic = NormalModes(omega_rad_s=modes.omega_rad_s[flex], zeta=modes.zeta[flex],
+                          phi_sensors=modes.phi_sensors[:, flex], phi_inputs=modes.phi_inputs[:, flex],
+                          Xi=np.asarray(modes.Xi)[np.ix_(flex, flex)], collocated=modes.collocated,
+                          complexity=modes.complexity[flex])
+    bal = balanced_rom(elastic, n_c - 2 * n_r)
+    a = scipy.linalg.block_diag(rig.a, bal.system.a)
+    system = StateSpace(a=a, b=np.vstack([rig.b, bal.system.b]), c=np.hstack([rig.c, bal.system.c]),
+                        d=np.zeros((rig.c.shape[0], rig.b.shape[1])))
+    hsv = np.concatenate([np.full(2 * n_r, np.nan), bal.ranking.measure])
+    norm = np.concatenate([np.full(2 * n_r, np.nan), bal.ranking.normalized])
+    ranking = Ranking(name=f"{bal.ranking.name}; rigid-body states first", measure=hsv, normalized=norm,
+                      order=np.concatenate([np.arange(2 * n_r), 2 * n_r + bal.ranking.order]))
+    kept = np.arange(n_c)
+    return ReducedModel(method=METHOD_BR, n_c=int(n_c), system=system, retained=kept, measure=norm[kept],
+                        ranking=ranking)
 
 
 def build_rom(method: str, n_c: int, *, modes: NormalModes, msv: np.ndarray, moms: MomsModel,
@@ -356,9 +478,18 @@ def static_receptance(sys: StateSpace) -> np.ndarray:
     Eq. (29) is H_d(0) = -C_d A^-1 B for displacement outputs; with velocity outputs
     y = C_v x the displacement is y/s, i.e. C_d = C_v A^-1, so H_d(0) = -C_v A^-2 B.
 
+    With rigid-body modes (eigenvalues of A with |lambda| < 2 pi ``RIGID_MAX_HZ``) H_d(s) has
+    a double pole at s = 0 and no static value; what is returned is the receptance of the
+    *elastic* part, -C_e A_e^-2 B_e, where (A_e, B_e, C_e) is the spectral complement of the
+    zero-eigenvalue subspace (ordered real Schur form, block-decoupled by a Sylvester
+    equation). For a normal-mode model this is sum over elastic modes of
+    phi_y phi_u^T / omega^2 (the elastic, "free-free" flexibility: the receptance with the
+    rigid-body inertia part phi_r phi_r^T / s^2 removed); it is independent of the state
+    coordinates, so ROMs, the identified model and the truth are compared alike.
+
     Parameters
     ----------
-    sys : continuous ``StateSpace`` with nonsingular A (no rigid-body modes).
+    sys : continuous ``StateSpace``.
 
     Returns
     -------
@@ -366,12 +497,43 @@ def static_receptance(sys: StateSpace) -> np.ndarray:
     """
     if sys.dt_s is not None:
         raise ValueError(f"static_receptance needs a continuous model; got dt_s = {sys.dt_s}")
+    sys = elastic_part(sys)
     x = np.linalg.solve(sys.a, sys.b)
     return -sys.c @ np.linalg.solve(sys.a, x)  # Eq. (29) with C_d = C_v A^-1
 
 
+def elastic_part(sys: StateSpace, *, max_hz: float = RIGID_MAX_HZ) -> StateSpace:
+    """The model without its eigenvalues below ``max_hz`` (rigid-body part), input-output decoupled.
+
+    A = Z T Z^T (real Schur, the k eigenvalues with |lambda| < 2 pi max_hz first),
+    T = [[T11, T12], [0, T22]]; with T11 X - X T22 = -T12 the elastic subsystem is
+    (T22, Z2^T B, C (Z2 + Z1 X)), and G(s) = G_rigid(s) + G_elastic(s) exactly.
+
+    Parameters
+    ----------
+    sys : continuous ``StateSpace``.
+    max_hz : bound of the rigid-body band, Hz (default ``moms.rigid.RIGID_MAX_HZ``).
+
+    Returns
+    -------
+    StateSpace
+        ``sys`` itself if no eigenvalue is in the band, else the elastic subsystem
+        (n - k states, same inputs, outputs and D).
+    """
+    bound = 2 * np.pi * max_hz
+    lam = np.linalg.eigvals(sys.a)
+    if not np.any(np.abs(lam) < bound):
+        return sys
+    t, z, k = scipy.linalg.schur(sys.a, output="real", sort=lambda re, im: bool(np.hypot(re, im) < bound))
+    t11, t12, t22 = t[:k, :k], t[:k, k:], t[k:, k:]
+    x = scipy.linalg.solve_sylvester(t11, -t22, -t12)
+    return StateSpace(a=t22, b=z[:, k:].T @ sys.b, c=sys.c @ (z[:, k:] + z[:, :k] @ x), d=sys.d, dt_s=sys.dt_s)
+
+
 def static_completeness(rom: StateSpace, truth: StateSpace) -> StaticCompleteness:
     """Error in static completeness of a ROM against the truth (Table 2, Eq. 29).
+
+    With rigid-body modes, of the elastic receptances (``static_receptance``).
 
     Parameters
     ----------
@@ -467,8 +629,10 @@ def table1_rows(moms: MomsModel, modes: NormalModes, *, msv: np.ndarray, n_c: in
     _check_order(n_c, 2 * modes.n_modes, "Table 1", n_min=2 * m)
     k = n_c // 2
     eim = effective_interface_mass(moms.Mc)
-    msv_r = msv_ranking(np.asarray(msv, dtype=float))
-    msm_r = mode_shape_magnitude(modes.phi_inputs, modes.omega_rad_s, equation=msm_equation)
+    msv = np.asarray(msv, dtype=float)
+    rigid = rigid_mask(modes)
+    msv_r = rigid_first("modal singular value (MSV)", msv, rigid) if rigid.any() else msv_ranking(msv)
+    msm_r = msm_ranking(modes, equation=msm_equation)
     if msv_r.measure.shape != (modes.n_modes,):
         raise ValueError(f"msv has shape {msv_r.measure.shape}; must be ({modes.n_modes},)")
     rows = []
