@@ -102,6 +102,13 @@ class ImpulseConfig:
 class IdentificationConfig:
     """ERA / CBSI settings. ``order``: realization order (first-order states; paper: 70).
 
+    ``order = 0`` chooses it from the data: 1.2 x the number of Hankel singular values above
+    twice the noise floor (``moms.era.auto_order``), the usual over-specification whose
+    computational modes ``moms.selection`` removes; use it for trusses other than the default
+    (a 20-bay truss has 80 DOF: order 70 cannot hold its 80 modes). ``order_sweep_min/max = 0``:
+    the order study runs from ``order - 30`` to ``order + 10`` (40 .. 80 at order 70); its
+    realizations also give the persistence test of the physical-mode criterion.
+
     Hankel size in blocks (0: ``moms.era`` defaults, 200 x 2000). 400 x 4000 uses 4.4 s of
     the 10 s record: over 4 noise seeds it halved the static-completeness error of the
     identified model (mean 0.08 % vs 0.18 %) at equal frequency accuracy (<= 0.03 %),
@@ -111,8 +118,8 @@ class IdentificationConfig:
     order: int = 70
     hankel_block_rows: int = 400
     hankel_block_cols: int = 4000
-    order_sweep_min: int = 40
-    order_sweep_max: int = 80
+    order_sweep_min: int = 0
+    order_sweep_max: int = 0
     order_sweep_step: int = 2
 
 
@@ -170,10 +177,9 @@ class ClosedLoopConfig:
 
     ``duration_s = 0`` (default) chooses the simulated time per case: the longer of the
     time at which the predicted standard error (``moms.statistics``) of MuJoCo's *own*
-    time averages of sigma_y and sigma_u reaches ``target_rel_se``, and ``n_batches``
-    batches of one slowest closed-loop time constant each (so that batch means see the
-    slowest mode's correlation; ``harness.stages.closed_loop.MIN_BATCH_TIME_CONSTANTS``),
-    capped at ``max_duration_s``; a positive value fixes it. ``target_rel_se`` is
+    time averages of sigma_y and sigma_u reaches ``target_rel_se``, and ten slowest
+    closed-loop time constants (``harness.stages.closed_loop.MIN_RUN_TIME_CONSTANTS``: the
+    slowest mode's correlation), capped at ``max_duration_s``; a positive value fixes it. ``target_rel_se`` is
     therefore not the error of the combined estimate, which has no analytic prediction
     (it is the variance of what MuJoCo adds to the linear truth): on the default truss
     at the paper's noise level that error is ~1/200 of the plain one for sigma_y and
@@ -185,8 +191,10 @@ class ClosedLoopConfig:
     ``burn_in_s``: simulated but unused time before the measurement. From a
     stationary start it is exactly this (default none); from rest it is a minimum,
     extended to three slowest closed-loop time constants.
-    ``n_batches``: batch means; the batches (duration / n_batches) should be long
-    against the correlation time of |y|^2 (seconds for the truss's 0.1 %-damped modes).
+    ``n_batches``: batch means of the MuJoCo - twin difference (and the reported raw SE of
+    MuJoCo's averages); batches shorter than the correlation time of |y|^2 (seconds for the
+    truss's 0.1 %-damped modes) are corrected by the exact batch-means bias of the twin's own
+    series (``harness.stages.closed_loop``). 30 batches: the SE is uncertain by ~13 %.
     ``rerun``: ``"none"`` (default: the MCAP is the record; ``harness replay X.mcap --save X.rrd``
     writes the Rerun file on demand, the same view), ``"save"`` (an .rrd beside each MCAP, about
     +30 MB per case), ``"spawn"`` or ``"serve"`` (live viewers).
@@ -200,7 +208,7 @@ class ClosedLoopConfig:
     duration_s: float = 0.0
     target_rel_se: float = 0.07
     max_duration_s: float = 600.0
-    n_batches: int = 10
+    n_batches: int = 30
     rerun: str = "none"
 
 
@@ -419,12 +427,21 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
     idc = cfg.identification
     n_modes = t.n_dof
-    if not (2 <= idc.order <= 2 * n_modes + 20) or idc.order % 2:
-        raise ConfigError(f"identification.order = {idc.order}: must be an even number in [2, {2 * n_modes + 20}]")
+    n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
+    if idc.order and (not 2 <= idc.order or idc.order % 2):
+        raise ConfigError(f"identification.order = {idc.order}: must be 0 (automatic, from the Hankel singular "
+                          f"values) or an even number >= 2 (this truss has {n_modes} modes: >= {2 * n_modes} "
+                          "to fit them all, over-specified by ~20 % for noisy data)")
     if idc.hankel_block_rows < 0 or idc.hankel_block_cols < 0:
         raise ConfigError("identification.hankel_block_rows/cols must be >= 0 (0: automatic)")
-    if not (2 <= idc.order_sweep_min <= idc.order_sweep_max) or idc.order_sweep_step < 2 or idc.order_sweep_step % 2:
-        raise ConfigError("identification.order_sweep_min/max/step: need 2 <= min <= max and an even step >= 2")
+    lo, hi = idc.order_sweep_min, idc.order_sweep_max
+    if (lo and lo < 2) or (lo and hi and lo > hi) or idc.order_sweep_step < 2 or idc.order_sweep_step % 2:
+        raise ConfigError(f"identification.order_sweep_min/max/step = {lo}/{hi}/{idc.order_sweep_step}: need "
+                          "2 <= min <= max (0: automatic, order - 30 / order + 10) and an even step >= 2")
+    sweep = set(range(lo or max(2, idc.order - 30), (hi or idc.order + 10) + 1, idc.order_sweep_step)) | {idc.order}
+    if idc.order and len(sweep) < 2:
+        raise ConfigError(f"identification.order_sweep_min/max = {lo}/{hi}: the order study needs at least two "
+                          f"orders (the persistence test of moms.selection compares them)")
     rows, cols = idc.hankel_block_rows, idc.hankel_block_cols
     if "identify" in cfg.stages and (rows or cols):
         n_avail = round(n_t)  # H(1) reaches Y[rows + cols]; Y has n_avail + 1 samples
@@ -433,8 +450,7 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"identification.hankel_block_rows/cols = {rows}/{cols}: the Hankel matrix needs "
                               f"{need + 1} samples but impulse.duration_s = {imp.duration_s:g} gives {n_avail + 1}; "
                               "use fewer blocks (0: automatic) or a longer record")
-        n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
-        top = max(idc.order, idc.order_sweep_max)
+        top = max(idc.order, hi or idc.order + 10)
         for key, blocks, width in (("hankel_block_rows", rows, n_y), ("hankel_block_cols", cols, n_in)):
             if blocks and blocks * width < top:
                 raise ConfigError(f"identification.{key} = {blocks}: {blocks} x {width} = {blocks * width} Hankel "
@@ -445,7 +461,7 @@ def validate(cfg: Config) -> None:
     if "control" in cfg.stages and not ctl.rom_sizes:
         raise ConfigError("control.rom_sizes = []: give at least one ROM order, e.g. [24, 12]")
     for n_c in ctl.rom_sizes:
-        if n_c % 2 or n_c < 2 * n_u + 2 or n_c > idc.order:
+        if n_c % 2 or n_c < 2 * n_u + 2 or (idc.order and n_c > idc.order):
             raise ConfigError(f"control.rom_sizes: {n_c} must be even, >= {2 * n_u + 2} (the {n_u} actuator DOF plus "
                               f"one residual mode, Eq. 24) and <= identification.order = {idc.order}")
     for mth in ctl.methods:
@@ -462,7 +478,7 @@ def validate(cfg: Config) -> None:
                               "collocated ones; add truss.extra_sensors or drop it)")
     for key in ("q_weight", "r_weight", "w_intensity", "v_intensity"):
         _positive(f"control.{key}", getattr(ctl, key))
-    if ctl.table1_n_c % 2 or ctl.table1_n_c < 2 * n_u or ctl.table1_n_c > idc.order:
+    if ctl.table1_n_c % 2 or ctl.table1_n_c < 2 * n_u or (idc.order and ctl.table1_n_c > idc.order):
         raise ConfigError(f"control.table1_n_c = {ctl.table1_n_c}: must be even, >= {2 * n_u} and <= "
                           f"identification.order = {idc.order}")
     if not 0 < ctl.rho_min < ctl.rho_max:
@@ -477,7 +493,7 @@ def validate(cfg: Config) -> None:
         if not fb_rows[c.feedback].rows:
             raise ConfigError(f"closed_loop.cases: {case!r} uses feedback {c.feedback!r}, which is empty for this "
                               "truss (no sensor other than the collocated ones)")
-        if c.method != "full" and c.n_c > idc.order:
+        if c.method != "full" and idc.order and c.n_c > idc.order:
             raise ConfigError(f"closed_loop.cases: {case!r}: N_C = {c.n_c} exceeds identification.order = {idc.order}")
         if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
             raise ConfigError(f"closed_loop.cases: {case!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "

@@ -28,7 +28,7 @@ from harness.report import plots
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
-from harness.stages.identify import IdentifyResult, identify
+from harness.stages.identify import IdentifyResult, identify, required_modes
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
 
@@ -135,7 +135,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
             with prog.stage("identify"):
-                ident = identify(imp, p, cfg.identification, cancel=cancel, progress=inner)
+                need = required_modes(cfg.control, len(cfg.truss.actuators)) if "control" in wanted else 1
+                ident = identify(imp, p, cfg.identification, min_modes=need, cancel=cancel, progress=inner)
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "

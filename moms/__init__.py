@@ -8,6 +8,7 @@ Reduced-Order Control"):
 ``moms.sampling``         ZOH discretization and Markov parameters (the pulse convention)
 ``moms.era``              ERA: Markov parameters -> ``Realization`` (Sec. II, Eq. 1)
 ``moms.cbsi``             CBSI: realization -> mass-normalized ``NormalModes`` (Sec. II)
+``moms.selection``        which identified modes are physical (persistence, EMAC, MPC, complexity)
 ``moms.mass_stiffness``   ``NormalModes`` -> ``MomsModel`` (Eqs. 13-20, 15); Guyan Kbar (Eq. 7)
 ``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
@@ -24,10 +25,11 @@ those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); consta
 are reached through their modules.
 """
 
-from moms import cbsi, era, lqg, mass_stiffness, ranking, reduction, sampling, scoring, statistics, types
+from moms import cbsi, era, lqg, mass_stiffness, ranking, reduction, sampling, scoring, selection, statistics, types
+from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.era import (
-    HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, block_hankel, era_orders,
-    factor_hankel, realize, stabilization_diagram,
+    HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
+    continuous_subset, era_orders, factor_hankel, hankel_size, realize, signal_order, stabilization_diagram,
 )
 from moms.lqg import (
     ClosedLoopCovariance, FeedbackSet, LqgDesign, LqgWeights, SampledLoopCovariance, SampledLqgDesign, SweepRow,
@@ -42,21 +44,25 @@ from moms.reduction import (
     static_receptance, table1_rows, table2_rows,
 )
 from moms.sampling import discretize_zoh, markov_parameters
-from moms.scoring import ModeMatch, match_modes
+from moms.scoring import FrequencyMatch, ModeMatch, found_truth_modes, match_frequencies, match_modes, modal_energy_share
+from moms.selection import ModeSelection, SelectionCriteria, persistence, select_modes
 from moms.statistics import (PairedBatchMeans, TraceEstimatorVariance, paired_batch_means, stationary_draw,
                              trace_estimator_variance)
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 __all__ = [
     # submodules
-    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "sampling", "scoring", "statistics", "types",
+    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "sampling", "scoring", "selection", "statistics", "types",
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
     # moms.sampling
     "discretize_zoh", "markov_parameters",
     # moms.era (the function ``era`` is ``moms.era.era``)
-    "HankelFactorization", "ModeTable", "Realization", "RejectedPole", "StabilizationDiagram", "block_hankel",
-    "era_orders", "factor_hankel", "realize", "stabilization_diagram",
+    "HankelFactorization", "ModeTable", "Realization", "RejectedPole", "StabilizationDiagram", "auto_order",
+    "block_hankel", "continuous_subset", "era_orders", "factor_hankel", "hankel_size", "realize", "signal_order",
+    "stabilization_diagram",
+    # moms.cbsi (the function ``cbsi`` is ``moms.cbsi.cbsi``)
+    "CbsiResult", "DroppedMode", "complexity", "normalize_modes",
     # moms.mass_stiffness
     "MomsModel", "build_moms", "constraint_coordinates", "guyan_stiffness", "kbar_from_shapes",
     # moms.ranking
@@ -73,5 +79,7 @@ __all__ = [
     # moms.statistics
     "PairedBatchMeans", "TraceEstimatorVariance", "paired_batch_means", "stationary_draw", "trace_estimator_variance",
     # moms.scoring
-    "ModeMatch", "match_modes",
+    "FrequencyMatch", "ModeMatch", "found_truth_modes", "match_frequencies", "match_modes", "modal_energy_share",
+    # moms.selection
+    "ModeSelection", "SelectionCriteria", "persistence", "select_modes",
 ]

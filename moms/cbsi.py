@@ -33,6 +33,8 @@ through driving-point measurements").
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from moms.types import NormalModes, StateSpace
@@ -49,8 +51,144 @@ SENSOR_DERIVATIVE = {"displacement": 0, "velocity": 1, "acceleration": 2}
 MAX_NEGATIVE_DRIVING_POINT_FRACTION = 0.05
 
 
+@dataclass(frozen=True, eq=False)
+class DroppedMode:
+    """A mode CBSI could not mass-normalize, with the reason.
+
+    Attributes
+    ----------
+    index : 0-based position of the mode among the input model's modes, ascending |lambda|.
+    omega_rad_s : its natural frequency |lambda|, rad/s.
+    reason : why it was dropped.
+    """
+
+    index: int
+    omega_rad_s: float
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class CbsiResult:
+    """CBSI of a model whose weakly excited modes may not be normalizable.
+
+    Attributes
+    ----------
+    modes : the mass-normalized modes (N_kept), ascending frequency.
+    source_index : (N_kept,) position of each of them among the input modes (ascending |lambda|).
+    complexity : (N,) complexity of every input mode's residue (see ``complexity``).
+    dropped : the input modes that have no positive driving-point residue.
+    """
+
+    modes: NormalModes
+    source_index: np.ndarray
+    complexity: np.ndarray
+    dropped: tuple[DroppedMode, ...]
+
+
+def _residues(ss: StateSpace, sensor_type: str):
+    """Per mode (ascending |lambda|): lambda, the rotated real part of G_i, complexity."""
+    if ss.dt_s is not None:
+        raise ValueError(f"cbsi needs a continuous model; got dt_s = {ss.dt_s} (use Realization.continuous)")
+    if sensor_type not in SENSOR_DERIVATIVE:
+        raise ValueError(f"sensor_type = {sensor_type!r}: must be one of {tuple(SENSOR_DERIVATIVE)}")
+    lam, b_m, c_m = _complex_modes(ss)
+    order = np.argsort(np.abs(lam), kind="stable")
+    lam, b_m, c_m = lam[order], b_m[order], c_m[:, order]
+    k = SENSOR_DERIVATIVE[sensor_type]
+    g = np.einsum("pi,ir->ipr", c_m, b_m) * ((lam - lam.conj()) / lam**k)[:, None, None]  # phi_y phi_u^T
+    theta = 0.5 * np.angle(np.sum(g * g, axis=(1, 2)))
+    rot = g * np.exp(-1j * theta)[:, None, None]
+    cx = np.linalg.norm(rot.imag, axis=(1, 2)) / np.linalg.norm(g, axis=(1, 2))
+    return lam, rot.real, cx
+
+
+def complexity(ss: StateSpace, *, sensor_type: str = "velocity") -> np.ndarray:
+    """Complexity ||Im(G_i e^{-i theta_i})||_F / ||G_i||_F of each mode's residue, ascending |lambda|.
+
+    0 for the real, rank-one residue of a proportionally damped mode; a noise mode's
+    residue is far from real (an input to ``moms.selection``).
+
+    Parameters
+    ----------
+    ss : continuous model with stable complex-pole pairs only (``Realization.continuous``).
+    sensor_type : as in ``cbsi``.
+
+    Returns
+    -------
+    (N,) array in [0, 1], N = n_states / 2.
+    """
+    return _residues(ss, sensor_type)[2]
+
+
+def normalize_modes(ss: StateSpace, *, collocated, sensor_type: str = "velocity") -> CbsiResult:
+    """Mass-normalized modes (seed Step 2); modes without a positive driving-point residue are dropped.
+
+    A weakly excited mode's residue at the collocated pairs is at the noise level and
+    may come out non-positive: it cannot be mass-normalized (Phi^T M Phi = I needs
+    phi_u phi_u^T > 0), so it is left out with its reason instead of stopping the
+    identification; whether enough modes remain is the caller's decision.
+
+    Parameters
+    ----------
+    ss, collocated, sensor_type : as in ``cbsi``.
+
+    Returns
+    -------
+    ``CbsiResult``.
+
+    Raises
+    ------
+    ValueError
+        As ``cbsi``, except for modes that merely lack a positive driving-point residue.
+    """
+    n_y, n_u = ss.n_outputs, ss.n_inputs
+    coll = _check_collocated(collocated, n_y, n_u)
+    lam, g_re, cx = _residues(ss, sensor_type)
+
+    j_in = np.flatnonzero(coll != NO_COLLOCATED_SENSOR)
+    j_out = coll[j_in]
+    drive = g_re[:, j_out, j_in]                                  # (N, n_pairs): phi_u,j^2
+    neg = np.sum(np.clip(-drive, 0.0, None), axis=0) / np.sum(np.abs(drive), axis=0)
+    bad = np.flatnonzero(neg > MAX_NEGATIVE_DRIVING_POINT_FRACTION)
+    if bad.size:
+        pairs = ", ".join(f"input {j_in[q]} / sensor {j_out[q]}: {100 * neg[q]:.1f} %" for q in bad)
+        raise ValueError(f"negative driving-point residue ({pairs}; allowed <= "
+                         f"{100 * MAX_NEGATIVE_DRIVING_POINT_FRACTION:.0f} % of sum |residue| over modes): "
+                         f"not a physical collocated pair (wrong sensor row or sign)")
+
+    block = g_re[:, j_out][:, :, j_in]                            # (N, m, m) ~ phi_u phi_u^T
+    mu, vec = np.linalg.eigh(0.5 * (block + block.transpose(0, 2, 1)))
+    mu_top, v_top = mu[:, -1], vec[:, :, -1]
+    ok = mu_top > 0
+    dropped = tuple(DroppedMode(index=int(i), omega_rad_s=float(abs(lam[i])),
+                                reason=f"no positive driving-point residue at the collocated pairs (largest "
+                                       f"eigenvalue {mu_top[i]:.3g}): cannot be mass-normalized")
+                    for i in np.flatnonzero(~ok))
+    keep = np.flatnonzero(ok)
+    lam, g_re, mu_top, v_top = lam[keep], g_re[keep], mu_top[keep], v_top[keep]
+    phi_u = np.zeros((lam.size, n_u))
+    phi_u[:, j_in] = np.sqrt(mu_top)[:, None] * v_top             # Phi^T M Phi = I, seed Eq. (4)
+    phi_y = np.einsum("ipj,ij->ip", g_re[:, :, j_in], phi_u[:, j_in]) / np.sum(phi_u[:, j_in] ** 2, axis=1)[:, None]
+    rest = np.flatnonzero(coll == NO_COLLOCATED_SENSOR)
+    if rest.size:  # least squares over all sensors: G[:, k] = phi_y phi_u,k
+        phi_u[:, rest] = np.einsum("ipk,ip->ik", g_re[:, :, rest], phi_y) / np.sum(phi_y**2, axis=1)[:, None]
+    big = np.argmax(np.abs(phi_u), axis=1)
+    sign = np.sign(phi_u[np.arange(lam.size), big])
+    phi_u *= sign[:, None]
+    phi_y *= sign[:, None]
+
+    omega = np.abs(lam)
+    zeta = -lam.real / omega
+    modes = NormalModes(omega_rad_s=omega, zeta=zeta, phi_sensors=phi_y.T.copy(), phi_inputs=phi_u.T.copy(),
+                        Xi=np.diag(2.0 * zeta * omega), collocated=coll, complexity=cx[keep])  # Eq. (4)
+    return CbsiResult(modes=modes, source_index=keep, complexity=cx, dropped=dropped)
+
+
 def cbsi(ss: StateSpace, *, collocated, sensor_type: str = "velocity") -> NormalModes:
     """Mass-normalized real normal modes of an identified continuous model (seed Step 2).
+
+    Every mode must be normalizable (an exact model, or modes already selected); for
+    identified data with weakly excited modes use ``normalize_modes``, which drops them.
 
     Parameters
     ----------
@@ -76,60 +214,16 @@ def cbsi(ss: StateSpace, *, collocated, sensor_type: str = "velocity") -> Normal
     ------
     ValueError
         If ``collocated`` names no pair, an invalid or repeated sensor row, if a pole is
-        unstable or real, or if a collocated pair's driving-point residues are negative
-        (not a physical collocated pair).
+        unstable or real, if a collocated pair's driving-point residues are negative
+        (not a physical collocated pair), or if a mode cannot be mass-normalized.
     """
-    if ss.dt_s is not None:
-        raise ValueError(f"cbsi needs a continuous model; got dt_s = {ss.dt_s} (use Realization.continuous)")
-    if sensor_type not in SENSOR_DERIVATIVE:
-        raise ValueError(f"sensor_type = {sensor_type!r}: must be one of {tuple(SENSOR_DERIVATIVE)}")
-    n_y, n_u = ss.n_outputs, ss.n_inputs
-    coll = _check_collocated(collocated, n_y, n_u)
-    lam, b_m, c_m = _complex_modes(ss)
-
-    k = SENSOR_DERIVATIVE[sensor_type]
-    g = np.einsum("pi,ir->ipr", c_m, b_m) * ((lam - lam.conj()) / lam**k)[:, None, None]  # phi_y phi_u^T
-    theta = 0.5 * np.angle(np.sum(g * g, axis=(1, 2)))
-    rot = g * np.exp(-1j * theta)[:, None, None]
-    g_re = rot.real
-    complexity = np.linalg.norm(rot.imag, axis=(1, 2)) / np.linalg.norm(g, axis=(1, 2))
-
-    j_in = np.flatnonzero(coll != NO_COLLOCATED_SENSOR)
-    j_out = coll[j_in]
-    drive = g_re[:, j_out, j_in]                                  # (N, n_pairs): phi_u,j^2
-    neg = np.sum(np.clip(-drive, 0.0, None), axis=0) / np.sum(np.abs(drive), axis=0)
-    bad = np.flatnonzero(neg > MAX_NEGATIVE_DRIVING_POINT_FRACTION)
-    if bad.size:
-        pairs = ", ".join(f"input {j_in[q]} / sensor {j_out[q]}: {100 * neg[q]:.1f} %" for q in bad)
-        raise ValueError(f"negative driving-point residue ({pairs}; allowed <= "
-                         f"{100 * MAX_NEGATIVE_DRIVING_POINT_FRACTION:.0f} % of sum |residue| over modes): "
-                         f"not a physical collocated pair (wrong sensor row or sign)")
-
-    block = g_re[:, j_out][:, :, j_in]                            # (N, m, m) ~ phi_u phi_u^T
-    mu, vec = np.linalg.eigh(0.5 * (block + block.transpose(0, 2, 1)))
-    mu_top, v_top = mu[:, -1], vec[:, :, -1]
-    bad = np.flatnonzero(mu_top <= 0)
-    if bad.size:
-        raise ValueError(f"modes {bad.tolist()} (omega = {np.abs(lam[bad]).round(3).tolist()} rad/s) have no "
-                         f"positive driving-point residue at the collocated pairs; they cannot be mass-normalized")
-    phi_u = np.zeros((lam.size, n_u))
-    phi_u[:, j_in] = np.sqrt(mu_top)[:, None] * v_top             # Phi^T M Phi = I, seed Eq. (4)
-    phi_y = np.einsum("ipj,ij->ip", g_re[:, :, j_in], phi_u[:, j_in]) / np.sum(phi_u[:, j_in] ** 2, axis=1)[:, None]
-    rest = np.flatnonzero(coll == NO_COLLOCATED_SENSOR)
-    if rest.size:  # least squares over all sensors: G[:, k] = phi_y phi_u,k
-        phi_u[:, rest] = np.einsum("ipk,ip->ik", g_re[:, :, rest], phi_y) / np.sum(phi_y**2, axis=1)[:, None]
-    big = np.argmax(np.abs(phi_u), axis=1)
-    sign = np.sign(phi_u[np.arange(lam.size), big])
-    phi_u *= sign[:, None]
-    phi_y *= sign[:, None]
-
-    omega = np.abs(lam)
-    zeta = -lam.real / omega
-    order = np.argsort(omega, kind="stable")
-    omega, zeta = omega[order], zeta[order]
-    return NormalModes(omega_rad_s=omega, zeta=zeta, phi_sensors=phi_y[order].T.copy(),
-                       phi_inputs=phi_u[order].T.copy(), Xi=np.diag(2.0 * zeta * omega),  # Eq. (4)
-                       collocated=coll, complexity=complexity[order])
+    res = normalize_modes(ss, collocated=collocated, sensor_type=sensor_type)
+    if res.dropped:
+        bad = [d.index for d in res.dropped]
+        raise ValueError(f"modes {bad} (omega = {[round(d.omega_rad_s, 3) for d in res.dropped]} rad/s) have no "
+                         f"positive driving-point residue at the collocated pairs; they cannot be mass-normalized "
+                         f"(moms.cbsi.normalize_modes drops them)")
+    return res.modes
 
 
 def _check_collocated(collocated, n_y: int, n_u: int) -> np.ndarray:

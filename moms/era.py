@@ -86,6 +86,12 @@ STAB_FREQ_RTOL = 0.01
 STAB_ZETA_RTOL = 0.05
 STAB_MAC_MIN = 0.98
 
+#: ``signal_order``: singular values above this multiple of the noise floor are signal (see
+#: ``benchmarks/study_identification.py``).
+NOISE_FLOOR_FACTOR = 2.0
+#: ``auto_order``: over-specification of the order beyond the signal rank.
+ORDER_MARGIN = 1.2
+
 METHODS = ("gram", "krylov", "dense")
 
 
@@ -275,6 +281,22 @@ def _hankel_shape(n_t: int, p: int, r: int, max_order: int, n_block_rows: int | 
         raise ValueError(f"order {max_order} exceeds the Hankel rank bound min(alpha n_y, beta n_u) = "
                          f"min({alpha * p}, {beta * r}); use more block rows/columns or a lower order")
     return alpha, beta
+
+
+def hankel_size(markov_shape, *, n_block_rows: int | None = None, n_block_cols: int | None = None) -> tuple[int, int]:
+    """Hankel size (alpha, beta) in blocks that ``factor_hankel`` uses for data of a given shape.
+
+    Parameters
+    ----------
+    markov_shape : (n_t, n_y, n_u) shape of the Markov parameters.
+    n_block_rows, n_block_cols : as in ``factor_hankel`` (None: the scaled defaults).
+
+    Returns
+    -------
+    (alpha, beta); the Hankel rank bound is min(alpha n_y, beta n_u).
+    """
+    n_t, p, r = markov_shape
+    return _hankel_shape(int(n_t), int(p), int(r), 1, n_block_rows, n_block_cols)
 
 
 def _top_eigh(gram: np.ndarray, k: int, method: str, rng: np.random.Generator | None) -> np.ndarray:
@@ -498,6 +520,74 @@ def _real_modal_model(lam: np.ndarray, b_m: np.ndarray, c_m: np.ndarray, d: np.n
     b[i], b[i + 1] = 2 * b_m.real, -2 * b_m.imag
     c[:, i], c[:, i + 1] = c_m.real, c_m.imag
     return StateSpace(a=a, b=b, c=c, d=d.copy())
+
+
+def continuous_subset(realization: Realization, index) -> StateSpace:
+    """Real modal model (as ``Realization.continuous``) of a subset of the realization's modes.
+
+    Parameters
+    ----------
+    realization : an ERA realization.
+    index : sequence of int, 0-based rows of ``realization.modes`` to keep, ascending.
+
+    Returns
+    -------
+    continuous ``StateSpace`` with 2 len(index) states, the same inputs, outputs and D;
+    for all modes it equals ``realization.continuous``.
+    """
+    idx = np.asarray(index, dtype=int).reshape(-1)
+    m = realization.modes
+    if idx.size and (idx.min() < 0 or idx.max() >= m.n_modes or np.any(np.diff(idx) <= 0)):
+        raise ValueError(f"index {idx.tolist()}: must be ascending, distinct, in [0, {m.n_modes - 1}]")
+    return _real_modal_model(m.lambda_c[idx], m.b_modal[idx], m.c_modal[:, idx], realization.continuous.d)
+
+
+def signal_order(hankel_sv: np.ndarray, *, floor_factor: float = NOISE_FLOOR_FACTOR) -> int:
+    """Number of Hankel singular values above the noise floor (the signal rank of H(0)).
+
+    Measurement noise adds a bulk of slowly decreasing singular values (white noise:
+    the Marchenko-Pastur spread of a random matrix) under the rapidly decaying ones of
+    the modes. The floor is the median of the lower half of ``hankel_sv`` (all noise if
+    the signal rank is below half of the values given); values above ``floor_factor``
+    times it count as signal.
+
+    Parameters
+    ----------
+    hankel_sv : (k,) leading singular values of H(0), descending (``HankelFactorization.hankel_sv``),
+        k at least twice the expected signal rank.
+    floor_factor : threshold over the floor, > 1.
+
+    Returns
+    -------
+    Signal rank n_s, 0 <= n_s <= k; ``n_s > k / 2`` means k was too small to see the floor.
+    """
+    s = np.asarray(hankel_sv, dtype=float)
+    if s.ndim != 1 or s.size < 4:
+        raise ValueError(f"hankel_sv must be a 1-D array of >= 4 values; got shape {s.shape}")
+    floor = np.median(s[s.size // 2:])
+    return int(np.sum(s > floor_factor * floor))
+
+
+def auto_order(hankel_sv: np.ndarray, *, floor_factor: float = NOISE_FLOOR_FACTOR,
+               margin: float = ORDER_MARGIN) -> int:
+    """Over-specified ERA order from the Hankel singular values: ``margin`` x the signal rank, even.
+
+    Over-specifying the order and letting a consistent-mode criterion remove the
+    computational modes is the standard ERA practice (Juang 1994 Sec. 5.6; Pappa et
+    al. 1993): a weakly excited mode just above the floor is then still fitted.
+
+    Parameters
+    ----------
+    hankel_sv : see ``signal_order``.
+    floor_factor : see ``signal_order``.
+    margin : order / signal rank, >= 1.
+
+    Returns
+    -------
+    Even order >= 2.
+    """
+    n_s = signal_order(hankel_sv, floor_factor=floor_factor)
+    return max(2, 2 * int(np.ceil(margin * n_s / 2)))
 
 
 def era(markov: np.ndarray, dt_s: float, *, order: int, n_block_rows: int | None = None,

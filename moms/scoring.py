@@ -96,3 +96,123 @@ def match_modes(modes: NormalModes, *, omega_true_rad_s: np.ndarray, zeta_true: 
     missed = sorted(set(range(len(f_true))) - set(match.tolist()))
     return ModeMatch(truth_index=match, freq_err=f_err, zeta_err=zeta_err, shape_err=shape_err,
                      missed=tuple(int(i) for i in missed))
+
+
+#: A kept mode farther than this in relative frequency from every truth mode is spurious
+#: (issue 10's acceptance: 0.5 %; the default run's largest error is 0.04 %).
+SPURIOUS_FREQ_RTOL = 0.005
+
+
+@dataclass(frozen=True, eq=False)
+class FrequencyMatch:
+    """Nearest truth mode of each of a set of frequencies (e.g. every ERA mode, kept or not).
+
+    Attributes
+    ----------
+    truth_index : (N,) int, 0-based nearest truth mode (smallest |ln(f / f_true)|).
+    freq_err : (N,) relative frequency error (f - f_true) / f_true.
+    is_spurious : (N,) bool, |freq_err| > ``SPURIOUS_FREQ_RTOL`` or a second mode on the
+        same truth mode (the one farther from it).
+    """
+
+    truth_index: np.ndarray
+    freq_err: np.ndarray
+    is_spurious: np.ndarray
+
+
+def match_frequencies(freq_hz: np.ndarray, *, truth_freq_hz: np.ndarray,
+                      rtol: float = SPURIOUS_FREQ_RTOL) -> FrequencyMatch:
+    """Pair frequencies with their nearest truth modes; flag the ones no truth mode explains.
+
+    Parameters
+    ----------
+    freq_hz : (N,) identified natural frequencies, Hz, > 0.
+    truth_freq_hz : (n_true,) truth natural frequencies, Hz, > 0.
+    rtol : relative frequency tolerance of a match.
+
+    Returns
+    -------
+    FrequencyMatch
+    """
+    f = np.asarray(freq_hz, dtype=float)
+    ft = np.asarray(truth_freq_hz, dtype=float)
+    if f.ndim != 1 or ft.ndim != 1 or ft.size == 0:
+        raise ValueError(f"freq_hz {f.shape} and truth_freq_hz {ft.shape} must be 1-D, truth non-empty")
+    if f.size == 0:
+        return FrequencyMatch(truth_index=np.zeros(0, int), freq_err=np.zeros(0), is_spurious=np.zeros(0, bool))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.abs(np.log(np.abs(f)[:, None] / ft[None, :]))
+    idx = np.argmin(np.nan_to_num(dist, nan=np.inf), axis=1)
+    err = (f - ft[idx]) / ft[idx]
+    spur = ~(np.abs(err) <= rtol)
+    for j in np.unique(idx[~spur]):
+        same = np.flatnonzero((idx == j) & ~spur)
+        if same.size > 1:
+            spur[same[np.argsort(np.abs(err[same]), kind="stable")[1:]]] = True
+    return FrequencyMatch(truth_index=idx, freq_err=err, is_spurious=spur)
+
+
+def found_truth_modes(freq_hz: np.ndarray, *, truth_freq_hz: np.ndarray, rtol: float = SPURIOUS_FREQ_RTOL) -> np.ndarray:
+    """Which truth modes have an identified frequency within ``rtol`` of theirs.
+
+    Parameters
+    ----------
+    freq_hz : (N,) identified (kept) natural frequencies, Hz.
+    truth_freq_hz : (n_true,) truth natural frequencies, Hz.
+    rtol : relative frequency tolerance.
+
+    Returns
+    -------
+    (n_true,) bool.
+    """
+    f = np.asarray(freq_hz, dtype=float)
+    ft = np.asarray(truth_freq_hz, dtype=float)
+    if f.size == 0:
+        return np.zeros(ft.shape, bool)
+    return np.any(np.abs(f[None, :] / ft[:, None] - 1.0) <= rtol, axis=1)
+
+
+def modal_energy_share(omega_rad_s: np.ndarray, zeta: np.ndarray, phi_sensors: np.ndarray,
+                       phi_inputs: np.ndarray, *, n_t: int, dt_s: float) -> np.ndarray:
+    """Share of each mode in the noise-free impulse-response energy of a record.
+
+    Mode i of a proportionally damped structure contributes
+    Y_k^(i) = h_i[k] phi_y,i phi_u,i^T to the velocity Markov parameters (unit-sample ZOH
+    force pulse), h_i the ZOH pulse response of eta'' + 2 zeta w eta' + w^2 eta = u,
+    output eta'. Its energy over the record is E_i = sum_k h_i[k]^2 ||phi_y,i||^2 ||phi_u,i||^2;
+    the share is E_i / sum_j E_j (the sum of modal energies: the cross terms average out
+    between modes of distinct frequencies). The noise energy of ``harness.sim.impulse.add_noise``
+    at fraction nu is nu^2 times the total, so a share is read against nu^2.
+
+    Parameters
+    ----------
+    omega_rad_s : (n,) natural frequencies, rad/s, > 0.
+    zeta : (n,) damping ratios.
+    phi_sensors : (n_y, n) mass-normalized shapes at the sensors, 1/sqrt(kg).
+    phi_inputs : (n_u, n) mass-normalized shapes at the inputs, 1/sqrt(kg).
+    n_t : record length, samples (k = 0 .. n_t - 1).
+    dt_s : sample period, s.
+
+    Returns
+    -------
+    (n,) shares, summing to 1.
+    """
+    w = np.asarray(omega_rad_s, dtype=float)
+    z = np.asarray(zeta, dtype=float)
+    if w.ndim != 1 or z.shape != w.shape or np.any(w <= 0):
+        raise ValueError(f"omega_rad_s {w.shape} (> 0) and zeta {z.shape} must be (n,) arrays")
+    lam = -z * w + 1j * w * np.sqrt(1.0 - z**2)                    # continuous pole, Im > 0
+    zd = np.exp(lam * dt_s)
+    # velocity pulse response of one mode: residue r = lam / (lam - conj lam) of eta' per pole;
+    # ZOH pulse: B_d = (z - 1) / lam per unit force, so h[k] = 2 Re(r (z - 1) / lam z^(k-1)), k >= 1
+    coef = 2.0 * (zd - 1.0) / (lam - lam.conj())
+    # sum_{k=1}^{n_t-1} Re(c z^(k-1))^2 = (|c|^2 S(|z|^2) + Re(c^2 S(z^2))) / 2, S(q) = sum_{j<n_t-1} q^j
+    energy_h = 0.5 * (np.abs(coef) ** 2 * _geometric_sum(np.abs(zd) ** 2, n_t - 1)
+                      + np.real(coef**2 * _geometric_sum(zd**2, n_t - 1)))
+    e = energy_h * np.sum(np.asarray(phi_sensors) ** 2, axis=0) * np.sum(np.asarray(phi_inputs) ** 2, axis=0)
+    return e / e.sum()
+
+
+def _geometric_sum(q: np.ndarray, n: int) -> np.ndarray:
+    """sum_{j<n} q^j for |q| < 1 (complex allowed)."""
+    return -np.expm1(n * np.log(q)) / -np.expm1(np.log(q))

@@ -21,7 +21,7 @@ from harness.report.tables import table_to_csv, table_to_markdown
 from harness.sim.plant import TruthModel
 from harness.stages.closed_loop import COVARIANCE_COLUMNS, ClosedLoopResult, CovarianceRow
 from harness.stages.control import ControlResult
-from harness.stages.identify import IdentifyResult
+from harness.stages.identify import IdentifyResult, rejected_reason
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult, model_for, plant_from_mjcf, plant_result
 
@@ -142,9 +142,11 @@ def write_impulse(run: RunDir, res: ImpulseResult) -> None:
 def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse: ImpulseResult) -> None:
     """era.npz, modal.npz, moms.npz, modes.csv and results/identify.npz.
 
-    ``era.npz``: discrete and continuous realization (``A_d``..``D_d``, ``A_c``..``D_c``),
-    ``dt_s`` (s), Hankel singular values, order study and rejected poles;
-    ``modal.npz``: identified ``omega_rad_s``, ``freq_hz``, ``zeta``, mode shapes, ERA
+    ``era.npz``: discrete and continuous realization (``A_d``..``D_d``, ``A_c``..``D_c``; the
+    continuous one holds every stable oscillatory ERA mode, kept or not),
+    ``dt_s`` (s), Hankel singular values, order study, rejected poles, and per ERA mode the
+    criterion's decision (``kept``, ``drop_reason``, ``persistence``);
+    ``modal.npz``: the kept modes' ``omega_rad_s``, ``freq_hz``, ``zeta``, mode shapes, ERA
     indicators and the match to the truth; ``moms.npz``: the minimum-order model
     (``Kbar``, ``Mbar``, ``Dbar``, ...) and the interface-mass ranking;
     ``modes.csv``: see ``modes_csv``.
@@ -161,8 +163,9 @@ def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse
         The impulse result the model was identified from (its ``dt_s``, s, goes into
         ``era.npz``).
     """
-    real, modes, mm, sc = res.realization, res.modes, res.moms, res.score
+    real, modes, mm, sc, sel = res.realization, res.modes, res.moms, res.score, res.selection
     truss, m = plant.truss, sc.match
+    kept = sel.kept_index
     f_id = modes.omega_rad_s / (2 * np.pi)
     codec.save(result_path(run, "identify"), res)
     save_npz(run.path("era.npz"), A_d=real.discrete.a, B_d=real.discrete.b, C_d=real.discrete.c, D_d=real.discrete.d,
@@ -171,10 +174,11 @@ def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse
              n_block_cols=real.n_block_cols, orders=res.study.orders, kbar_norm=res.study.kbar_norm,
              kbar6_norm=res.study.kbar6_norm, kbar_true_norm=sc.kbar_true_norm, kbar6_true_norm=sc.kbar6_true_norm,
              rejected_lambda_c=np.array([p.lambda_c for p in real.rejected], dtype=complex),
-             rejected_reason=np.array([p.reason for p in real.rejected], dtype=str))
+             rejected_reason=np.array([p.reason for p in real.rejected], dtype=str),
+             kept=sel.kept, drop_reason=np.array(sel.reasons, dtype=str), persistence=sel.persistence)
     save_npz(run.path("modal.npz"), omega_rad_s=modes.omega_rad_s, freq_hz=f_id, zeta=modes.zeta,
              phi_sensors=modes.phi_sensors, phi_inputs=modes.phi_inputs, Xi=modes.Xi, collocated=modes.collocated,
-             complexity=modes.complexity, msv=res.msv, emac=real.modes.emac, mpc=real.modes.mpc,
+             complexity=modes.complexity, msv=res.msv, emac=real.modes.emac[kept], mpc=real.modes.mpc[kept],
              truth_mode=m.truth_index + 1, freq_err=m.freq_err, zeta_err=m.zeta_err, shape_err=m.shape_err,
              sensor_names=np.array(truss.sensor_names), actuator_names=np.array(truss.actuator_names))
     save_npz(run.path("moms.npz"), Kbar=mm.Kbar, Mbar=mm.Mbar, Dbar=mm.Dbar, Khat=mm.Khat, Mhat=mm.Mhat,
@@ -184,13 +188,19 @@ def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse
     write_text(run.path("modes.csv"), modes_csv(res, plant))
 
 
+#: Columns of ``modes.csv``.
+MODES_COLUMNS = ("era_mode", "kept", "mode", "truth_mode", "f_true_hz", "f_id_hz", "freq_err_percent", "spurious",
+                 "zeta_id", "zeta_err", "shape_err", "msv", "emac", "mpc", "complexity", "persistence", "reason")
+
+
 def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
-    """Per identified mode: matched truth mode, frequencies, errors and the ERA indicators.
+    """Every ERA mode and rejected pole of the chosen order: the criterion's decision, the truth match.
 
     Parameters
     ----------
     res : harness.stages.identify.IdentifyResult
-        The identified modes and their score against the truth (``res.score.match``).
+        The identified modes, the criterion's decision (``res.selection``) and their score
+        against the truth (``res.score``).
     plant : harness.stages.plant.PlantResult
         The plant whose truth frequencies (``truth.omega_rad_s``, rad/s) the modes
         were matched to.
@@ -198,20 +208,41 @@ def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
     Returns
     -------
     str
-        CSV text, a header ``mode,truth_mode,f_true_hz,f_id_hz,freq_err_percent,zeta_id,
-        zeta_err,shape_err,msv,emac,mpc,complexity`` and one row per identified mode
-        (1-based mode numbers, frequencies in Hz, frequency error in percent), ending
-        in a newline.
+        CSV text with the header ``MODES_COLUMNS`` and one row per ERA mode (ascending
+        frequency), then one per rejected pole (unstable or real: ``era_mode`` empty).
+        ``era_mode`` is the 1-based row of the ERA mode table, ``kept`` 1 if the
+        harness's criterion kept it (then ``mode`` is its 1-based number among the
+        identified modes), ``reason`` why it was dropped; ``truth_mode``, ``f_true_hz``,
+        ``freq_err_percent`` and ``spurious`` (1: no truth mode within 0.5 %, scoring only)
+        compare with the nearest truth mode; ``zeta_err`` and ``shape_err`` are given for
+        kept modes (mass-normalized shapes exist only for them). Frequencies in Hz.
     """
-    modes, real, m = res.modes, res.realization, res.score.match
+    sel, real, em, m = res.selection, res.realization, res.score.era_match, res.score.match
     f_true = plant.truth.omega_rad_s / (2 * np.pi)
-    match = m.truth_index
-    head = "mode,truth_mode,f_true_hz,f_id_hz,freq_err_percent,zeta_id,zeta_err,shape_err,msv,emac,mpc,complexity"
-    rows = [f"{i + 1},{match[i] + 1},{f_true[match[i]]:.6f},{modes.omega_rad_s[i] / (2 * np.pi):.6f},"
-            f"{100 * m.freq_err[i]:.5f},{modes.zeta[i]:.6g},{m.zeta_err[i]:.3g},{m.shape_err[i]:.4g},"
-            f"{real.modes.msv[i]:.4f},{real.modes.emac[i]:.4f},{real.modes.mpc[i]:.4f},{modes.complexity[i]:.3g}"
-            for i in range(modes.n_modes)]
-    return "\n".join([head, *rows]) + "\n"
+    number = {int(i): k for k, i in enumerate(sel.kept_index)}
+    rows = []
+    for i in range(sel.n_modes):
+        j = em.truth_index[i]
+        k = number.get(i)
+        kept_cols = (f"{k + 1}", f"{m.zeta_err[k]:.3g}", f"{m.shape_err[k]:.4g}") if k is not None else ("", "", "")
+        rows.append([f"{i + 1}", f"{int(sel.kept[i])}", kept_cols[0], f"{j + 1}", f"{f_true[j]:.6f}",
+                     f"{sel.freq_hz[i]:.6f}", f"{100 * em.freq_err[i]:.5f}", f"{int(em.is_spurious[i])}",
+                     f"{sel.zeta[i]:.6g}", kept_cols[1], kept_cols[2], f"{sel.msv[i]:.4f}", f"{sel.emac[i]:.4f}",
+                     f"{sel.mpc[i]:.4f}", f"{sel.complexity[i]:.3g}", f"{sel.persistence[i]:.3f}",
+                     _csv_text(sel.reasons[i])])
+    for pole in real.rejected:
+        f = abs(pole.lambda_c) / (2 * np.pi)
+        j = int(np.argmin(np.abs(f - f_true)))
+        zeta = -pole.lambda_c.real / abs(pole.lambda_c) if abs(pole.lambda_c) > 0 else float("nan")
+        rows.append(["", "0", "", f"{j + 1}", f"{f_true[j]:.6f}", f"{f:.6f}",
+                     f"{100 * (f - f_true[j]) / f_true[j]:.5f}", "1", f"{zeta:.6g}", "", "", "", "", "", "", "",
+                     _csv_text(rejected_reason(pole, rigid_body_expected=not plant.truss.spec.fixed_nodes))])
+    return "\n".join([",".join(MODES_COLUMNS), *(",".join(r) for r in rows)]) + "\n"
+
+
+def _csv_text(text: str) -> str:
+    """A CSV cell: quoted (the reasons contain commas and semicolons)."""
+    return '"' + text.replace('"', "'") + '"' if text else ""
 
 
 # --------------------------------------------------------------------------- control

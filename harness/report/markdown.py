@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from harness.config import Config
 from harness.report.claims import claims_markdown, table2_comparison_markdown
 from harness.report.tables import table_to_markdown
@@ -11,13 +13,22 @@ from harness.stages.identify import IdentifyResult
 
 
 def identify_markdown(res: IdentifyResult) -> str:
-    """The identification paragraph (Figs. 3-5, Table 2's full-order row)."""
+    """The identification paragraph (Figs. 3-5, Table 2's full-order row) and the per-mode decision table."""
     s = res.summary()
-    return (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s['kbar_converged_order']} on "
+    sel = res.selection
+    c = sel.criteria
+    text = (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s['kbar_converged_order']} on "
             f"(figures/order_convergence.png, cf. Fig. 3). "
             f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
-            f"{s['n_modes_identified']} modes identified, {s['n_rejected_poles']} poles rejected "
-            f"({'; '.join(s['rejected']) or 'none'}); truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
+            f"{sel.n_modes} ERA modes, of which the physical-mode criterion (moms.selection: found in >= "
+            f"{100 * c.persistence_min:.0f} % of the other orders of the sweep, EMAC >= {c.emac_min:g}, MPC >= "
+            f"{c.mpc_min:g}, complexity <= {c.complexity_max:g}, 0 < zeta < {c.zeta_max:g}, f >= {c.rigid_max_hz:g} Hz, "
+            f"mass-normalizable) kept {s['n_modes_identified']} and dropped {s['n_modes_dropped']}; "
+            f"{s['n_rejected_poles']} poles rejected ({'; '.join(s['rejected']) or 'none'}). "
+            f"Scored against the truth (simulated data only; the criterion does not see it): "
+            f"{len(s['spurious_kept'])} kept modes are spurious (> 0.5 % from every truth mode"
+            f"{': ' + ', '.join(s['spurious_kept']) if s['spurious_kept'] else ''}); "
+            f"truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
             f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
             f"damping-ratio error max {s['max_abs_zeta_err']:.2e} (median {s['median_abs_zeta_err']:.1e}); "
             f"identified Kbar vs truth Guyan Kbar: {s['Kbar_rel_err_percent']:.3f} % (spectral norm).\n"
@@ -25,6 +36,33 @@ def identify_markdown(res: IdentifyResult) -> str:
             f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
             f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "
             f"stabilization.png, Khat.png (Fig. 4), Mhat.png (Fig. 5), frf_identified.png.\n")
+    return text + "\n" + modes_table_markdown(res)
+
+
+def modes_table_markdown(res: IdentifyResult) -> str:
+    """Every ERA mode and rejected pole: frequency, the truth mode it matches, kept or the reasons it was dropped.
+
+    Parameters
+    ----------
+    res : the identify stage's result.
+
+    Returns
+    -------
+    A Markdown table (one row per ERA mode, then per rejected pole).
+    """
+    sel, em, real = res.selection, res.score.era_match, res.realization
+    share = res.score.energy_share
+    lines = ["| ERA mode | f, Hz | zeta | truth mode (share of energy) | f error | kept | persistence | EMAC | MPC | "
+             "complexity | MSV | reason dropped |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for i in range(sel.n_modes):
+        j = em.truth_index[i]
+        truth = "none (spurious)" if em.is_spurious[i] else f"{j + 1} ({share[j]:.1e})"
+        lines.append(f"| {i + 1} | {sel.freq_hz[i]:.3f} | {sel.zeta[i]:.2e} | {truth} | {100 * em.freq_err[i]:+.3f} % | "
+                     f"{'yes' if sel.kept[i] else 'no'} | {sel.persistence[i]:.2f} | {sel.emac[i]:.3f} | "
+                     f"{sel.mpc[i]:.3f} | {sel.complexity[i]:.3f} | {sel.msv[i]:.3f} | {sel.reasons[i]} |")
+    for p in real.rejected:
+        lines.append(f"| pole | {abs(p.lambda_c) / (2 * np.pi):.3f} | | | | no | | | | | | {p.reason} |")
+    return "\n".join(lines) + "\n"
 
 
 def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:

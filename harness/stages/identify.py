@@ -12,20 +12,37 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness.cancel import CancelToken
-from harness.config import IdentificationConfig
+from harness.config import ConfigError, ControlConfig, IdentificationConfig
 from harness.progress import Reporter
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult
-from moms import cbsi, era, ranking, reduction
-from moms.era import Realization, StabilizationDiagram
+from moms import cbsi, era, ranking, reduction, selection
+from moms.era import Realization, RejectedPole, StabilizationDiagram
 from moms.mass_stiffness import MomsModel, build_moms, guyan_stiffness, kbar_from_shapes
 from moms.ranking import Ranking
+from moms.rigid import PLANAR_RIGID_MODES, RigidModes, merge_modes, rigid_cluster, rigid_modes
 from moms.reduction import StaticCompleteness
-from moms.scoring import ModeMatch, match_modes
+from moms.scoring import FrequencyMatch, ModeMatch, match_frequencies, match_modes, modal_energy_share
+from moms.selection import ModeSelection
 from moms.types import NormalModes
 
 #: ||Kbar|| is "converged" from the first order after which it stays within this of the last order's.
 KBAR_CONVERGED_RTOL = 1e-3
+#: Automatic order sweep (``order_sweep_min/max = 0``): from the order minus / plus these many
+#: states (the paper's Fig. 3 sweep 40..80 around order 70).
+SWEEP_BELOW = 30
+SWEEP_ABOVE = 10
+#: ``order = 0``: Hankel singular values factored to find the noise floor (``moms.era.auto_order``;
+#: the lower half of them must be noise: signal ranks up to 300, i.e. 150 modes), bounded by the
+#: Hankel rank.
+AUTO_PROBE_SV = 600
+
+
+class IdentificationError(ConfigError):
+    """The identified model cannot deliver what the configuration asks for (e.g. too few modes).
+
+    A ``ConfigError``: the CLI prints its one line and exits with code 2.
+    """
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +79,10 @@ class TruthScore:
     kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2.
     static_completeness : the full identified model's zero-frequency receptance against
         the truth's (Eq. 29).
+    era_match : nearest truth mode of every ERA mode at the chosen order, kept or dropped
+        (rows of ``IdentifyResult.selection``).
+    energy_share : (n_true,) share of each truth mode in the noise-free response energy
+        (``moms.scoring.modal_energy_share``, the test record's length).
     """
 
     match: ModeMatch
@@ -70,6 +91,8 @@ class TruthScore:
     kbar6_true_norm: float
     kbar_rel_err: float
     static_completeness: StaticCompleteness
+    era_match: FrequencyMatch
+    energy_share: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,25 +117,33 @@ class IdentifyResult:
 
     Attributes
     ----------
-    realization : ERA realization at the configured order (poles, modes table, rejected poles).
-    modes : mass-normalized normal modes from CBSI.
+    realization : ERA realization at the chosen order (poles, modes table, rejected poles).
+    selection : the physical-mode decision for every mode of ``realization.modes``
+        (``moms.selection``, CBSI's drops included); only kept modes go on.
+    modes : mass-normalized normal modes from CBSI of the kept modes.
     moms : minimum-order mass/stiffness model (Eqs. 13-20).
     interface_mass : effective interface mass ranking of the residual coordinates (Eq. 23).
     study : order study and stabilization diagram.
-    score : comparison with the truth.
+    score : comparison with the truth (of the elastic modes; MOMS with all).
+    rigid : free-free only: the rigid-body modes (``moms.rigid``), the first
+        ``rigid.modes.n_modes`` of ``modes``; ``None`` for a fixed truss.
     """
 
     realization: Realization
+    selection: ModeSelection
     modes: NormalModes
     moms: MomsModel
     interface_mass: Ranking
     study: OrderStudy
     score: TruthScore
+    rigid: RigidModes | None = None
 
     @property
     def msv(self) -> np.ndarray:
         """(N,) modal singular values of the identified modes (Juang 1994 eq. 5.50), max 1."""
-        return self.realization.modes.msv
+        msv = self.realization.modes.msv[self.selection.kept_index]
+        n_rigid = 0 if self.rigid is None else self.rigid.modes.n_modes  # rigid-body modes: not ranked (NaN)
+        return np.concatenate([np.full(n_rigid, np.nan), msv]) if n_rigid else msv
 
     @property
     def model(self) -> IdentifiedModel:
@@ -121,11 +152,16 @@ class IdentifyResult:
 
     def summary(self) -> dict[str, object]:
         """JSON-able key figures (manifest, report)."""
-        real, m, sc = self.realization, self.score.match, self.score.static_completeness
+        real, m, sc, sel = self.realization, self.score.match, self.score.static_completeness, self.selection
+        em = self.score.era_match
+        spurious = [int(i) for i in sel.kept_index if em.is_spurious[i]]
         return {
             "order": real.order, "kbar_converged_order": self.study.converged_order,
             "n_modes_identified": self.modes.n_modes, "n_rejected_poles": len(real.rejected),
             "rejected": [f"{p.reason} (f = {abs(p.lambda_c) / (2 * np.pi):.2f} Hz)" for p in real.rejected],
+            "n_modes_dropped": int(sel.dropped_index.size),
+            "dropped": [f"{sel.freq_hz[i]:.2f} Hz: {sel.reasons[i]}" for i in sel.dropped_index],
+            "spurious_kept": [f"{sel.freq_hz[i]:.2f} Hz" for i in spurious],
             "missed_truth_modes": [int(i) + 1 for i in m.missed],
             "max_abs_freq_err_percent": float(100 * np.abs(m.freq_err).max()),
             "median_abs_freq_err_percent": float(100 * np.median(np.abs(m.freq_err))),
@@ -135,73 +171,185 @@ class IdentifyResult:
             "static_completeness_percent_norm_difference": sc.percent_norm_difference,
             "static_completeness_percent_error_norm": sc.percent_error_norm,
             "hankel_block_rows": real.n_block_rows, "hankel_block_cols": real.n_block_cols,
+            "rigid_body_pole_freq_hz": [] if self.rigid is None else self.rigid.cluster.freq_hz.tolist(),
         }
 
 
-def sweep_orders(cfg: IdentificationConfig) -> list[int]:
-    """The ERA orders of the study: the configured sweep, plus the chosen order if it is off the grid.
+def sweep_orders(cfg: IdentificationConfig, order: int | None = None) -> list[int]:
+    """The ERA orders of the study: the sweep, plus the chosen order if it is off the grid.
 
     Parameters
     ----------
-    cfg : identification settings.
+    cfg : identification settings; ``order_sweep_min/max = 0`` means ``order - SWEEP_BELOW`` /
+        ``order + SWEEP_ABOVE``.
+    order : the chosen order (default ``cfg.order``; needed when ``cfg.order = 0``, automatic).
     """
-    orders = list(range(cfg.order_sweep_min, cfg.order_sweep_max + 1, cfg.order_sweep_step))
-    return orders if cfg.order in orders else sorted(set(orders) | {cfg.order})
+    order = cfg.order if order is None else int(order)
+    lo = cfg.order_sweep_min or max(2, order - SWEEP_BELOW)
+    hi = cfg.order_sweep_max or order + SWEEP_ABOVE
+    orders = list(range(lo, hi + 1, cfg.order_sweep_step))
+    return orders if order in orders else sorted(set(orders) | {order})
 
 
-def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConfig, *,
+def required_modes(ctl: ControlConfig, n_u: int) -> int:
+    """Fewest identified modes the control stage needs: the largest ROM / Table 1 order, MOMS's n_u + 1.
+
+    Parameters
+    ----------
+    ctl : control settings (``rom_sizes``, ``table1_n_c``, first-order states).
+    n_u : number of actuators (MOMS retains them and needs one residual mode, Eq. 24).
+    """
+    return max(max(ctl.rom_sizes, default=0) // 2, ctl.table1_n_c // 2, n_u + 1)
+
+
+def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
+                         rigid_body_expected: bool) -> tuple[ModeSelection, NormalModes]:
+    """The physical-mode criterion on one realization, then CBSI of the kept modes.
+
+    Parameters
+    ----------
+    real : the realization judged.
+    sweep : all realizations of the order sweep (persistence).
+    collocated : (n_u,) collocated sensor row of each input.
+    rigid_body_expected : free-free structure (poles below ``RIGID_MAX_HZ`` are rigid-body).
+
+    Returns
+    -------
+    (selection with CBSI's drops added, the kept modes mass-normalized).
+    """
+    sel = selection.select_modes(real.modes, persistence=selection.persistence(real, sweep),
+                                 complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected)
+    idx = sel.kept_index
+    res = cbsi.normalize_modes(era.continuous_subset(real, idx), collocated=collocated)
+    for d in res.dropped:
+        sel = sel.drop([idx[d.index]], f"CBSI: {d.reason}")
+    return sel, res.modes
+
+
+def rejected_reason(pole: RejectedPole, *, rigid_body_expected: bool) -> str:
+    """Why ERA left a pole out, with the rigid-body label of ``moms.selection`` for poles near s = 0.
+
+    Parameters
+    ----------
+    pole : an unstable or real pole of ``Realization.rejected``.
+    rigid_body_expected : free-free structure (a pole below ``RIGID_MAX_HZ`` is rigid-body).
+
+    Returns
+    -------
+    The reason text.
+    """
+    f = abs(pole.lambda_c) / (2 * np.pi)
+    if f < selection.RIGID_MAX_HZ:
+        label = selection.RIGID_REASON if rigid_body_expected else "noise (no rigid-body mode expected)"
+        return f"{pole.reason}; f = {f:.3g} Hz < {selection.RIGID_MAX_HZ:g} Hz: {label}"
+    return pole.reason
+
+
+def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConfig, *, min_modes: int = 1,
              cancel: CancelToken | None = None, progress: Reporter | None = None) -> IdentifyResult:
-    """ERA order study on the noisy Markov parameters, CBSI at the chosen order, MOMS.
+    """ERA order study on the noisy Markov parameters, the physical-mode criterion, CBSI, MOMS.
 
     Parameters
     ----------
     impulse : the test data (``Y_noisy`` is used; nothing else of it).
-    plant : where the sensors sit (collocated rows) and, for ``TruthScore`` only, the truth.
-    cfg : ERA order, Hankel size, order sweep.
+    plant : where the sensors sit (collocated rows), whether the truss is free-free, and,
+        for ``TruthScore`` only, the truth.
+    cfg : ERA order (0: ``moms.era.auto_order`` from the Hankel singular values), Hankel
+        size, order sweep.
+    min_modes : fewest kept modes the later stages need (``required_modes``).
     cancel : checked between the study and the final model.
     progress : gets one-line messages.
 
     Returns
     -------
     ``IdentifyResult``.
+
+    Raises
+    ------
+    IdentificationError
+        If fewer than ``min_modes`` modes pass the criterion at the chosen order.
     """
-    truth, truss = plant.truth, plant.truss
+    truss = plant.truss
     Y, dt = impulse.Y_noisy, impulse.dt_s
     collocated = np.array(truss.collocated_rows)
-    orders = sweep_orders(cfg)
-    reals = era.era_orders(Y, dt, orders=orders, n_block_rows=cfg.hankel_block_rows or None,
-                           n_block_cols=cfg.hankel_block_cols or None)
+    rigid = not truss.spec.fixed_nodes
+    rows, cols = cfg.hankel_block_rows or None, cfg.hankel_block_cols or None
+    if cfg.order:
+        order = cfg.order
+        orders = sweep_orders(cfg, order)
+        fac = era.factor_hankel(Y, dt, max_order=max(orders), n_block_rows=rows, n_block_cols=cols)
+    else:
+        alpha, beta = era.hankel_size(Y.shape, n_block_rows=rows, n_block_cols=cols)
+        probe = min(AUTO_PROBE_SV, alpha * Y.shape[1], beta * Y.shape[2]) - era.SV_EXTRA
+        fac = era.factor_hankel(Y, dt, max_order=probe, n_block_rows=rows, n_block_cols=cols)
+        n_signal = era.signal_order(fac.hankel_sv)
+        if 2 * n_signal > fac.hankel_sv.size:
+            raise IdentificationError(
+                f"identification.order = 0 (automatic): {n_signal} of the {fac.hankel_sv.size} Hankel singular values "
+                f"factored are above the noise floor, so the floor is not seen; set identification.order (even, "
+                f"e.g. {2 * n_signal}) or more Hankel block rows/columns")
+        order = min(era.auto_order(fac.hankel_sv), fac.numerical_rank)
+        orders = [o for o in sweep_orders(cfg, order) if o <= fac.numerical_rank]
+        if progress:
+            progress.line(f"automatic ERA order {order}: {era.signal_order(fac.hankel_sv)} Hankel singular values "
+                          f"above {era.NOISE_FLOOR_FACTOR:g} x the noise floor, x {era.ORDER_MARGIN:g}")
+    reals = [era.realize(fac, o) for o in orders]
     if cancel is not None:
         cancel.check()
     n_sensors = len(truss.sensor_dof)
-    norms, norms6 = [], []
+    norms, norms6, chosen = [], [], None
     for r in reals:
-        md = cbsi.cbsi(r.continuous, collocated=collocated)
-        norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2))
+        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid)
+        if r.order == order:
+            chosen = (r, sel, md)
+        norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2) if md.n_modes else np.nan)
         norms6.append(np.linalg.norm(kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
                       if md.n_modes >= n_sensors else np.nan)
     if progress:
         progress.line(f"ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
-                 f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
+                      f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
     last = norms[-1]
-    converged = next(o for k, o in enumerate(orders) if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:]))
+    converged = next((o for k, o in enumerate(orders) if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:])),
+                     orders[-1])
     study = OrderStudy(orders=np.array(orders), kbar_norm=np.array(norms), kbar6_norm=np.array(norms6),
                        converged_order=converged, stabilization=era.stabilization_diagram(reals))
-    real = reals[orders.index(cfg.order)]
-    modes = cbsi.cbsi(real.continuous, collocated=collocated)
-    mm = build_moms(modes)
-    return IdentifyResult(realization=real, modes=modes, moms=mm, interface_mass=ranking.effective_interface_mass(mm.Mc),
-                          study=study, score=score_against_truth(modes, mm, plant))
+    real, sel, modes = chosen
+    if modes.n_modes < min_modes:
+        raise IdentificationError(
+            f"identification at order {order}: {modes.n_modes} of {real.modes.n_modes} ERA modes kept "
+            f"({sel.dropped_index.size} dropped, see the reasons in modes.csv), but the configured ROM sizes need "
+            f">= {min_modes} modes (control.rom_sizes / table1_n_c <= {2 * modes.n_modes} states); lower them, "
+            f"or lower the noise")
+    if progress:
+        progress.line(f"physical-mode criterion: {modes.n_modes} of {real.modes.n_modes} ERA modes kept, "
+                      f"{sel.dropped_index.size} dropped, {len(real.rejected)} poles rejected")
+    elastic, fit = modes, None
+    if rigid:  # free-free (moms.rigid): the pole cluster at z ~ 1 of the discrete model, normalized jointly
+        fit = rigid_modes(rigid_cluster(real.discrete), collocated=collocated, n_rigid=PLANAR_RIGID_MODES)
+        modes = merge_modes(fit.modes, elastic)
+        if progress:
+            progress.line(f"rigid-body modes: {fit.cluster.n_poles} poles below {selection.RIGID_MAX_HZ:g} Hz "
+                          f"(max {fit.cluster.freq_hz.max():.2g} Hz), {PLANAR_RIGID_MODES} mass-normalized "
+                          f"through the driving points, residue truncation {fit.truncation_error:.2g}")
+    mm = build_moms(modes)  # Eq. (15) with the rigid-body partition when free-free
+    return IdentifyResult(realization=real, selection=sel, modes=modes, moms=mm,
+                          interface_mass=ranking.effective_interface_mass(mm.Mc), study=study,
+                          score=score_against_truth(elastic, mm, plant, real=real, n_t=Y.shape[0], dt_s=dt),
+                          rigid=fit)
 
 
-def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult) -> TruthScore:
+def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *, real: Realization,
+                        n_t: int, dt_s: float) -> TruthScore:
     """``TruthScore`` of identified modes and their MOMS model.
 
     Parameters
     ----------
-    modes : identified normal modes.
+    modes : identified (kept) normal modes.
     mm : their MOMS model.
     plant : the plant stage's result (truth and truss).
+    real : the realization they came from (every ERA mode is matched too).
+    n_t : record length, samples, and ``dt_s`` its sample period, s (energy shares).
+    dt_s : sample period, s.
     """
     truth, truss = plant.truth, plant.truss
     kbar_true = guyan_stiffness(truth.K, truss.actuator_dof)
@@ -209,7 +357,10 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult) -
     match = match_modes(modes, omega_true_rad_s=truth.omega_rad_s, zeta_true=truth.zeta,
                         phi_sensors_true=truth.C_vel @ truth.Phi)
     sc = reduction.static_completeness(reduction.full_order_model(modes).system, truth.second_order.state_space())
-    return TruthScore(match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
+    phi_y, phi_u = truth.C_vel @ truth.Phi, truth.B_force.T @ truth.Phi
+    return TruthScore(era_match=match_frequencies(real.modes.freq_hz, truth_freq_hz=truth.omega_rad_s / (2 * np.pi)),
+                      energy_share=modal_energy_share(truth.omega_rad_s, truth.zeta, phi_y, phi_u, n_t=n_t, dt_s=dt_s),
+                      match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
                       kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
                       kbar_rel_err=float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)),
                       static_completeness=sc)

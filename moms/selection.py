@@ -1,0 +1,251 @@
+"""Which identified modes are physical: a criterion from the test data alone (no truth model).
+
+ERA fits every pole the Hankel matrix needs to reproduce the data at the chosen order,
+and over-specifying the order (the standard practice, Juang 1994 Sec. 5.6; Pappa et al.
+1993) also returns *computational* modes that fit noise. They are told apart from the
+structure's modes by indicators ERA and CBSI compute anyway:
+
+* **persistence** (stabilization): a physical mode reappears, at the same frequency and
+  with the same shape at the sensors, in the realizations of the other orders of the
+  order sweep; a noise mode moves (fraction of the other orders in which it is found,
+  ``persistence``);
+* **EMAC** (extended modal amplitude coherence, Pappa et al. 1993): a physical mode's
+  observability / controllability rows predicted forward by z^T agree with the ones
+  identified T steps later; a noise mode's do not (EMAC ~ 0);
+* **MPC** (modal phase collinearity) of the sensor shape and the CBSI **complexity** of
+  its residue: a proportionally damped structure has real (collinear) modes;
+* **damping range**: a physical mode of a lightly damped structure has 0 < zeta <
+  ``ZETA_MAX``;
+* **rigid-body band**: poles below ``moms.rigid.RIGID_MAX_HZ`` are not elastic modes:
+  rigid-body modes of a free-free structure (taken from the discrete model by
+  ``moms.rigid``) or, for a fixed structure, noise.
+
+Default thresholds were chosen from ``benchmarks/study_identification.py`` (noise
+1-20 %, 5 seeds, five truss layouts; the numbers are in the README): see the
+constants below. A mode is kept if it passes every test; every dropped mode carries
+all the reasons it failed.
+
+MSV (modal singular value, Juang 1994 eq. 5.50) is reported but is *not* a test: a weakly
+excited physical mode has a small MSV too (0.08 for the 280 Hz mode of the default
+truss at 10 % noise against 0.026 for the spurious 372 Hz one), and a ranking
+criterion (MT-MSV) already uses it downstream.
+
+References
+----------
+R. S. Pappa, K. B. Elliott and A. Schenk, "Consistent-mode indicator for the
+eigensystem realization algorithm", J. Guidance 16(5):852-858, 1993 (EMAC, MPC, CMI).
+J.-N. Juang, *Applied System Identification*, Prentice Hall, 1994, ch. 5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from moms.era import ModeTable, Realization
+from moms.rigid import RIGID_MAX_HZ
+
+#: Persistence match: relative frequency tolerance, 1 % (the classical stabilization-diagram
+#: criterion, ``moms.era.STAB_FREQ_RTOL``).
+PERSIST_FREQ_RTOL = 0.01
+#: Persistence match: MAC of the sensor shapes at least this (classical 0.98, ``moms.era.STAB_MAC_MIN``;
+#: lowered to 0.9 because the weakest true modes at 20 % noise move by MAC 0.9-0.98 between orders).
+PERSIST_MAC_MIN = 0.9
+#: A mode must be found in at least this fraction of the other orders of the sweep (study: spurious
+#: modes kept at 10-20 % noise were found in at most ~1/3 of them, true modes in >= 0.5 but a few).
+PERSISTENCE_MIN = 0.5
+#: Smallest EMAC of a physical mode, 0..1 (study: spurious modes <= 0.02 at every noise level;
+#: true modes below 0.05 only where they are also spurious-looking by persistence).
+EMAC_MIN = 0.05
+#: Smallest MPC of a physical mode (real, proportionally damped modes give 1).
+MPC_MIN = 0.7
+#: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0).
+COMPLEXITY_MAX = 0.3
+#: Damping ratio of a physical mode is in (0, ZETA_MAX): a lightly damped structure (the
+#: truss: 0.1 %) has no mode near critical damping; noise poles often have zeta > 0.1.
+ZETA_MAX = 0.2
+#: Reason given to a pole below ``RIGID_MAX_HZ`` when rigid-body modes are expected.
+RIGID_REASON = "rigid-body (handled by moms.rigid)"
+
+
+@dataclass(frozen=True, eq=False)
+class SelectionCriteria:
+    """Thresholds of the physical-mode criterion (defaults: the module constants).
+
+    Attributes
+    ----------
+    persistence_min : smallest fraction of the other sweep orders in which the mode is found.
+    freq_rtol : persistence match, relative frequency tolerance.
+    mac_min : persistence match, smallest MAC of the sensor shapes.
+    emac_min : smallest EMAC.
+    mpc_min : smallest MPC.
+    complexity_max : largest CBSI complexity.
+    zeta_max : largest damping ratio (the smallest is 0, exclusive).
+    rigid_max_hz : poles below this frequency, Hz, are not elastic modes.
+    """
+
+    persistence_min: float = PERSISTENCE_MIN
+    freq_rtol: float = PERSIST_FREQ_RTOL
+    mac_min: float = PERSIST_MAC_MIN
+    emac_min: float = EMAC_MIN
+    mpc_min: float = MPC_MIN
+    complexity_max: float = COMPLEXITY_MAX
+    zeta_max: float = ZETA_MAX
+    rigid_max_hz: float = RIGID_MAX_HZ
+
+
+@dataclass(frozen=True, eq=False)
+class ModeSelection:
+    """The physical-mode decision for each mode of one ERA ``ModeTable`` (its order of modes).
+
+    Attributes
+    ----------
+    kept : (N,) bool, the mode passed every test.
+    reasons : (N,) why each mode was dropped ("; "-joined when several), "" for a kept mode.
+    persistence : (N,) fraction of the other sweep orders in which the mode was found.
+    emac, mpc, msv, zeta : (N,) the ERA indicators the decision saw (MSV only reported).
+    complexity : (N,) CBSI complexity of each mode's residue.
+    freq_hz : (N,) natural frequency, Hz.
+    criteria : the thresholds applied.
+    """
+
+    kept: np.ndarray
+    reasons: tuple[str, ...]
+    persistence: np.ndarray
+    emac: np.ndarray
+    mpc: np.ndarray
+    msv: np.ndarray
+    zeta: np.ndarray
+    complexity: np.ndarray
+    freq_hz: np.ndarray
+    criteria: SelectionCriteria
+
+    @property
+    def n_modes(self) -> int:
+        """Number of modes N judged (kept and dropped)."""
+        return self.kept.shape[0]
+
+    @property
+    def kept_index(self) -> np.ndarray:
+        """(n_kept,) int indices of the kept modes, ascending (= ascending frequency)."""
+        return np.flatnonzero(self.kept)
+
+    @property
+    def dropped_index(self) -> np.ndarray:
+        """(n_dropped,) int indices of the dropped modes, ascending."""
+        return np.flatnonzero(~self.kept)
+
+    def drop(self, index, reason: str) -> ModeSelection:
+        """A copy with the modes ``index`` also dropped, ``reason`` appended to theirs.
+
+        Parameters
+        ----------
+        index : sequence of int, 0-based mode indices (into this selection's modes).
+        reason : why (e.g. CBSI could not mass-normalize them).
+
+        Returns
+        -------
+        ``ModeSelection``.
+        """
+        idx = np.asarray(index, dtype=int).reshape(-1)
+        kept = self.kept.copy()
+        kept[idx] = False
+        reasons = list(self.reasons)
+        for i in idx:
+            reasons[i] = f"{reasons[i]}; {reason}" if reasons[i] else reason
+        return dataclasses.replace(self, kept=kept, reasons=tuple(reasons))
+
+
+def persistence(realization: Realization, sweep, *, freq_rtol: float = PERSIST_FREQ_RTOL,
+                mac_min: float = PERSIST_MAC_MIN) -> np.ndarray:
+    """Fraction of the other orders of a sweep in which each mode of ``realization`` is found.
+
+    Mode i (frequency f_i, sensor shape c_i) is found at another order if that order's
+    mode j of nearest frequency has |f_j - f_i| < ``freq_rtol`` f_i and
+    MAC(c_i, c_j) = |c_i^H c_j|^2 / (|c_i|^2 |c_j|^2) > ``mac_min`` (the frequency and
+    shape tests of a stabilization diagram, ``moms.era.stabilization_diagram``; damping
+    is left out: at zeta = 0.1 % its 5 % tolerance is 5e-5, below the damping scatter of
+    well identified modes).
+
+    Parameters
+    ----------
+    realization : the realization whose modes are judged.
+    sweep : sequence of ``Realization`` of the order sweep (the one of ``realization`` is
+        skipped by its order); at least one other order.
+    freq_rtol, mac_min : match tolerances.
+
+    Returns
+    -------
+    (N,) array in [0, 1].
+    """
+    others = [r for r in sweep if r.order != realization.order]
+    if not others:
+        raise ValueError(f"persistence needs at least one order other than {realization.order} in the sweep; "
+                         f"got orders {[r.order for r in sweep]}")
+    m = realization.modes
+    count = np.zeros(m.n_modes)
+    if m.n_modes == 0:
+        return count
+    for r in others:
+        o = r.modes
+        if o.n_modes == 0:
+            continue
+        j = np.argmin(np.abs(m.freq_hz[:, None] - o.freq_hz[None, :]), axis=1)
+        near = np.abs(o.freq_hz[j] - m.freq_hz) < freq_rtol * m.freq_hz
+        c1, c2 = m.c_modal, o.c_modal[:, j]
+        mac = np.abs(np.sum(c1.conj() * c2, axis=0)) ** 2 / (
+            np.sum(np.abs(c1) ** 2, axis=0) * np.sum(np.abs(c2) ** 2, axis=0))
+        count += near & (mac > mac_min)
+    return count / len(others)
+
+
+def select_modes(modes: ModeTable, *, persistence: np.ndarray, complexity: np.ndarray,
+                 rigid_body_expected: bool = False,
+                 criteria: SelectionCriteria = SelectionCriteria()) -> ModeSelection:
+    """Decide which identified modes are physical, with every reason for each dropped one.
+
+    Parameters
+    ----------
+    modes : ERA modes of one order (``Realization.modes``), N modes.
+    persistence : (N,) from ``persistence``.
+    complexity : (N,) CBSI complexity of each mode (``moms.cbsi.complexity``).
+    rigid_body_expected : the structure is free-free: a pole below ``criteria.rigid_max_hz``
+        is labelled ``RIGID_REASON`` (``moms.rigid`` takes it) instead of noise.
+    criteria : thresholds.
+
+    Returns
+    -------
+    ``ModeSelection``.
+    """
+    n = modes.n_modes
+    pers = np.asarray(persistence, dtype=float)
+    cx = np.asarray(complexity, dtype=float)
+    if pers.shape != (n,) or cx.shape != (n,):
+        raise ValueError(f"persistence {pers.shape} and complexity {cx.shape} must be ({n},), one per mode")
+    c = criteria
+    tests = (
+        (modes.freq_hz < c.rigid_max_hz,
+         lambda i: RIGID_REASON if rigid_body_expected else
+         f"below {c.rigid_max_hz:g} Hz with no rigid-body mode expected (noise): f = {modes.freq_hz[i]:.3g} Hz"),
+        ((modes.zeta <= 0) | (modes.zeta >= c.zeta_max),
+         lambda i: f"damping out of range: zeta = {modes.zeta[i]:.3g} not in (0, {c.zeta_max:g})"),
+        (pers < c.persistence_min,
+         lambda i: f"not persistent: found in {100 * pers[i]:.0f} % of the other orders < {100 * c.persistence_min:.0f} %"),
+        (~(modes.emac >= c.emac_min),
+         lambda i: f"EMAC {modes.emac[i]:.3f} < {c.emac_min:g}"),
+        (~(modes.mpc >= c.mpc_min),
+         lambda i: f"MPC {modes.mpc[i]:.3f} < {c.mpc_min:g}"),
+        (~(cx <= c.complexity_max),
+         lambda i: f"complexity {cx[i]:.3f} > {c.complexity_max:g}"),
+    )
+    reasons = [[] for _ in range(n)]
+    for fail, why in tests:
+        for i in np.flatnonzero(fail):
+            reasons[i].append(why(i))
+    kept = np.array([not r for r in reasons], dtype=bool)
+    return ModeSelection(kept=kept, reasons=tuple("; ".join(r) for r in reasons), persistence=pers,
+                         emac=modes.emac.copy(), mpc=modes.mpc.copy(), msv=modes.msv.copy(),
+                         zeta=modes.zeta.copy(), complexity=cx.copy(), freq_hz=modes.freq_hz.copy(),
+                         criteria=criteria)
