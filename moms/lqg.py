@@ -137,9 +137,9 @@ DESIGN_FAILED = "design_failed"
 #: Exceptions a Riccati solver raises when no stabilizing solution is found:
 #: slycot's ``SlycotArithmeticError`` is an ``ArithmeticError``; scipy raises
 #: ``LinAlgError``/``ValueError``.
-#: A direction of the zero-eigenvalue subspace is unobservable if its singular value in the
-#: observability matrix of that subspace is below this fraction of the largest (rigid-body
-#: displacements of the truss: ~1e-16 relative, velocities ~1).
+#: A direction of the near-zero-eigenvalue subspace is unseen by the outputs if its singular
+#: value in C Z1 is below this fraction of the largest (rigid-body displacements under
+#: velocity outputs: exactly 0 up to the Schur vectors' round-off, ~1e-16).
 UNOBSERVABLE_RTOL = 1e-8
 
 _RICCATI_ERRORS = (ValueError, np.linalg.LinAlgError, ArithmeticError)
@@ -482,13 +482,15 @@ def remove_rigid_displacements(ss: StateSpace, *, max_hz: float = RIGID_MAX_HZ) 
     """Velocity-minimal realization: the unobservable part of the near-zero-eigenvalue subspace removed.
 
     The eigenvalues with |lambda| < 2 pi ``max_hz`` (rigid-body modes) are moved first by
-    an ordered real Schur form, A Z1 = Z1 T11; the unobservable subspace of (T11, C Z1),
-    the null space N of [C Z1; C Z1 T11; ...; C Z1 T11^(k-1)] (singular values below
-    ``UNOBSERVABLE_RTOL`` of the largest), mapped back by Z1, is A-invariant and in
-    ker C. With W an orthonormal basis of its complement, (W^T A W, W^T B, C W, D) has
-    the same transfer function (the removed coordinates feed nothing). For a force-input,
-    velocity-output structure this removes exactly the rigid-body displacements
-    (module docstring).
+    an ordered real Schur form, A Z1 = Z1 T11, and N = Z1 null(C Z1) (singular values below
+    ``UNOBSERVABLE_RTOL`` of the largest) are the directions of that subspace no output
+    sees: for a force-input, velocity-output structure, the rigid-body displacements
+    [q_r; 0]. With W an orthonormal basis of the complement of N the model is
+    (W^T A W, W^T B, C W, D): x = W a + N b gives a' = W^T A W a + W^T A N b + W^T B u, and
+    W^T A N = W^T [0; -M^-1 K q_r] is the rigid-body stiffness, zero for a free body
+    (exactly for the normal-mode and MOMS models, to round-off for a linearized truth:
+    the truss's MuJoCo rotation mode is at 2e-4 rad/s), so the transfer function is
+    unchanged (module docstring).
 
     Parameters
     ----------
@@ -507,11 +509,7 @@ def remove_rigid_displacements(ss: StateSpace, *, max_hz: float = RIGID_MAX_HZ) 
     if not np.any(np.abs(np.linalg.eigvals(ss.a)) < bound):
         return ss
     t, z, k = scipy.linalg.schur(ss.a, output="real", sort=lambda re, im: bool(np.hypot(re, im) < bound))
-    t11, c1 = t[:k, :k], ss.c @ z[:, :k]
-    blocks = [c1]
-    for _ in range(k - 1):
-        blocks.append(blocks[-1] @ t11)
-    _, sv, vt = np.linalg.svd(np.vstack(blocks))
+    _, sv, vt = np.linalg.svd(ss.c @ z[:, :k])
     sv_full = np.zeros(k)
     sv_full[:sv.size] = sv
     null = vt[sv_full <= UNOBSERVABLE_RTOL * sv_full.max()].T if sv_full.max() > 0 else np.eye(k)
