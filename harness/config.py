@@ -216,7 +216,8 @@ class ClosedLoopConfig:
 class Config:
     """The whole experiment. ``seed`` seeds every random draw (via ``numpy.random.SeedSequence``).
 
-    ``workers``: processes for independent jobs (the LQG sweeps; ``harness.parallel``); 0 means
+    ``workers``: processes for independent jobs (the LQG sweeps and the closed-loop cases;
+    ``harness.parallel``); 0 means
     one per core. Results do not depend on it.
     """
 

@@ -34,6 +34,8 @@ from harness.stages.plant import PlantResult, plant
 
 REPORT = "report.md"
 SIMULATIONS = "simulations"
+#: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
+LIVE_VIEWERS = ("spawn", "serve")
 
 
 @dataclass
@@ -165,6 +167,9 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
                     progress: Reporter, cancel: CancelToken | None) -> ClosedLoopResult:
     """The closed-loop stage with its recordings, covariance.csv after every case, then figures.
 
+    The cases run on ``cfg.workers`` processes (0: one per core; each writes its own MCAP),
+    except with a live Rerun viewer (``LIVE_VIEWERS``), which one process feeds, case by case.
+
     Parameters
     ----------
     run : where the recordings and tables go.
@@ -180,9 +185,12 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
         done.append(c)
         artifacts.write_covariance_csv(run, tuple(r for x in done for r in x.rows))
 
+    # a live viewer is one stream for the run: its cases then run here, one after the other
+    live = cfg.closed_loop.rerun in LIVE_VIEWERS
     cl = closed_loop(ident.model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
                      sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
-                     on_case=on_case, cancel=cancel, progress=progress)
+                     on_case=on_case, cancel=cancel, progress=progress,
+                     workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)
     plots.plot_closed_loop(run, cl)
     return cl

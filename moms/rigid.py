@@ -339,3 +339,7 @@ def unreached_rigid_motion(shapes_at_inputs: np.ndarray, centre_xz_m) -> str | N
         return f"translation along (x, z) = ({a / np.hypot(a, b):.3g}, {b / np.hypot(a, b):.3g})"
     x0, z0 = float(centre_xz_m[0] - b / c), float(centre_xz_m[1] + a / c)
     return f"rotation about (x, z) = ({x0:.3g}, {z0:.3g}) m"
+
+
+#: Rigid-body modes of a free planar body: two translations and one rotation.
+PLANAR_RIGID_MODES = len(RIGID_MOTION_NAMES)

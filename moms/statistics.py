@@ -45,22 +45,32 @@ INDEFINITE_TOLERANCE = 1e-8
 
 @dataclass(frozen=True, eq=False)
 class TraceEstimatorVariance:
-    """Asymptotic variance of the time average of |s_k|^2.
+    """Variance of the time average of q_k = s_k^T S s_k (|s_k|^2 for S = I), asymptotic and exact.
 
     Attributes
     ----------
     mean : tr R_0, the estimated quantity.
     variance_per_sample : lim N Var(S_N) (units of mean squared).
-    correlation_samples : variance_per_sample / (2 ||R_0||_F^2): the number of
+    correlation_samples : variance_per_sample / lag0: the number of
         samples per effectively independent one (1 for white s_k).
+    lag0 : c_0 = Var(q_k) = 2 tr(S R_0 S R_0) (2 ||R_0||_F^2 for S = I; units of mean squared).
+    phi : (n, n) transition matrix; weight : (n, n) W = H^T S H; tail : (n, n) P = sum_{j>=0}
+        Phi^j G S G^T Phi^jT; tail_weighted : (n, n) sum_{j>=0} j Phi^j G S G^T Phi^jT.
+        With them the lag covariances c_m = Cov(q_0, q_m) = 2 tr(W Phi^(m-1) G S G^T
+        Phi^(m-1)T) (m >= 1) are summed in closed form (``variance_of_mean``).
     """
 
     mean: float
     variance_per_sample: float
     correlation_samples: float
+    lag0: float
+    phi: np.ndarray
+    weight: np.ndarray
+    tail: np.ndarray
+    tail_weighted: np.ndarray
 
     def standard_error(self, n_samples: int) -> float:
-        """Standard error of S_N for N consecutive samples (asymptotic in N).
+        """Standard error of S_N for N consecutive samples, asymptotic in N.
 
         Parameters
         ----------
@@ -70,9 +80,83 @@ class TraceEstimatorVariance:
         Returns
         -------
         float
-            sqrt(variance_per_sample / N), units of ``mean``.
+            sqrt(variance_per_sample / N), units of ``mean``; above the exact
+            ``finite_standard_error`` by a relative O(correlation_samples / N).
         """
         return float(np.sqrt(self.variance_per_sample / n_samples))
+
+    def variance_of_mean(self, n_samples: int) -> float:
+        """Exact Var(S_N) of the average of N consecutive samples of a stationary process.
+
+        Var(S_N) = (1/N) [c_0 + 2 sum_{m=1}^{N-1} (1 - m/N) c_m] (the pairs of samples at
+        lag m, Bartlett weights), with F1 = sum_{m=1}^{N-1} c_m and F2 = sum_{m=1}^{N-1} m c_m
+        in closed form: with L = N - 1, Phi^L = A and P, P_1 = ``tail``, ``tail_weighted``,
+
+            F1 = 2 tr(W (P - A P A^T)),
+            F2 = F1 + 2 tr(W (P_1 - A (P_1 + L P) A^T)),
+
+        (the sums over j >= L of Phi^j Q Phi^jT and j Phi^j Q Phi^jT, shifted by L), W = ``weight``.
+
+        Parameters
+        ----------
+        n_samples : int
+            N >= 1.
+
+        Returns
+        -------
+        float
+            Var(S_N), units of ``mean`` squared.
+        """
+        n = int(n_samples)
+        if n < 1:
+            raise ValueError(f"n_samples = {n_samples!r}: must be >= 1")
+        a = np.linalg.matrix_power(self.phi, n - 1)
+        p, p1, w = self.tail, self.tail_weighted, self.weight
+        f1 = 2.0 * float(np.sum(w * (p - a @ p @ a.T)))  # tr(W X) = sum(W * X) for symmetric W
+        f2 = f1 + 2.0 * float(np.sum(w * (p1 - a @ (p1 + (n - 1) * p) @ a.T)))
+        return (self.lag0 + 2.0 * f1 - 2.0 * f2 / n) / n
+
+    def finite_standard_error(self, n_samples: int) -> float:
+        """Exact standard error of S_N for N consecutive stationary samples.
+
+        Parameters
+        ----------
+        n_samples : int
+            N >= 1.
+
+        Returns
+        -------
+        float
+            sqrt(``variance_of_mean(N)``), units of ``mean``.
+        """
+        return float(np.sqrt(self.variance_of_mean(n_samples)))
+
+    def batch_means_variance(self, n_batches: int, batch_samples: int) -> float:
+        """Expected squared batch-means standard error of S_N, N = n_batches x batch_samples.
+
+        With n batch means a_i over B consecutive samples each, E[s^2] of the a_i is
+        (n / (n - 1)) (Var(a_i) - Var(mean a)), so the batch-means estimate s^2 / n of
+        Var(S_N) has the expectation (V(B) - V(n B)) / (n - 1), V = ``variance_of_mean``:
+        below the truth V(n B) when neighbouring batches are correlated (batches not
+        long against the correlation time). Its ratio to V(n B) is the batch-means
+        bias of a series with this correlation.
+
+        Parameters
+        ----------
+        n_batches : int
+            n >= 2.
+        batch_samples : int
+            B >= 1.
+
+        Returns
+        -------
+        float
+            E[SE_BM^2], units of ``mean`` squared.
+        """
+        if n_batches < 2 or batch_samples < 1:
+            raise ValueError(f"n_batches = {n_batches!r}, batch_samples = {batch_samples!r}: need >= 2 and >= 1")
+        return (self.variance_of_mean(batch_samples) - self.variance_of_mean(n_batches * batch_samples)) / (
+            n_batches - 1)
 
     def samples_for(self, rel_se: float) -> int:
         """Samples needed for a relative standard error of the mean.
@@ -85,7 +169,8 @@ class TraceEstimatorVariance:
         Returns
         -------
         int
-            Smallest N with standard_error(N) <= rel_se * mean.
+            Smallest N with standard_error(N) <= rel_se * mean (asymptotic, so the
+            exact error at that N is at most this).
         """
         if not rel_se > 0:
             raise ValueError(f"rel_se = {rel_se!r}: must be > 0")
@@ -93,8 +178,20 @@ class TraceEstimatorVariance:
 
 
 def trace_estimator_variance(phi: np.ndarray, gamma: np.ndarray, h: np.ndarray, j: np.ndarray,
-                             e: np.ndarray) -> TraceEstimatorVariance:
-    """Variance of the time-averaged trace estimate of a stationary linear Gaussian process.
+                             e: np.ndarray, *, weight: np.ndarray | None = None) -> TraceEstimatorVariance:
+    """Variance of the time average of q_k = s_k^T S s_k for a stationary linear Gaussian process.
+
+    With R_m = E[s_{k+m} s_k^T] (R_0 = H X H^T + J E J^T, R_m = H Phi^(m-1) G for m >= 1,
+    G = Phi X H^T + Gamma E J^T), Isserlis' theorem gives for a symmetric S
+
+        c_m = Cov(q_0, q_m) = 2 tr(S R_m S R_m^T),
+        sum_{m >= 1} c_m = 2 tr(H^T S H P),   P = Phi P Phi^T + G S G^T,
+
+    so lim N Var(S_N) = c_0 + 2 sum_{m >= 1} c_m = 2 tr(S R_0 S R_0) + 4 tr(H^T S H P).
+    S = I is the trace estimate |s_k|^2 (sigma_y, sigma_u); S = e_i e_i^T one channel's
+    variance; an indefinite S = diag(I, -I) over two stacked outputs the difference of two
+    paired estimates (a linear stand-in for MuJoCo - twin). The exact variance for a
+    finite N is ``TraceEstimatorVariance.variance_of_mean``.
 
     Parameters
     ----------
@@ -108,24 +205,37 @@ def trace_estimator_variance(phi: np.ndarray, gamma: np.ndarray, h: np.ndarray, 
         Noise feedthrough J of s_k.
     e : (n_e, n_e) array
         Covariance E of the white noise e_k, per sample.
+    weight : (n_s, n_s) array, optional
+        Symmetric S of q_k = s_k^T S s_k; default the identity.
 
     Returns
     -------
     TraceEstimatorVariance
-        Mean tr R_0 (units of |s_k|^2) and the asymptotic variance of S_N (units of |s_k|^4).
+        Mean tr(S R_0) (units of q_k) and the variance of S_N (units of q_k squared).
     """
     if not np.max(np.abs(np.linalg.eigvals(phi))) < 1:
         raise ValueError("phi is not Schur stable: the process has no stationary covariance")
+    sw = np.eye(h.shape[0]) if weight is None else np.asarray(weight, dtype=float)
+    if sw.shape != (h.shape[0], h.shape[0]) or not np.allclose(sw, sw.T, rtol=0, atol=0):
+        raise ValueError(f"weight has shape {sw.shape}: must be a symmetric ({h.shape[0]}, {h.shape[0]}) array")
     q = gamma @ e @ gamma.T
     x = scipy.linalg.solve_discrete_lyapunov(phi, 0.5 * (q + q.T))
     r0 = h @ x @ h.T + j @ e @ j.T
     g = phi @ x @ h.T + gamma @ e @ j.T
-    p = scipy.linalg.solve_discrete_lyapunov(phi, g @ g.T)
-    tail = float(np.trace(h @ p @ h.T))
-    r0_sq = float(np.sum(r0**2))
-    var = 2.0 * r0_sq + 4.0 * tail
-    return TraceEstimatorVariance(mean=float(np.trace(r0)), variance_per_sample=var,
-                                  correlation_samples=var / (2.0 * r0_sq))
+    gg = g @ sw @ g.T
+    gg = 0.5 * (gg + gg.T)
+    p = scipy.linalg.solve_discrete_lyapunov(phi, gg)
+    p = 0.5 * (p + p.T)
+    # sum_j j Phi^j Q Phi^jT = sum_i Phi^i (P - Q) Phi^iT: the pairs (i, l >= 1) with i + l = j
+    p1 = scipy.linalg.solve_discrete_lyapunov(phi, p - gg)
+    p1 = 0.5 * (p1 + p1.T)
+    w = h.T @ sw @ h
+    w = 0.5 * (w + w.T)
+    lag0 = 2.0 * float(np.trace(sw @ r0 @ sw @ r0))
+    var = lag0 + 4.0 * float(np.sum(w * p))
+    return TraceEstimatorVariance(mean=float(np.trace(sw @ r0)), variance_per_sample=var,
+                                  correlation_samples=var / lag0, lag0=lag0, phi=phi, weight=w, tail=p,
+                                  tail_weighted=p1)
 
 
 @dataclass(frozen=True, eq=False)

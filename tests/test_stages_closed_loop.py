@@ -236,19 +236,24 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
         r = rows[q]
         np.testing.assert_allclose(float(r["simulated"]), sq.mean(), rtol=1e-12)
         np.testing.assert_allclose(float(r["std_error"]), batches.std(ddof=1) / np.sqrt(N_BATCHES), rtol=1e-10)
-        assert (r["within_3se"] == "True") == (abs(float(r["simulated"]) - float(r["analytic_sampled"]))
-                                               <= 3 * float(r["std_error"]))
         np.testing.assert_allclose(float(r["analytic_sampled"]), analytic_s, rtol=1e-12)
         np.testing.assert_allclose(float(r["analytic_continuous"]), analytic_c, rtol=1e-12)
         pred = statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
-        np.testing.assert_allclose(float(r["predicted_std_error"]), pred.standard_error(n), rtol=1e-10)
+        np.testing.assert_allclose(float(r["predicted_std_error"]), pred.finite_standard_error(n), rtol=1e-10)
+        assert float(r["predicted_std_error"]) < pred.standard_error(n)  # the finite-length correction
+        # the batch-means bias of the twin's series for these batches: (V(B) - V(nB)) / ((n - 1) V(nB))
+        kappa = (pred.variance_of_mean(per_batch) - pred.variance_of_mean(n)) / (
+            (N_BATCHES - 1) * pred.variance_of_mean(n))
         # twin: the same loop on the recorded noise
         sq_twin = np.sum(twin_out[:, sl] ** 2, axis=1)
         np.testing.assert_allclose(float(r["twin_simulated"]), sq_twin.mean(), rtol=1e-9)
         d_batches = batches - sq_twin.reshape(N_BATCHES, per_batch).mean(axis=1)
         np.testing.assert_allclose(float(r["difference"]), d_batches.mean(), rtol=0, atol=1e-9 * sq.mean())
-        np.testing.assert_allclose(float(r["difference_se"]), d_batches.std(ddof=1) / np.sqrt(N_BATCHES),
+        np.testing.assert_allclose(float(r["difference_se"]),
+                                   d_batches.std(ddof=1) / np.sqrt(N_BATCHES) / np.sqrt(kappa),
                                    rtol=1e-6, atol=1e-9 * sq.mean())
+        assert (r["within_3se"] == "True") == (abs(float(r["simulated"]) - float(r["analytic_sampled"]))
+                                               <= 3 * (float(r["predicted_std_error"]) + float(r["difference_se"])))
         assert float(r["estimate"]) == pytest.approx(float(r["analytic_sampled"]) + float(r["difference"]),
                                                      rel=1e-12)
         assert float(r["estimate_se"]) == float(r["difference_se"])

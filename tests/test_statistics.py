@@ -1,4 +1,4 @@
-"""Tests of ``moms.statistics``: the predicted variance of a time-averaged |s_k|^2.
+"""Tests of ``moms.statistics``: the predicted variance of a time-averaged s_k^T S s_k.
 
 Oracles (no Lyapunov solver shared with the code under test unless stated):
 * closed forms: white s (Var(s^2) = 2 sigma^4 per component pair, Isserlis) and
@@ -8,6 +8,9 @@ Oracles (no Lyapunov solver shared with the code under test unless stated):
 * the empirical variance of S_N over many independent seeded simulations of a
   3-state discrete system, against the exact finite-N variance (lag sum with
   the Bartlett weights 1 - l/N), within 3 standard errors of a sample variance;
+  the closed-form finite-N variance (``variance_of_mean``) against that lag sum
+  (rounding), for S = I and indefinite S; the expected batch-means SE^2 of
+  correlated batches against the mean over seeded replicas;
 * similarity invariance (the statistics of s do not depend on the state basis);
 * paired batch means: the explicit formulas; a constant offset between the two series
   is recovered exactly with zero standard error; over many seeded replicas of
@@ -63,10 +66,13 @@ def lag_covariances(phi, gamma, h, j, e, n_lags: int) -> np.ndarray:
     return np.array(out)
 
 
-def brute_force(phi, gamma, h, j, e, n_samples: int | None = None) -> tuple[float, float]:
-    """(tr R_0, N Var(S_N)) by the lag sum; asymptotic if ``n_samples`` is None, else exact finite N."""
+def brute_force(phi, gamma, h, j, e, n_samples: int | None = None, weight=None) -> tuple[float, float]:
+    """(tr S R_0, N Var(S_N)) of q = s^T S s by the lag sum, c_l = 2 tr(S R_l S R_l^T) (Isserlis);
+    asymptotic if ``n_samples`` is None, else exact finite N."""
     r = lag_covariances(phi, gamma, h, j, e, N_LAGS if n_samples is None else min(n_samples, N_LAGS))
-    sq = np.sum(r**2, axis=(1, 2))
+    s = np.eye(h.shape[0]) if weight is None else weight
+    sq = np.einsum("ij,ljk,km,lim->l", s, r, s, r)  # tr(S R_l S R_l^T); ||R_l||_F^2 for S = I
+    r = np.einsum("ij,ljk->lik", s, r)
     lags = np.arange(len(sq))
     weight = np.ones_like(sq) if n_samples is None else 1.0 - lags / n_samples  # Bartlett: pairs at lag l
     return float(np.trace(r[0])), float(2 * sq[0] + 4 * np.sum(weight[1:] * sq[1:]))
@@ -177,6 +183,58 @@ def test_monte_carlo_variance_of_time_average():
     # finite-N correction: 0 < 1 - var_finite / var_inf < 5 tau_int / N (tau_int = correlation samples)
     assert 0 < 1 - var_finite / var_inf < 5 * pred.correlation_samples / n_samples
     np.testing.assert_allclose(pred.variance_per_sample, var_inf, rtol=1e-10)
+    np.testing.assert_allclose(pred.variance_of_mean(n_samples), var_finite / n_samples, rtol=1e-10)
+
+
+def random_symmetric(seed: int, n: int) -> np.ndarray:
+    a = np.random.default_rng(seed).standard_normal((n, n))
+    return a + a.T
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("n_samples", [1, 2, 7, 150, 1500])
+def test_exact_finite_variance_equals_bartlett_lag_sum(seed, n_samples):
+    """variance_of_mean(N) (closed form: Phi^(N-1) and two Stein equations) = the lag sum with the
+    Bartlett weights 1 - l/N by matrix powers, to 1e-10, for S = I and an indefinite symmetric S."""
+    sysm = random_system(seed, n=4, n_s=3)
+    for weight in (None, random_symmetric(seed, 3)):
+        pred = trace_estimator_variance(*sysm, weight=weight)
+        mean, nvar = brute_force(*sysm, n_samples=n_samples, weight=weight)
+        np.testing.assert_allclose(pred.mean, mean, rtol=1e-10)
+        np.testing.assert_allclose(pred.variance_of_mean(n_samples), nvar / n_samples, rtol=1e-10)
+        np.testing.assert_allclose(pred.variance_per_sample, brute_force(*sysm, weight=weight)[1], rtol=1e-10)
+    assert pred.finite_standard_error(1500) < pred.standard_error(1500)  # positive correlations: below asymptotic
+
+
+def test_batch_means_expectation_monte_carlo():
+    """E[SE_BM^2] = (V(B) - V(nB)) / (n - 1): 4000 stationary runs of random_system(11) (correlation ~10
+    samples) in n = 20 batches of B = 8: the mean raw batch-means SE^2 equals the formula within 3 of its
+    standard error (the spread of the 4000 values over sqrt(4000)), and it is clearly below the true
+    variance of the mean (batches of ~1 correlation time), which the replicas' spread of S_N matches
+    (chi-square 99.9 %)."""
+    phi, gamma, h, j, e = random_system(11)
+    n_runs, n_b, b = 4000, 20, 8
+    pred = trace_estimator_variance(phi, gamma, h, j, e)
+    rng = np.random.default_rng(20260102)
+    x_cov = scipy.linalg.solve_discrete_lyapunov(phi, gamma @ e @ gamma.T)
+    x = rng.standard_normal((n_runs, 3)) @ np.linalg.cholesky(x_cov).T
+    le = np.linalg.cholesky(e)
+    q = np.empty((n_b * b, n_runs))
+    for k in range(n_b * b):
+        ek = rng.standard_normal((n_runs, 2)) @ le.T
+        q[k] = np.sum((x @ h.T + ek @ j.T) ** 2, axis=1)
+        x = x @ phi.T + ek @ gamma.T
+    batches = q.reshape(n_b, b, n_runs).mean(axis=1)  # (n_b, runs)
+    se2 = batches.var(axis=0, ddof=1) / n_b
+    want = pred.batch_means_variance(n_b, b)
+    assert abs(se2.mean() - want) <= 3 * se2.std(ddof=1) / np.sqrt(n_runs), (se2.mean(), want)
+    v = pred.variance_of_mean(n_b * b)
+    assert want < 0.8 * v
+    lo, hi = scipy.stats.chi2.ppf([5e-4, 1 - 5e-4], n_runs - 1) / (n_runs - 1)
+    # S_N is near-Gaussian here (~80 effective samples): the chi-square interval of a sample variance
+    assert lo <= batches.mean(axis=0).var(ddof=1) / v <= hi
+    with pytest.raises(ValueError, match="n_batches"):
+        pred.batch_means_variance(1, 8)
 
 
 def test_samples_for_is_consistent_with_standard_error():
@@ -195,6 +253,10 @@ def test_invalid_inputs():
         trace_estimator_variance(phi, gamma, h, j, e).samples_for(0.0)
     with pytest.raises(ValueError, match="Schur stable"):
         trace_estimator_variance(np.array([[1.0]]), np.ones((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), np.eye(1))
+    with pytest.raises(ValueError, match="symmetric"):
+        trace_estimator_variance(phi, gamma, h, j, e, weight=np.array([[1.0, 1.0], [0.0, 1.0]]))
+    with pytest.raises(ValueError, match="n_samples"):
+        trace_estimator_variance(phi, gamma, h, j, e).variance_of_mean(0)
 
 
 def test_paired_batch_means_explicit_and_offset():

@@ -14,24 +14,22 @@ Oracles:
   it (the negative control: the test can see a transient).
 * Paired difference: 100 seeded replicas of the twin against a perturbed linear loop
   (stiffness x (1 + 1e-4): ~1-2 % sample-by-sample difference, like MuJoCo's), each
-  sized by the stage's automatic rule; the batch-means ``difference_se`` that
-  ``BatchStats`` reports agrees with the replicas' spread of the differences. The
-  truss is 1 % damped here so that a replica is 9 s (10 batches of one slowest
-  time constant, tau = 0.9 s) instead of the default case's 70 s (tau = 7 s): the
-  length rule is in units of tau; the batch-means bias it leaves is larger here
-  than on the default truss (below).
+  sized by the stage's automatic rule (10 slowest time constants in 30 batches). The
+  stand-in is linear, so its difference |y_a|^2 - |y_b|^2 has exact statistics too (the
+  two loops stacked, weight diag(I, -I)): the replicas' spread of the differences and of
+  the plain twin estimate match their exact variances, the raw batch-means SE^2 its exact
+  expectation, and the stage's corrected ``difference_se`` the spread within the exact
+  error of its correction. The truss is 1 % damped here so that a replica is 9 s (tau =
+  0.9 s) instead of the default case's 70 s (tau = 7 s): the length rule is in units of tau.
 
 Statistical tolerances. With R replicas of a Gaussian difference, the sample variance
 s^2 of the R differences satisfies (R - 1) s^2 / sigma^2 ~ chi^2(R - 1); the test
-requires s^2 / mean(SE^2) inside the two-sided 99.9 % chi-square interval
-[chi2(0.0005, R-1), chi2(0.9995, R-1)] / (R - 1) ([0.61, 1.48] for R = 100), its upper
-end widened by BATCH_BIAS_ALLOWANCE: batch means with batches of one slowest time
-constant underestimate the variance of a series with the slowest mode's correlation
-tail (measured s^2 / mean(SE^2) at such batches: 1.42 for sigma_y on this 1 %-damped
-truss, 200 replicas; 1.17 on the default truss, 100 replicas; see
-``harness.stages.closed_loop.MIN_BATCH_TIME_CONSTANTS``). mean(SE^2) over 100
-replicas of 10 batches has a relative standard deviation of sqrt(2 / (9 * 100)) =
-5 %, small against that interval, and is treated as exact.
+requires s^2 / sigma^2 inside the two-sided 99.9 % chi-square interval
+[chi2(0.0005, R-1), chi2(0.9995, R-1)] / (R - 1) ([0.61, 1.48] for R = 100), sigma^2
+exact; against the corrected SE^2 the interval is widened by the exact ratio of the
+twin's batch-means kappa to the stand-in difference's (``harness.stages.closed_loop``).
+mean(SE^2) over the replicas is compared with its expectation within 3 of its own
+standard error (the replicas' spread of SE^2 over sqrt(R)).
 """
 
 from __future__ import annotations
@@ -40,6 +38,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 import scipy.stats
 
@@ -60,8 +59,6 @@ N_REPLICAS_DIFFERENCE = 100
 N_REPLICAS_START = 100
 #: Two-sided probability outside the accepted chi-square interval.
 CHI2_ALPHA = 1e-3
-#: Known low bias of batch-means variances at batches of one slowest time constant (module docstring).
-BATCH_BIAS_ALLOWANCE = 1.6
 #: Relative stiffness perturbation of the stand-in for MuJoCo in the paired-difference test.
 STIFFNESS_PERTURBATION = 1e-4
 #: Damping of the fast truss of the paired-difference test (tau = 0.9 s instead of 7 s).
@@ -204,18 +201,93 @@ def perturbed_loop(p, plan: stage.CasePlan) -> tuple[StateSpace, lqg.SampledLoop
     return lqg.assemble_sampled_loop(truth, plan.design), lqg.evaluate_sampled_loop(truth, plan.design)
 
 
-def test_difference_se_agrees_with_replica_spread(fast_case):
-    """100 replicas of (perturbed loop - twin) on the same noise from the same stationary draw, each the
-    stage's automatic length in the stage's batches (``BatchStats``): the spread of the differences
-    over the replicas agrees with the reported difference_se (chi-square 99.9 % and the known batch
-    bias, module docstring), and their mean with the analytic difference of the two loops' sigma
-    (3 SE of the replica mean)."""
+def stand_in_difference(plan: stage.CasePlan, loop2: StateSpace) -> list[statistics.TraceEstimatorVariance]:
+    """Exact statistics of the stand-in's paired difference |y_a|^2 - |y_b|^2 (then |u_a|^2 - |u_b|^2):
+    the two loops stacked on the same e_k, weight S = diag(I, -I) (``trace_estimator_variance``)."""
+    loop = plan.loop
+    w = plan.design.continuous.weights
+    e = np.diag(np.r_[np.full(3, w.w_intensity), np.full(len(plan.feedback_rows), w.v_intensity)]) / plan.period_s
+    phi, gamma = scipy.linalg.block_diag(loop2.a, loop.a), np.vstack([loop2.b, loop.b])
+    out = []
+    for sl in (slice(0, 6), slice(6, None)):
+        k = loop.c[sl].shape[0]
+        out.append(statistics.trace_estimator_variance(
+            phi, gamma, scipy.linalg.block_diag(loop2.c[sl], loop.c[sl]), np.vstack([loop2.d[sl], loop.d[sl]]), e,
+            weight=np.diag(np.r_[np.ones(k), -np.ones(k)])))
+    return out
+
+
+def stationary_pair_replicas(plan: stage.CasePlan, loop2: StateSpace, n_replicas: int, n_b: int,
+                             batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """(replicas, batch, 2) batch means of |y|^2, |u|^2 of the stand-in (a) and the twin (b), the pair
+    started from a draw of its *joint* stationary distribution (so the difference is stationary from
+    tick 0), all replicas stepped at once (vectorized over replicas)."""
+    loop = plan.loop
+    w = plan.design.continuous.weights
+    n_z = len(plan.feedback_rows)
+    e_cov = np.diag(np.r_[np.full(3, w.w_intensity), np.full(n_z, w.v_intensity)]) / plan.period_s
+    phi, gamma = scipy.linalg.block_diag(loop2.a, loop.a), np.vstack([loop2.b, loop.b])
+    x = scipy.linalg.solve_discrete_lyapunov(phi, gamma @ e_cov @ gamma.T)
+    rng = np.random.default_rng(8)
+    s = np.array([statistics.stationary_draw(x, rng) for _ in range(n_replicas)])  # (R, 2 n_s)
+    n_s = loop.a.shape[0]
+    le = np.sqrt(np.diag(e_cov))
+    out = np.zeros((2, n_replicas, n_b, 2))
+    for k in range(n_b * batch):
+        e = rng.standard_normal((n_replicas, le.size)) * le
+        for i, lp in enumerate((loop2, loop)):
+            si = s[:, i * n_s:(i + 1) * n_s]
+            o = si @ lp.c.T + e @ lp.d.T
+            out[i, :, k // batch] += np.c_[np.sum(o[:, :6] ** 2, axis=1), np.sum(o[:, 6:] ** 2, axis=1)]
+        s = np.hstack([s[:, :n_s] @ loop2.a.T + e @ loop2.b.T, s[:, n_s:] @ loop.a.T + e @ loop.b.T])
+    return out[0] / batch, out[1] / batch
+
+
+def test_difference_statistics_are_exact_for_a_stationary_linear_pair(fast_case):
+    """The formulas behind the stage's SEs, on a case where they are exact: 100 replicas of the stand-in
+    and the twin from their joint stationary distribution, 30 batches of the fast plan's length: the
+    replicas' spread of the twin's plain estimate and of the difference match the exact finite-length
+    variances (chi-square 99.9 %), and the mean raw batch-means SE^2 of the difference its exact
+    expectation ``batch_means_variance`` (3 SE of the mean over the replicas)."""
     cfg, p, plan = fast_case
     n_b = cfg.closed_loop.n_batches
     batch = plan.n_ticks // n_b
-    assert batch * plan.period_s >= stage.MIN_BATCH_TIME_CONSTANTS * plan.slowest_time_constant_s - plan.period_s
+    loop2, _ = perturbed_loop(p, plan)
+    exact_d = stand_in_difference(plan, loop2)
+    a, b = stationary_pair_replicas(plan, loop2, N_REPLICAS_DIFFERENCE, n_b, batch)
+    d = a - b
+    r, n = N_REPLICAS_DIFFERENCE, n_b * batch
+    lo, hi = scipy.stats.chi2.ppf([CHI2_ALPHA / 2, 1 - CHI2_ALPHA / 2], r - 1) / (r - 1)
+    for series, preds in ((b, (plan.predicted_y, plan.predicted_u)), (d, exact_d)):
+        ratio = series.mean(axis=1).var(axis=0, ddof=1) / np.array([q.variance_of_mean(n) for q in preds])
+        assert np.all((lo <= ratio) & (ratio <= hi)), ratio
+    se2 = d.var(axis=1, ddof=1) / n_b  # (R, 2)
+    want = np.array([q.batch_means_variance(n_b, batch) for q in exact_d])
+    assert np.all(np.abs(se2.mean(axis=0) - want) <= 3 * se2.std(axis=0, ddof=1) / np.sqrt(r)), (se2.mean(0), want)
+
+
+def test_difference_se_agrees_with_replica_spread(fast_case):
+    """The stage's situation: 100 replicas of (perturbed loop - twin) on the same noise from the *same*
+    stationary draw of the twin (as MuJoCo and the twin start), each the stage's automatic length in the
+    stage's batches (``BatchStats``, then the stage's correction raw / sqrt(kappa of the twin's own
+    series)): the corrected ``difference_se`` matches the replicas' spread of the differences within
+    the chi-square interval widened by the exact mismatch of the twin's kappa and the stand-in
+    difference's (computed, not measured); the plain twin estimate's spread matches
+    ``predicted_std_error`` (chi-square); the differences' mean is the analytic difference of the
+    two loops' sigma (3 SE). The difference starts at 0 here, so its first tau is quieter than the
+    stationary formula (measured spread / stationary variance: 0.82 for sigma_y): the corrected SE
+    sees the same quiet batches."""
+    cfg, p, plan = fast_case
+    n_b = cfg.closed_loop.n_batches
+    batch = plan.n_ticks // n_b
+    assert n_b >= 30
+    assert plan.n_ticks * plan.period_s >= stage.MIN_RUN_TIME_CONSTANTS * plan.slowest_time_constant_s - n_b * plan.period_s
     loop2, samp2 = perturbed_loop(p, plan)
-    diff, se = [], []
+    exact_d = stand_in_difference(plan, loop2)
+    twin_pred = (plan.predicted_y, plan.predicted_u)
+    kappa_twin = np.array([stage.batch_kappa(q, n_b, batch) for q in twin_pred])
+    kappa_diff = np.array([stage.batch_kappa(q, n_b, batch) for q in exact_d])
+    diff, se, plain = [], [], []
     for r in range(N_REPLICAS_DIFFERENCE):
         rng = np.random.default_rng([6, r])
         s0 = plan.initial_state(rng)
@@ -228,11 +300,17 @@ def test_difference_se_agrees_with_replica_spread(fast_case):
         est = stats.estimates()
         diff.append(est.difference[:2])
         se.append(est.difference_std_error[:2])
-    diff, se = np.array(diff), np.array(se)
+        plain.append(est.mean_b[:2])
+    diff, se, plain = np.array(diff), np.array(se), np.array(plain)
     r = N_REPLICAS_DIFFERENCE
     lo, hi = scipy.stats.chi2.ppf([CHI2_ALPHA / 2, 1 - CHI2_ALPHA / 2], r - 1) / (r - 1)
-    ratio = diff.var(axis=0, ddof=1) / np.mean(se**2, axis=0)
-    assert np.all((lo <= ratio) & (ratio <= hi * BATCH_BIAS_ALLOWANCE)), (ratio, lo, hi)
+    v_plain = np.array([q.finite_standard_error(n_b * batch) ** 2 for q in twin_pred])
+    assert np.all((lo <= plain.var(axis=0, ddof=1) / v_plain) & (plain.var(axis=0, ddof=1) / v_plain <= hi))
+    ratio = diff.var(axis=0, ddof=1) / (se**2 / kappa_twin).mean(axis=0)
+    mismatch = kappa_twin / kappa_diff  # what the correction gets wrong for this stand-in, exactly
+    assert np.all((lo * np.minimum(mismatch, 1) <= ratio) & (ratio <= hi * np.maximum(mismatch, 1))), (
+        ratio, mismatch, lo, hi)
+    assert np.all(np.abs(mismatch - 1) < 0.3), mismatch  # the correction is close for a MuJoCo-like difference
     # the perturbation is resolved: differences are far larger than rounding, far smaller than the averages
     assert np.all(np.abs(diff).mean(axis=0) > 1e-6 * np.array([plan.sampled.sigma_y, plan.sampled.sigma_u]))
     analytic = np.array([samp2.sigma_y - plan.sampled.sigma_y, samp2.sigma_u - plan.sampled.sigma_u])
@@ -241,14 +319,14 @@ def test_difference_se_agrees_with_replica_spread(fast_case):
 
 
 def test_length_and_burn_in_rules(default_case):
-    """Automatic length: 10 batches of >= one slowest time constant (the default cases: tau = 7 s);
+    """Automatic length: >= 10 slowest time constants (the default cases: tau = 7 s) in 30 batches;
     stationary start: no burn-in unless burn_in_s is set; from rest: >= 3 tau."""
     cfg, p, plan = default_case
     cl = cfg.closed_loop
     tau = plan.slowest_time_constant_s
-    assert cl.start == stage.START_STATIONARY and cl.duration_s == 0
+    assert cl.start == stage.START_STATIONARY and cl.duration_s == 0 and cl.n_batches == 30
     assert plan.n_ticks % cl.n_batches == 0
-    assert plan.n_ticks // cl.n_batches * plan.period_s >= stage.MIN_BATCH_TIME_CONSTANTS * tau - plan.period_s
+    assert plan.n_ticks * plan.period_s >= stage.MIN_RUN_TIME_CONSTANTS * tau - cl.n_batches * plan.period_s
     assert plan.n_ticks >= max(plan.predicted_y.samples_for(cl.target_rel_se),
                                plan.predicted_u.samples_for(cl.target_rel_se)) - cl.n_batches
     assert plan.burn_ticks == 0

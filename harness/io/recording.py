@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -161,21 +162,39 @@ def controller_npz(plan: CasePlan) -> bytes:
     return buf.getvalue()
 
 
-def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str
-               ) -> Callable[[CasePlan], contextlib.AbstractContextManager[Callable[[LoopBlock], None]]]:
+@dataclass(frozen=True, eq=False)
+class CaseSinks:
     """Sink factory for ``harness.stages.closed_loop.closed_loop``: MCAP + Rerun per case.
 
-    Parameters
+    Picklable, so that a worker process (``closed_loop(..., workers=N)``) opens the sinks of
+    the cases it runs: every case writes its own MCAP (and, with ``rerun = "save"``, its own
+    .rrd). A live viewer (``"spawn"``, ``"serve"``) is one stream for the run: the runner then
+    simulates the cases in its own process, one after the other (``harness.run``).
+
+    Attributes
     ----------
     run : the run directory (config.toml is attached to every record).
     truss : geometry and names.
     seed : the run's seed (metadata).
     rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
     """
-    geometry = record.TrussGeometry.from_truss(truss)
+
+    run: RunDir
+    truss: Truss
+    seed: int
+    rerun: str
 
     @contextlib.contextmanager
-    def sink(plan: CasePlan) -> Iterator[Callable[[LoopBlock], None]]:
+    def __call__(self, plan: CasePlan) -> Iterator[Callable[[LoopBlock], None]]:
+        """The recording of one case: yields its per-block callback; finishes both files on exit.
+
+        Parameters
+        ----------
+        plan : harness.stages.closed_loop.CasePlan
+            The planned case (names the files; metadata and attachments).
+        """
+        run, truss, rerun = self.run, self.truss, self.rerun
+        geometry = record.TrussGeometry.from_truss(truss)
         mcap_rel, rrd_rel = case_paths(plan)
         analytic_rms = {record.TOPIC_Y: float(np.sqrt(plan.sampled.sigma_y)),
                         record.TOPIC_U: float(np.sqrt(plan.sampled.sigma_u))}
@@ -183,7 +202,8 @@ def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str
                                   recording_id=plan.case.name,
                                   blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
         names = signal_names(truss, plan.feedback_rows, plan.design.controller.a.shape[0])
-        with record.McapRecorder(run.path(mcap_rel), geometry=geometry, metadata=case_metadata(plan, seed=seed)) as rec, \
+        with record.McapRecorder(run.path(mcap_rel), geometry=geometry,
+                                 metadata=case_metadata(plan, seed=self.seed)) as rec, \
                 view.RunView(viewer.rec, geometry, analytic_rms=analytic_rms) as rv:
             rec.add_attachment("controller.npz", controller_npz(plan), "application/x-npz")
             rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
@@ -194,4 +214,19 @@ def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str
                 rec.add_metadata(view.VIEW_METADATA, rv.view_metadata())
                 viewer.close()
 
-    return sink
+
+def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str) -> CaseSinks:
+    """Sink factory for ``harness.stages.closed_loop.closed_loop``: MCAP + Rerun per case.
+
+    Parameters
+    ----------
+    run : the run directory (config.toml is attached to every record).
+    truss : geometry and names.
+    seed : the run's seed (metadata).
+    rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
+
+    Returns
+    -------
+    CaseSinks : picklable (worker processes open their cases' recordings with it).
+    """
+    return CaseSinks(run=run, truss=truss, seed=seed, rerun=rerun)

@@ -6,7 +6,7 @@ Per case (ROM method, N_C, feedback set, rho):
 (b) analytic, sampled: the loop actually run (ZOH truth at T_c, discrete controller,
     sampled noises), discrete Lyapunov (``moms.lqg.evaluate_sampled_loop``);
 (c) simulated: MuJoCo truss + discrete controller, sigma_y and sigma_u from the
-    tick samples after the burn-in, with a batch-means standard error;
+    tick samples after the burn-in, with an analytic and a batch-means standard error;
 (d) twin: the exact sampled-data linear loop (b) simulates (``plan.loop``: ZOH truth +
     the same discrete controller), driven by the *identical* w_k, v_k that MuJoCo gets
     (each block's, so no second random stream) from the identical initial state.
@@ -35,7 +35,22 @@ themselves ~1e-2 (plain) and ~1e-4 (difference) of sigma, far below the standard
 ``start = "rest"`` starts at rest with a burn-in of at least
 ``BURN_IN_TIME_CONSTANTS`` slowest closed-loop time constants.
 
-Pass criteria per case: |(c) - (b)| <= 3 SE(c), and |(c) - (d)| <= 3 SE((c) - (d)).
+Standard errors. SE(c) of the pass criterion is *analytic*: the twin's time average (d) has
+the exact finite-length standard error of a stationary Gaussian process's sample variance
+(``moms.statistics.TraceEstimatorVariance.finite_standard_error`` of ``plan.loop``, column
+``predicted_std_error``), and (c) = (d) + [(c) - (d)] has, by Minkowski's inequality,
+|SE(c) - SE(d)| <= SE((c) - (d)), so SE(c) <= ``predicted_std_error`` + ``difference_se``, the
+SE the criterion uses (``CovarianceRow.criterion_std_error``). The raw batch-means SE of (c),
+``std_error``, is reported beside it (its expectation is below the truth for batches of less than
+a few tau, and with few batches it is itself uncertain: chi-square with n_batches - 1 degrees of
+freedom). ``difference_se`` has no analytic prediction (what MuJoCo adds is nonlinear): it is the
+batch-means SE of the per-batch differences divided by sqrt(kappa), kappa the exact ratio of the
+expected batch-means variance to the true variance for the twin's own series of the same quantity
+(sigma_y, sigma_u; ``CaseResult.batch_kappa_sigma_y`` / ``_sigma_u``); the per-channel rows keep
+the raw batch means.
+
+Pass criteria per case: |(c) - (b)| <= 3 (``predicted_std_error`` + ``difference_se``), and
+|(c) - (d)| <= 3 SE((c) - (d)).
 A significant difference is reported as a finding (``CaseResult.finding``), not as
 a failure: it is a property of the MuJoCo truss that the linear analysis omits. The
 gap (a) - (b) is the sampling effect (held disturbance, discrete controller), O(T_c^2).
@@ -57,6 +72,7 @@ import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import Case, ClosedLoopConfig, ControlConfig, parse_case
+from harness.parallel import JobContext, process_map
 from harness.progress import Reporter
 from harness.sim import closed_loop as sim
 from harness.stages.control import rom
@@ -69,16 +85,20 @@ from moms.types import StateSpace
 
 #: Burn-in of a start from rest: at least this many slowest closed-loop time constants (see ``plan_case``).
 BURN_IN_TIME_CONSTANTS = 3.0
-#: Automatic length: every batch at least this many slowest closed-loop time constants tau long.
-#: |y|^2 and the MuJoCo - twin difference carry the envelope of the slowest (0.1 %-damped, nearly
-#: uncontrolled) mode, correlated over ~tau / 2; shorter batches make batch means underestimate the
-#: standard error. Measured: 50 MuJoCo replicas of 20 s in 10 batches (0.28 tau, the default case
-#: MOMS:24:collocated): rms batch SE / replica spread 0.66 (difference, sigma_y), 0.68 (plain). 100
-#: replicas of the default length (10 batches of 1 tau, 70 s) with a perturbed linear loop (K x
-#: (1 + 1e-4), whose difference has the structure of MuJoCo's) for MuJoCo: replica variance / mean
-#: SE^2 = 1.17 (difference, sigma_y), 1.15 (difference, sigma_u), 1.25 and 0.87 (plain sigma_y,
-#: sigma_u), each +-0.28 (2 sigma): the SEs are within ~10 %; 2 tau batches gain ~5 % for twice the time.
-MIN_BATCH_TIME_CONSTANTS = 1.0
+#: Automatic length: at least this many slowest closed-loop time constants tau (then ``n_batches``
+#: batches of it). |y|^2 and the MuJoCo - twin difference carry the envelope of the slowest (0.1 %-damped,
+#: nearly uncontrolled) mode, correlated over ~tau / 2, so batches shorter than a few tau are correlated
+#: and their raw batch-means variance is low: exactly, for the twin's sigma_y on the default case (tau =
+#: 7 s, ``TraceEstimatorVariance.batch_means_variance``), by a factor kappa = 0.90 at 10 batches of 1 tau,
+#: 0.71 at 30 of tau / 3, 0.95 only at batches of 2 tau. ``difference_se`` is therefore the raw
+#: batch-means SE divided by sqrt(kappa) of the twin's own series (``_case_result``), and 10 tau in 30
+#: batches (29 degrees of freedom: the SE itself uncertain by ~13 %, against 24 % with 10) keeps the
+#: default run's length and size.
+MIN_RUN_TIME_CONSTANTS = 10.0
+#: The batch-means bias correction is uncertain where it is large: below this kappa the finding says so.
+#: (On the linear stand-in of MuJoCo, K x (1 + 1e-4), the exact kappa of the difference series is within
+#: 12 % of the twin's at 30 batches of tau / 3: 0.63 vs 0.71 (sigma_y), 1.05 vs 0.97 (sigma_u).)
+MIN_BATCH_KAPPA = 0.5
 #: Pass criterion: simulated within this many standard errors of the sampled analytic value.
 N_SE = 3.0
 SIMULATED = "simulated"
@@ -113,7 +133,7 @@ class CasePlan:
     feedback_rows : (n_z,) sensor rows fed back.
     continuous, sampled : analytic covariances (a) and (b).
     loop : the discrete closed loop at the ticks (``moms.lqg.assemble_sampled_loop``).
-    predicted_y, predicted_u : predicted variance of the sigma_y / sigma_u time averages.
+    predicted_y, predicted_u : variance of the twin's sigma_y / sigma_u time averages (exact).
     n_ticks, burn_ticks : measured and burn-in ticks.
     slowest_time_constant_s : -1 / max Re(pole) of the sampled loop, s.
     start : ``"stationary"`` or ``"rest"`` (module docstring).
@@ -186,14 +206,16 @@ class CovarianceRow:
     """One row of ``closed_loop/covariance.csv``: a quantity of a case, analytic and simulated.
 
     ``quantity`` is ``sigma_y``, ``sigma_u`` (traces, (m/s)^2 and N^2) or a sensor / actuator
-    name (its variance). ``predicted_std_error`` is ``None`` for the per-channel rows.
+    name (its variance). ``predicted_std_error`` (the exact SE of the twin's average over the
+    measured ticks, module docstring) is ``None`` for the per-channel rows.
     ``simulated`` ± ``std_error`` is MuJoCo's time average (c); ``twin_simulated`` the
     linear twin's (d) over the same ticks and noise; ``difference`` ± ``difference_se``
     their paired difference (c) - (d) (batch means of the per-batch differences);
     ``estimate`` = ``analytic_sampled`` + ``difference`` ± ``estimate_se`` (=
-    ``difference_se``) the combined estimate of MuJoCo's value. ``within_3se`` is
-    |(c) - (b)| <= 3 ``std_error``, ``within_3se_difference`` |difference| <= 3
-    ``difference_se``.
+    ``difference_se``) the combined estimate of MuJoCo's value. ``std_error`` is the raw batch-means
+    SE of (c), reported only. ``within_3se`` is |(c) - (b)| <= 3 ``criterion_std_error`` (=
+    ``predicted_std_error`` + ``difference_se``, or ``std_error`` where there is no prediction),
+    ``within_3se_difference`` |difference| <= 3 ``difference_se``.
     """
 
     method: str
@@ -213,6 +235,13 @@ class CovarianceRow:
     estimate: float
     estimate_se: float
     within_3se_difference: bool
+
+    @property
+    def criterion_std_error(self) -> float:
+        """The SE of the plain criterion: ``predicted_std_error`` + ``difference_se`` (module docstring)."""
+        if self.predicted_std_error is None:
+            return self.std_error
+        return self.predicted_std_error + self.difference_se
 
 
 COVARIANCE_COLUMNS = ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous", "analytic_sampled",
@@ -238,6 +267,9 @@ class CaseResult:
     twin_wall_s : the part of ``wall_s`` spent in the linear twin, s.
     batch_lag1_corr : lag-1 correlation of the sigma_y batch means (near 0: batches long enough).
     batch_lag1_corr_difference : the same for the sigma_y MuJoCo - twin differences.
+    batch_kappa_sigma_y, batch_kappa_sigma_u : exact expected raw batch-means variance over the true
+        variance of the twin's sigma_y / sigma_u average for these batches (1: unbiased); the
+        ``difference_se`` of sigma_y / sigma_u is the raw one over sqrt(kappa).
     finding : a significant MuJoCo - twin difference of sigma_y or sigma_u (size, likely
         cause), else ``""``; a property of the plant, not a failure.
     trace_t_s : (n_blocks,) end time of each measured block, s.
@@ -265,6 +297,8 @@ class CaseResult:
     twin_wall_s: float
     batch_lag1_corr: float
     batch_lag1_corr_difference: float
+    batch_kappa_sigma_y: float
+    batch_kappa_sigma_u: float
     finding: str
     trace_t_s: np.ndarray
     trace_sigma_y: np.ndarray
@@ -297,7 +331,10 @@ class CaseResult:
                 "within_3se": bool(sy.within_3se and su.within_3se),
                 "within_3se_difference": bool(sy.within_3se_difference and su.within_3se_difference),
                 "finding": self.finding, "batch_lag1_corr": self.batch_lag1_corr,
-                "batch_lag1_corr_difference": self.batch_lag1_corr_difference}
+                "batch_lag1_corr_difference": self.batch_lag1_corr_difference,
+                "batch_kappa_sigma_y": self.batch_kappa_sigma_y, "batch_kappa_sigma_u": self.batch_kappa_sigma_u,
+                "std_error_over_predicted_sigma_y": sy.std_error / sy.predicted_std_error,
+                "std_error_over_predicted_sigma_u": su.std_error / su.predicted_std_error}
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,8 +433,8 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
     Length: ``cfg.duration_s`` if > 0, else the longer of (i) the predicted standard
     error of MuJoCo's own time averages (``moms.statistics.trace_estimator_variance``
     of the loop) reaching ``cfg.target_rel_se`` for sigma_y and sigma_u and (ii)
-    ``cfg.n_batches`` batches of ``MIN_BATCH_TIME_CONSTANTS`` slowest closed-loop time
-    constants, capped at ``cfg.max_duration_s``. The combined estimate's error (the
+    ``MIN_RUN_TIME_CONSTANTS`` slowest closed-loop time constants, capped at
+    ``cfg.max_duration_s``, in ``cfg.n_batches`` equal batches. The combined estimate's error (the
     MuJoCo - twin difference) has no analytic prediction; it is a small fraction of
     (i) (module docstring). Burn-in: ``cfg.burn_in_s`` from a stationary start; from
     rest, at least ``BURN_IN_TIME_CONSTANTS`` slowest closed-loop time constants.
@@ -427,7 +464,7 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
     loop = lqg.assemble_sampled_loop(truth_modal, design)
     w = design.continuous.weights
     n_u, n_z = plant.truss.B_force.shape[1], len(fb.rows)
-    e = np.diag(np.r_[np.full(n_u, w.w_intensity), np.full(n_z, w.v_intensity)]) / period
+    e = np.diag(np.r_[np.full(n_u, w.w_intensity), np.full(n_z, w.v_intensity)]) / period  # Eq. (35)
     n_y = plant.truss.C_vel.shape[0]
     pred = {q: statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
             for q, sl in (("sigma_y", slice(0, n_y)), ("sigma_u", slice(n_y, None)))}
@@ -435,7 +472,7 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
     if cfg.duration_s > 0:
         n_req = int(round(cfg.duration_s / period))
     else:
-        n_batch_floor = int(np.ceil(cfg.n_batches * MIN_BATCH_TIME_CONSTANTS * tau / period))
+        n_batch_floor = int(np.ceil(MIN_RUN_TIME_CONSTANTS * tau / period))
         n_req = min(max(*(p.samples_for(cfg.target_rel_se) for p in pred.values()), n_batch_floor),
                     int(round(cfg.max_duration_s / period)))
     n_ticks = max(n_req // cfg.n_batches, 1) * cfg.n_batches
@@ -475,7 +512,7 @@ def _not_simulated(label: dict, status: str, *, failure: str, spectral_radius: f
     return CaseResult(**label, status=status, failure=failure, spectral_radius=float(spectral_radius), rows=(),
                       start="", simulated_s=0.0, burn_in_s=0.0, slowest_time_constant_s=np.nan, wall_s=0.0,
                       ticks_per_s=0.0, twin_wall_s=0.0, batch_lag1_corr=np.nan, batch_lag1_corr_difference=np.nan,
-                      finding="", trace_t_s=empty, trace_sigma_y=empty, trace_sigma_u=empty, trace_twin_sigma_y=empty,
+                      batch_kappa_sigma_y=np.nan, batch_kappa_sigma_u=np.nan, finding="", trace_t_s=empty, trace_sigma_y=empty, trace_sigma_u=empty, trace_twin_sigma_y=empty,
                       trace_twin_sigma_u=empty, trace_estimate_sigma_y=empty, trace_estimate_sigma_u=empty)
 
 
@@ -552,16 +589,20 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
     quantities += [(ch, float(cont.y_var[i]), float(samp.y_var[i]), None) for i, ch in enumerate(truss.sensor_names)]
     quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), None)
                    for i, ch in enumerate(truss.actuator_names)]
+    nb, bt = stats.complete_batches, stats.batch_ticks
+    kappa = [batch_kappa(p, nb, bt) for p in (plan.predicted_y, plan.predicted_u)]
     rows = []
     for i, (q, a_val, b_val, p) in enumerate(quantities):
         sim_v, se = float(est.mean_a[i]), float(est.std_error_a[i])
         diff, diff_se = float(est.difference[i]), float(est.difference_std_error[i])
+        if p is not None:
+            diff_se /= np.sqrt(kappa[i])  # sigma_y, sigma_u: the batch-means bias removed (module docstring)
+        pred = None if p is None else p.finite_standard_error(nb * bt)
+        crit = se if pred is None else pred + diff_se
         rows.append(CovarianceRow(**label, quantity=q, analytic_continuous=a_val, analytic_sampled=b_val,
-                                  simulated=sim_v, std_error=se, within_3se=bool(abs(sim_v - b_val) <= N_SE * se),
-                                  predicted_std_error=None if p is None else p.standard_error(
-                                      stats.complete_batches * stats.batch_ticks),
-                                  twin_simulated=float(est.mean_b[i]), difference=diff, difference_se=diff_se,
-                                  estimate=b_val + diff, estimate_se=diff_se,
+                                  simulated=sim_v, std_error=se, within_3se=bool(abs(sim_v - b_val) <= N_SE * crit),
+                                  predicted_std_error=pred, twin_simulated=float(est.mean_b[i]), difference=diff,
+                                  difference_se=diff_se, estimate=b_val + diff, estimate_se=diff_se,
                                   within_3se_difference=bool(abs(diff) <= N_SE * diff_se)))
     trace = np.array(stats.trace)  # (n_blocks, source, quantity)
     period = plan.period_s
@@ -572,19 +613,38 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
                       wall_s=wall, ticks_per_s=(plan.n_ticks + plan.burn_ticks) / wall, twin_wall_s=twin_wall,
                       batch_lag1_corr=float(est.lag1_corr_a[0]),
                       batch_lag1_corr_difference=float(est.lag1_corr_difference[0]),
-                      finding=_finding(rows[:2], batch_s=stats.batch_ticks * period,
-                                       tau_s=plan.slowest_time_constant_s),
+                      batch_kappa_sigma_y=kappa[0], batch_kappa_sigma_u=kappa[1],
+                      finding=_finding(rows[:2], kappa=kappa, batch_s=stats.batch_ticks * period),
                       trace_t_s=np.array(stats.trace_t), trace_sigma_y=trace[:, 0, 0], trace_sigma_u=trace[:, 0, 1],
                       trace_twin_sigma_y=trace[:, 1, 0], trace_twin_sigma_u=trace[:, 1, 1],
                       trace_estimate_sigma_y=samp.sigma_y + trace[:, 0, 0] - trace[:, 1, 0],
                       trace_estimate_sigma_u=samp.sigma_u + trace[:, 0, 1] - trace[:, 1, 1])
 
 
-def _finding(rows: list[CovarianceRow], *, batch_s: float, tau_s: float) -> str:
+def batch_kappa(pred: TraceEstimatorVariance, n_batches: int, batch_ticks: int) -> float:
+    """Expected raw batch-means variance over the true variance of a stationary average (exact).
+
+    Parameters
+    ----------
+    pred : the quantity's ``TraceEstimatorVariance`` (the twin's series).
+    n_batches : complete batches (>= 2).
+    batch_ticks : ticks per batch.
+
+    Returns
+    -------
+    kappa = E[SE_BM^2] / Var(mean) (``TraceEstimatorVariance.batch_means_variance``), > 0.
+    """
+    kappa = pred.batch_means_variance(n_batches, batch_ticks) / pred.variance_of_mean(n_batches * batch_ticks)
+    if not kappa > 0:
+        raise ValueError(f"batch-means kappa = {kappa!r} for {n_batches} batches of {batch_ticks} ticks: must be > 0")
+    return float(kappa)
+
+
+def _finding(rows: list[CovarianceRow], *, kappa: list[float], batch_s: float) -> str:
     """The significant MuJoCo - twin differences of sigma_y / sigma_u as a sentence, else ``""``.
 
-    Batches shorter than ``MIN_BATCH_TIME_CONSTANTS`` slowest time constants (a fixed short
-    ``duration_s``) underestimate the standard error; the sentence then says so.
+    Batches so short (a fixed short ``duration_s``) that the batch-means bias correction is
+    large (kappa < ``MIN_BATCH_KAPPA``) leave the standard error uncertain; the sentence then says so.
     """
     parts = [f"{r.quantity} MuJoCo - twin = {100 * r.difference / r.analytic_sampled:+.3g} % of (b) "
              f"(± {100 * r.difference_se / r.analytic_sampled:.2g} %, {abs(r.difference) / r.difference_se:.1f} SE)"
@@ -593,10 +653,11 @@ def _finding(rows: list[CovarianceRow], *, batch_s: float, tau_s: float) -> str:
         return ""
     text = ("MuJoCo differs significantly from its linear twin: " + "; ".join(parts) + f"; {DIFFERENCE_CAUSE}. "
             "The combined estimate includes it; (b) does not.")
-    if batch_s < MIN_BATCH_TIME_CONSTANTS * tau_s:
-        text += (f" Caution: batches of {batch_s:.3g} s are shorter than the slowest closed-loop time constant "
-                 f"({tau_s:.3g} s), so the standard error is likely underestimated and the difference may not be "
-                 "significant (use the automatic length, duration_s = 0).")
+    if min(kappa) < MIN_BATCH_KAPPA:
+        text += (f" Caution: batches of {batch_s:.3g} s are so short against the loop's correlation time that raw "
+                 f"batch means would see only {100 * min(kappa):.0f} % of the variance; the standard error is "
+                 "corrected for that but uncertain, and the difference may not be significant (use the automatic "
+                 "length, duration_s = 0).")
     return text
 
 
@@ -605,10 +666,56 @@ def _no_sink(plan: CasePlan) -> Iterator[None]:
     yield None
 
 
+@dataclass(frozen=True, eq=False)
+class CaseJob:
+    """One planned case to simulate, complete (picklable: a worker process runs it).
+
+    Attributes
+    ----------
+    plan : the planned case; plant : the MuJoCo plant; cfg : closed-loop settings.
+    rng, initial_rng : the case's noise and initial-state Generators (``closed_loop``).
+    sinks : the sink factory (picklable, e.g. ``harness.io.recording.CaseSinks``), or None.
+    """
+
+    plan: CasePlan
+    plant: PlantResult
+    cfg: ClosedLoopConfig
+    rng: np.random.Generator
+    initial_rng: np.random.Generator
+    sinks: SinkFactory | None
+
+
+def run_case_job(job: CaseJob, context: JobContext) -> CaseResult:
+    """``run_case`` of a job, with its sink; progress lines go to ``context.send`` (``harness.parallel``).
+
+    Parameters
+    ----------
+    job : the case and everything it needs.
+    context : the job's message channel and cancellation token.
+    """
+    progress = Reporter(write=context.send)
+    with (job.sinks or _no_sink)(job.plan) as sink:
+        return run_case(job.plan, job.plant, job.cfg, rng=job.rng, initial_rng=job.initial_rng, sink=sink,
+                        cancel=context.cancel, progress=progress)
+
+
+def _report_case(progress: Reporter, name: str, res: CaseResult) -> None:
+    sy, su = res.rows[0], res.rows[1]
+    progress.line(f"{name}: sigma_y MuJoCo {sy.simulated:.5g} ± {sy.criterion_std_error:.2g}, twin "
+                  f"{sy.twin_simulated:.5g}, difference {sy.difference:+.2g} ± {sy.difference_se:.2g}, "
+                  f"estimate {sy.estimate:.5g} ± {sy.estimate_se:.2g} vs sampled "
+                  f"{sy.analytic_sampled:.5g} (continuous {sy.analytic_continuous:.5g}); sigma_u MuJoCo "
+                  f"{su.simulated:.5g} ± {su.criterion_std_error:.2g}, estimate {su.estimate:.5g} ± "
+                  f"{su.estimate_se:.2g} vs {su.analytic_sampled:.5g}; {res.simulated_s:g} s simulated ({res.start} "
+                  f"start) in {res.wall_s:.1f} s wall (twin {res.twin_wall_s:.2f} s)")
+    if res.finding:
+        progress.line(f"{name}: finding: {res.finding}")
+
+
 def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfig, control_cfg: ControlConfig,
                 *, rngs: Callable[[str], np.random.Generator], sinks: SinkFactory | None = None,
                 on_case: Callable[[CaseResult], None] | None = None, cancel: CancelToken | None = None,
-                progress: Reporter | None = None) -> ClosedLoopResult:
+                progress: Reporter | None = None, workers: int = 1) -> ClosedLoopResult:
     """Every configured case: plan, simulate (with a sink per simulated case), estimate.
 
     Parameters
@@ -620,13 +727,20 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
     rngs : Generator by stream name; case ``c`` draws its noise from
         ``rngs(f"closed-loop/{c.name}")`` and its stationary initial state from
         ``rngs(f"closed-loop/{c.name}/initial-state")``.
-    sinks : per simulated case, a context manager yielding its block callback (recording).
-    on_case : called with each case's result as soon as it is done (incremental artifacts).
-    cancel : checked between blocks and cases.
-    progress : progress counters and one-line results.
+    sinks : per simulated case, a context manager yielding its block callback (recording);
+        picklable if ``workers > 1`` (each worker opens the sinks of its cases).
+    on_case : called with each case's result, in the configured order, as soon as it and
+        every case before it are done (incremental artifacts).
+    cancel : checked between blocks and cases (in workers too).
+    progress : progress counters and one-line results (from workers: their lines).
+    workers : processes for the simulated cases (``harness.parallel.process_map``; the
+        cases are independent). ``<= 1`` runs them here, one after the other. The
+        results do not depend on it (each case's noise and start come from its own streams).
     """
     truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
-    results = []
+    results: list[CaseResult | None] = []
+    jobs: list[CaseJob] = []
+    where: list[int] = []
     for text in cfg.cases:
         case = parse_case(text)
         plan = plan_case(case, model, plant, cfg, control_cfg, truth_modal=truth_modal)
@@ -634,27 +748,40 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
             if progress:
                 why = plan.failure if plan.status == DESIGN_FAILED else f"spectral radius {plan.spectral_radius:.6f}"
                 progress.line(f"{case.name}: {plan.status} ({why}); not simulated")
-            res = plan
-        else:
-            stream = f"closed-loop/{case.name}"
-            with (sinks or _no_sink)(plan) as sink:
-                res = run_case(plan, plant, cfg, rng=rngs(stream), initial_rng=rngs(f"{stream}/{INITIAL_STATE_STREAM}"),
-                               sink=sink, cancel=cancel, progress=progress)
-            if progress:
-                sy, su = res.rows[0], res.rows[1]
-                progress.line(f"{case.name}: sigma_y MuJoCo {sy.simulated:.5g} ± {sy.std_error:.2g}, twin "
-                              f"{sy.twin_simulated:.5g}, difference {sy.difference:+.2g} ± {sy.difference_se:.2g}, "
-                              f"estimate {sy.estimate:.5g} ± {sy.estimate_se:.2g} vs sampled "
-                              f"{sy.analytic_sampled:.5g} (continuous {sy.analytic_continuous:.5g}); sigma_u MuJoCo "
-                              f"{su.simulated:.5g} ± "
-                              f"{su.std_error:.2g}, estimate {su.estimate:.5g} ± {su.estimate_se:.2g} vs "
-                              f"{su.analytic_sampled:.5g}; {res.simulated_s:g} s simulated ({res.start} start) in "
-                              f"{res.wall_s:.1f} s wall (twin {res.twin_wall_s:.2f} s)")
-                if res.finding:
-                    progress.line(f"{case.name}: finding: {res.finding}")
-        results.append(res)
-        if on_case is not None:
-            on_case(res)
-        if cancel is not None:
-            cancel.check()
+            results.append(plan)
+            continue
+        stream = f"closed-loop/{case.name}"
+        where.append(len(results))
+        results.append(None)
+        jobs.append(CaseJob(plan=plan, plant=plant, cfg=cfg, rng=rngs(stream),
+                            initial_rng=rngs(f"{stream}/{INITIAL_STATE_STREAM}"), sinks=sinks))
+    reported = [0]
+
+    def flush_done() -> None:  # on_case in the configured order, as far as every case is done
+        while reported[0] < len(results) and results[reported[0]] is not None:
+            if on_case is not None:
+                on_case(results[reported[0]])
+            reported[0] += 1
+
+    def on_result(k: int, res: CaseResult) -> None:
+        results[where[k]] = res
+        if progress:
+            _report_case(progress, jobs[k].plan.case.name, res)
+        flush_done()
+
+    flush_done()
+    if jobs:
+        say = progress.line if progress is not None else (lambda text: None)
+        if workers > 1 and len(jobs) > 1 and progress is not None:
+            progress.line(f"{len(jobs)} cases on {min(workers, len(jobs))} worker processes")
+        if workers > 1 and len(jobs) > 1:
+            process_map(run_case_job, jobs, workers=workers, cancel=cancel, on_result=on_result, on_message=say)
+        else:  # here, with this process's progress (bars on a terminal)
+            for k, job in enumerate(jobs):
+                with (job.sinks or _no_sink)(job.plan) as sink:
+                    res = run_case(job.plan, job.plant, job.cfg, rng=job.rng, initial_rng=job.initial_rng,
+                                   sink=sink, cancel=cancel, progress=progress)
+                on_result(k, res)
+                if cancel is not None:
+                    cancel.check()
     return ClosedLoopResult(cases=tuple(results))
