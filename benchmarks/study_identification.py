@@ -35,6 +35,7 @@ from harness.sim.impulse import add_noise
 from harness.stages.identify import identify
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import plant
+from moms.cbsi import normalize_modes
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import found_truth_modes
 
@@ -84,6 +85,12 @@ def one_case(layout: str, noise: float, seed: int) -> dict:
     t0 = time.perf_counter()
     res = identify(synthetic_impulse(p, cfg, noise), p, cfg.identification)
     sel, em = res.selection, res.score.era_match
+    # CBSI's normalizability of every ERA mode (the stage only tries the selected ones)
+    try:
+        cb = normalize_modes(res.realization.continuous, collocated=np.array(p.truss.collocated_rows))
+        bad = {d.index for d in cb.dropped}
+    except ValueError:
+        bad = set(range(sel.n_modes))
     f_true = p.truth.omega_rad_s / (2 * np.pi)
     found = found_truth_modes(sel.freq_hz[sel.kept], truth_freq_hz=f_true)
     found_era = found_truth_modes(sel.freq_hz, truth_freq_hz=f_true)
@@ -93,6 +100,7 @@ def one_case(layout: str, noise: float, seed: int) -> dict:
         "seconds": time.perf_counter() - t0, "n_truth": int(f_true.size),
         "modes": [{"freq_hz": float(sel.freq_hz[i]), "spurious": bool(em.is_spurious[i]), "kept": bool(sel.kept[i]),
                    "truth_mode": int(em.truth_index[i]) + 1, "reason": sel.reasons[i],
+                   "normalizable": i not in bad,
                    **{k: float(getattr(sel, k)[i]) for k in INDICATORS}} for i in range(sel.n_modes)],
         "truth": [{"mode": j + 1, "share": float(share[j]), "found": bool(found[j]), "found_by_era": bool(found_era[j])}
                   for j in range(f_true.size)],

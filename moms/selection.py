@@ -53,8 +53,11 @@ PERSIST_FREQ_RTOL = 0.01
 #: Persistence match: MAC of the sensor shapes at least this (classical 0.98, ``moms.era.STAB_MAC_MIN``;
 #: lowered to 0.9 because the weakest true modes at 20 % noise move by MAC 0.9-0.98 between orders).
 PERSIST_MAC_MIN = 0.9
-#: A mode must be found in at least this fraction of the other orders of the sweep (study: spurious
-#: modes kept at 10-20 % noise were found in at most ~1/3 of them, true modes in >= 0.5 but a few).
+#: Persistence counts the orders of the sweep within this many states of the judged order (a
+#: weakly excited true mode first appears near the order that has room for it: over the whole
+#: 40..80 sweep of the default truss the top modes are found in only 1/3 of the orders).
+PERSIST_WINDOW = 10
+#: A mode must be found in at least this fraction of those other orders.
 PERSISTENCE_MIN = 0.5
 #: Smallest EMAC of a physical mode, 0..1 (study: spurious modes <= 0.02 at every noise level;
 #: true modes below 0.05 only where they are also spurious-looking by persistence).
@@ -76,7 +79,8 @@ class SelectionCriteria:
 
     Attributes
     ----------
-    persistence_min : smallest fraction of the other sweep orders in which the mode is found.
+    persistence_min : smallest fraction of the other sweep orders (within ``PERSIST_WINDOW``)
+        in which the mode is found.
     freq_rtol : persistence match, relative frequency tolerance.
     mac_min : persistence match, smallest MAC of the sensor shapes.
     emac_min : smallest EMAC.
@@ -159,8 +163,8 @@ class ModeSelection:
 
 
 def persistence(realization: Realization, sweep, *, freq_rtol: float = PERSIST_FREQ_RTOL,
-                mac_min: float = PERSIST_MAC_MIN) -> np.ndarray:
-    """Fraction of the other orders of a sweep in which each mode of ``realization`` is found.
+                mac_min: float = PERSIST_MAC_MIN, window: int = PERSIST_WINDOW) -> np.ndarray:
+    """Fraction of the nearby orders of a sweep in which each mode of ``realization`` is found.
 
     Mode i (frequency f_i, sensor shape c_i) is found at another order if that order's
     mode j of nearest frequency has |f_j - f_i| < ``freq_rtol`` f_i and
@@ -172,18 +176,19 @@ def persistence(realization: Realization, sweep, *, freq_rtol: float = PERSIST_F
     Parameters
     ----------
     realization : the realization whose modes are judged.
-    sweep : sequence of ``Realization`` of the order sweep (the one of ``realization`` is
-        skipped by its order); at least one other order.
+    sweep : sequence of ``Realization`` of the order sweep; the ones of another order within
+        ``window`` states of ``realization.order`` count (at least one).
     freq_rtol, mac_min : match tolerances.
+    window : largest |order difference|, states.
 
     Returns
     -------
     (N,) array in [0, 1].
     """
-    others = [r for r in sweep if r.order != realization.order]
+    others = [r for r in sweep if r.order != realization.order and abs(r.order - realization.order) <= window]
     if not others:
-        raise ValueError(f"persistence needs at least one order other than {realization.order} in the sweep; "
-                         f"got orders {[r.order for r in sweep]}")
+        raise ValueError(f"persistence needs at least one order other than {realization.order} within {window} "
+                         f"states of it in the sweep; got orders {[r.order for r in sweep]}")
     m = realization.modes
     count = np.zeros(m.n_modes)
     if m.n_modes == 0:

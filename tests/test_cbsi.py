@@ -6,13 +6,15 @@ Truth: ``harness.sim.truss`` (pure numpy) M, K, 0.1 % modal damping; mass-normal
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from conftest import ZETA, hand_state_space
 from harness.sim.truss import modal_damping_matrix, normal_modes
-from moms.cbsi import NO_COLLOCATED_SENSOR, cbsi
-from moms.era import era
+from moms.cbsi import NO_COLLOCATED_SENSOR, cbsi, complexity, normalize_modes
+from moms.era import continuous_subset, era
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
@@ -155,3 +157,39 @@ def test_bad_models_raise(exact):
     real = StateSpace(a=np.diag([-1.0, -2.0]), b=np.ones((2, 1)), c=np.ones((1, 2)), d=np.zeros((1, 1)))
     with pytest.raises(ValueError, match=r"real \(non-oscillatory\) poles \[-1.0, -2.0\]"):
         cbsi(real, collocated=(0,))
+
+
+@pytest.fixture(scope="module")
+def exact_realization(exact):
+    """ERA of the noise-free Markov parameters at order 72: the 36 truss modes."""
+    return era(markov_parameters(discretize_zoh(exact["ss"], DT_S), 2001), DT_S, order=72, n_block_rows=100,
+               n_block_cols=600)
+
+
+def test_a_mode_without_positive_driving_point_residue_is_dropped(exact, exact_realization):
+    # Flip one weak mode's residue: its driving-point block becomes -phi_u phi_u^T (no positive
+    # eigenvalue), while each pair's negative share stays below MAX_NEGATIVE_DRIVING_POINT_FRACTION.
+    real = exact_realization
+    m = real.modes
+    k = int(np.argmin(np.abs(m.b_modal).sum(axis=1) * np.abs(m.c_modal[:3]).sum(axis=0)))
+    flipped = dataclasses.replace(real, modes=dataclasses.replace(m, b_modal=m.b_modal * np.where(
+        np.arange(m.n_modes) == k, -1.0, 1.0)[:, None]))
+    res = normalize_modes(continuous_subset(flipped, np.arange(m.n_modes)), collocated=COLLOCATED)
+    assert [d.index for d in res.dropped] == [k]
+    assert "cannot be mass-normalized" in res.dropped[0].reason
+    assert res.dropped[0].omega_rad_s == pytest.approx(m.omega_rad_s[k], rel=1e-12)
+    keep = np.delete(np.arange(m.n_modes), k)
+    np.testing.assert_array_equal(res.source_index, keep)
+    # the others are exactly CBSI of the model without mode k
+    ref = cbsi(continuous_subset(real, keep), collocated=COLLOCATED)
+    for f in ("omega_rad_s", "zeta", "phi_sensors", "phi_inputs", "complexity"):
+        np.testing.assert_allclose(getattr(res.modes, f), getattr(ref, f), rtol=1e-12, atol=1e-14)
+    assert res.complexity.shape == (m.n_modes,)
+    with pytest.raises(ValueError, match=rf"modes \[{k}\] .* cannot be mass-normalized .*normalize_modes drops them"):
+        cbsi(continuous_subset(flipped, np.arange(m.n_modes)), collocated=COLLOCATED)
+
+
+def test_complexity_is_the_one_normalize_modes_reports(exact_realization):
+    ss = exact_realization.continuous
+    np.testing.assert_array_equal(complexity(ss), normalize_modes(ss, collocated=COLLOCATED).complexity)
+    assert complexity(ss).max() < 1e-6  # noise-free, proportional damping

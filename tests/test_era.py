@@ -15,11 +15,15 @@ from hypothesis import strategies as st
 from conftest import ZETA, hand_state_space
 from harness.sim.truss import normal_modes
 from moms.era import (
+    auto_order,
     block_hankel,
+    continuous_subset,
     era,
     era_orders,
     factor_hankel,
+    hankel_size,
     realize,
+    signal_order,
     stabilization_diagram,
 )
 from moms.sampling import discretize_zoh, markov_parameters
@@ -309,3 +313,31 @@ def test_similarity_invariance(seed, n_y, n_u):
     np.testing.assert_allclose(f2.zeta, f1.zeta, rtol=1e-6)
     np.testing.assert_allclose(np.sort(np.angle(f1.z)), theta, rtol=1e-8)
     np.testing.assert_allclose(np.abs(f1.z)[np.argsort(np.angle(f1.z))], rho, rtol=1e-8)
+
+
+def test_continuous_subset_of_all_modes_is_the_continuous_model(clean_72):
+    sub = continuous_subset(clean_72, np.arange(clean_72.modes.n_modes))
+    for f in ("a", "b", "c", "d"):
+        np.testing.assert_array_equal(getattr(sub, f), getattr(clean_72.continuous, f))
+    two = continuous_subset(clean_72, [3, 7])
+    np.testing.assert_allclose(np.sort(np.abs(np.linalg.eigvals(two.a))),
+                               np.repeat(clean_72.modes.omega_rad_s[[3, 7]], 2), rtol=1e-12)
+    with pytest.raises(ValueError, match=r"must be ascending, distinct"):
+        continuous_subset(clean_72, [7, 3])
+
+
+def test_signal_order_counts_values_above_the_noise_floor():
+    # 40 signal values decaying from 1 to 1e-2 over a flat-ish noise bulk near 1e-3
+    rng = np.random.default_rng(3)
+    s = np.sort(np.concatenate([np.logspace(0, -2, 40), 1e-3 * (1 + 0.2 * rng.random(160))]))[::-1]
+    assert signal_order(s) == 40
+    assert auto_order(s) == 48                                    # ceil(1.2 x 40 / 2) x 2
+    assert auto_order(s, margin=1.0) == 40
+
+
+def test_signal_order_on_noisy_truss_data(noisy_markov):
+    # 5 % noise: the 36-mode truss shows about 33 modes above the floor (the top ones sink into it)
+    fac = factor_hankel(noisy_markov, DT_S, max_order=380, n_block_rows=200, n_block_cols=2000)
+    n = signal_order(fac.hankel_sv)
+    assert 60 <= n <= 72, n
+    assert hankel_size(noisy_markov.shape) == (fac.n_block_rows, fac.n_block_cols)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from harness.sim.truss import TrussSpec, build_truss, normal_modes
-from moms.scoring import ModeMatch, match_modes
+from moms.scoring import ModeMatch, found_truth_modes, match_frequencies, match_modes, modal_energy_share
 from moms.types import NormalModes
 
 ZETA = 1e-3
@@ -105,3 +105,35 @@ def test_bad_shapes_raise_value_error(truth):
         match_modes(modes, omega_true_rad_s=omega, zeta_true=zeta[:-1], phi_sensors_true=phi_s)
     with pytest.raises(ValueError, match="phi_sensors_true"):
         match_modes(modes, omega_true_rad_s=omega, zeta_true=zeta, phi_sensors_true=phi_s[:3])
+
+
+def test_modal_energy_share_equals_the_sum_over_the_zoh_markov_parameters(truth):
+    # Oracle: each mode's exact ZOH Markov parameters (moms.sampling), squared and summed.
+    from moms.sampling import discretize_zoh, markov_parameters
+    from moms.types import StateSpace
+
+    omega, zeta, phi_s, phi_u = truth
+    dt, n_t = 1e-3, 3000
+    energy = []
+    for i in (0, 10, 35):
+        a = np.array([[0.0, 1.0], [-omega[i] ** 2, -2 * zeta[i] * omega[i]]])
+        b = np.vstack([np.zeros((1, phi_u.shape[0])), phi_u[:, i][None]])
+        c = np.hstack([np.zeros((phi_s.shape[0], 1)), phi_s[:, i][:, None]])
+        y = markov_parameters(discretize_zoh(StateSpace(a=a, b=b, c=c, d=np.zeros((c.shape[0], b.shape[1]))), dt), n_t)
+        energy.append(np.sum(y**2))
+    share = modal_energy_share(omega, zeta, phi_s, phi_u, n_t=n_t, dt_s=dt)
+    assert share.sum() == pytest.approx(1.0, rel=1e-12)
+    e = np.array(energy)
+    sub = share[[0, 10, 35]]
+    np.testing.assert_allclose(sub / sub.sum(), e / e.sum(), rtol=1e-9)
+
+
+def test_match_frequencies_flags_far_and_duplicate_modes():
+    ft = np.array([10.0, 20.0, 30.0])
+    m = match_frequencies(np.array([10.001, 10.02, 20.2, 29.99, 45.0]), truth_freq_hz=ft)
+    np.testing.assert_array_equal(m.truth_index, [0, 0, 1, 2, 2])
+    # 20.2 is 1 % off (> 0.5 %); 10.02 is the second mode on truth mode 1 (the farther); 45 matches nothing
+    np.testing.assert_array_equal(m.is_spurious, [False, True, True, False, True])
+    np.testing.assert_allclose(m.freq_err, [1e-4, 2e-3, 1e-2, -1 / 3000, 0.5], rtol=1e-12)
+    np.testing.assert_array_equal(found_truth_modes(np.array([10.001, 29.99]), truth_freq_hz=ft), [True, False, True])
+    assert match_frequencies(np.zeros(0), truth_freq_hz=ft).truth_index.shape == (0,)

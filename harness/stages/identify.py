@@ -18,7 +18,7 @@ from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult
 from moms import cbsi, era, ranking, reduction, selection
 from moms.era import Realization, RejectedPole, StabilizationDiagram
-from moms.mass_stiffness import MomsModel, build_moms, guyan_stiffness, kbar_from_shapes
+from moms.mass_stiffness import RIGID_OMEGA_RAD_S, MomsModel, build_moms, guyan_stiffness, kbar_from_shapes
 from moms.ranking import Ranking
 from moms.rigid import PLANAR_RIGID_MODES, RigidModes, merge_modes, rigid_cluster, rigid_modes
 from moms.reduction import StaticCompleteness
@@ -33,9 +33,9 @@ KBAR_CONVERGED_RTOL = 1e-3
 SWEEP_BELOW = 30
 SWEEP_ABOVE = 10
 #: ``order = 0``: Hankel singular values factored to find the noise floor (``moms.era.auto_order``;
-#: the lower half of them must be noise: signal ranks up to 300, i.e. 150 modes), bounded by the
+#: the lower half of them must be noise: signal ranks up to 200, i.e. 100 modes), bounded by the
 #: Hankel rank.
-AUTO_PROBE_SV = 600
+AUTO_PROBE_SV = 400
 
 
 class IdentificationError(ConfigError):
@@ -293,6 +293,11 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
         if progress:
             progress.line(f"automatic ERA order {order}: {era.signal_order(fac.hankel_sv)} Hankel singular values "
                           f"above {era.NOISE_FLOOR_FACTOR:g} x the noise floor, x {era.ORDER_MARGIN:g}")
+    if order > fac.numerical_rank:
+        raise IdentificationError(f"identification.order = {order}: above the numerical rank {fac.numerical_rank} of the "
+                                  f"Hankel matrix (noise-free data, or fewer modes than states); use an order <= "
+                                  f"{fac.numerical_rank}")
+    orders = [o for o in orders if o <= fac.numerical_rank]   # noise-free data: no states beyond the rank
     reals = [era.realize(fac, o) for o in orders]
     if cancel is not None:
         cancel.check()
@@ -354,12 +359,20 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
     truth, truss = plant.truth, plant.truss
     kbar_true = guyan_stiffness(truth.K, truss.actuator_dof)
     kbar6_true = guyan_stiffness(truth.K, truss.sensor_dof)
-    match = match_modes(modes, omega_true_rad_s=truth.omega_rad_s, zeta_true=truth.zeta,
-                        phi_sensors_true=truth.C_vel @ truth.Phi)
+    with np.errstate(divide="ignore"):
+        match = match_modes(modes, omega_true_rad_s=truth.omega_rad_s, zeta_true=truth.zeta,
+                            phi_sensors_true=truth.C_vel @ truth.Phi)
     sc = reduction.static_completeness(reduction.full_order_model(modes).system, truth.second_order.state_space())
     phi_y, phi_u = truth.C_vel @ truth.Phi, truth.B_force.T @ truth.Phi
-    return TruthScore(era_match=match_frequencies(real.modes.freq_hz, truth_freq_hz=truth.omega_rad_s / (2 * np.pi)),
-                      energy_share=modal_energy_share(truth.omega_rad_s, truth.zeta, phi_y, phi_u, n_t=n_t, dt_s=dt_s),
+    # free-free: rigid-body truth modes (omega < RIGID_OMEGA_RAD_S) are scored by moms.rigid, not here:
+    # no elastic mode matches them (frequency ratio to 0 is infinite) and they get no energy share (NaN)
+    flex = truth.omega_rad_s >= RIGID_OMEGA_RAD_S
+    energy = np.full(flex.size, np.nan)
+    energy[flex] = modal_energy_share(truth.omega_rad_s[flex], truth.zeta[flex], phi_y[:, flex], phi_u[:, flex],
+                                      n_t=n_t, dt_s=dt_s)
+    with np.errstate(divide="ignore"):
+        era_match = match_frequencies(real.modes.freq_hz, truth_freq_hz=truth.omega_rad_s / (2 * np.pi))
+    return TruthScore(era_match=era_match, energy_share=energy,
                       match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
                       kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
                       kbar_rel_err=float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)),
