@@ -16,14 +16,23 @@ repeats of each case's time over the bare run of the same repeat ("paired"):
 * ``loop``: ``harness.sim.closed_loop.simulate`` (damping, mj_forward per tick,
   controller, noise, ``mj_step(nstep=10)``), blocks discarded.
 * ``loop + record``: the same with the stage's recording per block
-  (``harness.io.recording.record_block``): MCAP (``McapRecorder``: six signal
-  topics + 30 Hz truss frames) and the Rerun view (``RunView``) saved to an .rrd,
-  as ``harness.io.recording.case_sinks`` does (without its attachments and metadata).
+  (``harness.io.recording.record_block``) as the default run records
+  (``closed_loop.rerun = "none"``): the MCAP (``McapRecorder``: six signal topics +
+  the decimated truss frames), and the Rerun view (``RunView``) on a disabled
+  stream (it only collects the view metadata), as ``harness.io.recording.case_sinks``
+  does (without its attachments and metadata).
+* ``loop + record + rrd``: the same with the Rerun view saved to an .rrd
+  (``closed_loop.rerun = "save"``; by default the .rrd is written on demand by
+  ``harness replay --save``). Its encoder runs on background threads, so on a
+  loaded 2-core machine it also takes CPU from the loop.
 
 Throughput is given as ticks/s (1 ms controller ticks) and physics steps/s (10
 per tick); ratios are physics steps/s over ``bare``. ``ratio_vs_bare`` (the
 acceptance number) is ``loop + record`` over ``bare``; target >= 0.9.
+``ratio_vs_bare_rrd`` is ``loop + record + rrd`` over ``bare``;
 ``ratio_damped_vs_bare`` is ``bare + damping`` over ``bare`` (the damping's own cost).
+The 1-, 5- and 15-minute load averages before and after are reported (``os.getloadavg``):
+on a shared machine the ratios are only as good as the load was steady.
 
 Usage::
 
@@ -133,10 +142,11 @@ def main(argv=None) -> int:
         closed_loop.simulate(plant, ctrl, noise(rep), n_ticks=n_ticks, on_block=lambda b: None)
         return time.perf_counter() - t0
 
-    def loop_record(rep):
-        stem = tmp / f"rep{rep}"
+    def loop_record(rep, mode="none"):
+        stem = tmp / f"rep{rep}-{mode}"
         t0 = time.perf_counter()
-        viewer = view.open_viewer("save", rrd_path=stem.with_suffix(".rrd"), recording_id=stem.name,
+        viewer = view.open_viewer(mode, rrd_path=stem.with_suffix(".rrd") if mode == "save" else None,
+                                  recording_id=stem.name,
                                   blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
         with record.McapRecorder(stem.with_suffix(".mcap"), geometry=geometry) as rec, \
                 view.RunView(viewer.rec, geometry) as rv:
@@ -147,15 +157,22 @@ def main(argv=None) -> int:
         viewer.close()
         return time.perf_counter() - t0
 
-    cases = {"bare": bare, "bare + damping": bare_damped, "loop": loop, "loop + record": loop_record}
+    def loop_record_rrd(rep):
+        return loop_record(rep, "save")
+
+    cases = {"bare": bare, "bare + damping": bare_damped, "loop": loop, "loop + record": loop_record,
+             "loop + record + rrd": loop_record_rrd}
+    load_before = os.getloadavg()
     times = {name: [] for name in cases}
     try:
         for rep in range(args.repeat):
             for name, f in cases.items():
                 times[name].append(f(rep))
-        mb_per_run = sum(p.stat().st_size for p in tmp.iterdir()) / 1e6 / args.repeat
+        mb_mcap = sum(p.stat().st_size for p in tmp.glob("*-none.mcap")) / 1e6 / args.repeat
+        mb_per_run = sum(p.stat().st_size for p in tmp.glob("*-save.*")) / 1e6 / args.repeat
     finally:
         shutil.rmtree(tmp)
+    load_after = os.getloadavg()
     med = {name: float(np.median(t)) for name, t in times.items()}
     best = {name: float(np.min(t)) for name, t in times.items()}
     steps_s = {name: n_steps / t for name, t in med.items()}
@@ -170,17 +187,19 @@ def main(argv=None) -> int:
           f"{plant.timestep_s:g} s), median (best) of {args.repeat}; MuJoCo {mujoco.__version__}, "
           f"numpy {np.__version__}, BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}")
     print("  (ticks/s of the bare cases: physics steps / 10, the tick rate they would allow)")
-    print(f"  {'case':16s} {'median s':>9s} {'ticks/s':>9s} {'steps/s':>9s} {'x bare':>7s} {'x bare (best)':>13s} "
+    print(f"  {'case':20s} {'median s':>9s} {'ticks/s':>9s} {'steps/s':>9s} {'x bare':>7s} {'x bare (best)':>13s} "
           f"{'x bare (paired)':>15s} {'x realtime':>10s}")
     for name in cases:
-        print(f"  {name:16s} {med[name]:9.3f} {n_ticks / med[name]:9.0f} {steps_s[name]:9.0f} "
+        print(f"  {name:20s} {med[name]:9.3f} {n_ticks / med[name]:9.0f} {steps_s[name]:9.0f} "
               f"{ratios[name]:7.2f} {ratios_best[name]:13.2f} {ratios_paired[name]:15.2f} {args.seconds / med[name]:10.1f}")
     ratio = ratios["loop + record"]
     print(f"  loop + record / bare = {ratio:.2f} (best of {args.repeat}: {ratios_best['loop + record']:.2f}, "
           f"paired: {ratios_paired['loop + record']:.2f}; target >= {TARGET_RATIO}: "
           f"{'met' if ratio >= TARGET_RATIO else 'NOT met'}); bare + damping / bare = {ratios['bare + damping']:.2f} "
           f"(best {ratios_best['bare + damping']:.2f}, paired {ratios_paired['bare + damping']:.2f}); "
-          f"recordings {mb_per_run:.1f} MB per run (MCAP + .rrd)")
+          f"with the .rrd: {ratios['loop + record + rrd']:.2f} (paired {ratios_paired['loop + record + rrd']:.2f}); "
+          f"recordings {mb_mcap:.1f} MB per run (MCAP), {mb_per_run:.1f} MB (MCAP + .rrd); load average "
+          f"{load_before[0]:.2f} before, {load_after[0]:.2f} after ({os.cpu_count()} cores)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(dict(seconds=args.seconds, repeat=args.repeat, n_ticks=n_ticks, n_steps=n_steps,
@@ -192,7 +211,11 @@ def main(argv=None) -> int:
                            ratio_damped_vs_bare=ratios["bare + damping"],
                            ratio_damped_vs_bare_best=ratios_best["bare + damping"],
                            ratio_damped_vs_bare_paired=ratios_paired["bare + damping"], target_ratio=TARGET_RATIO,
-                           recordings_mb_per_run=mb_per_run), fh, indent=1)
+                           ratio_vs_bare_rrd=ratios["loop + record + rrd"],
+                           ratio_vs_bare_rrd_paired=ratios_paired["loop + record + rrd"],
+                           recordings_mb_per_run=mb_per_run, mcap_mb_per_run=mb_mcap,
+                           load_average_before=list(load_before), load_average_after=list(load_after),
+                           cpu_count=os.cpu_count()), fh, indent=1)
     return 0
 
 

@@ -413,3 +413,49 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
     np.testing.assert_allclose(rec.frames.t_s, t[frame_indices(t, FRAME_RATE_HZ)], rtol=0, atol=1e-9)
     assert view.VIEW_METADATA in rec.metadata  # the finally block ran
     assert run_cli("rrd", "verify", str(mcap.with_suffix(".rrd"))).returncode == 0
+
+
+# --------------------------------------------------------------------------- parallel cases
+
+#: Two stable cases of the parallel test, and their (short) simulated time, s.
+PARALLEL_CASES = ["MOMS:12:collocated", "MOMS:8:collocated"]
+PARALLEL_DURATION_S = 0.6
+
+
+def _run_cases(out: Path, workers: int) -> tuple[closed_loop_stage.ClosedLoopResult, list[str], list[str]]:
+    cfg = config_from_dict({"seed": 2718, "closed_loop": {"cases": PARALLEL_CASES, "duration_s": PARALLEL_DURATION_S,
+                                                          "n_batches": 3, "rerun": "none"}})
+    out.mkdir()
+    (out / "config.toml").write_text(to_toml(cfg))
+    p = plant_stage(cfg)
+    modes = exact_modes(p.truth)
+    model = IdentifiedModel(modes=modes, msv=None, moms=mass_stiffness.build_moms(modes))
+    log: list[str] = []
+    order: list[str] = []
+    res = closed_loop_stage.closed_loop(
+        model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
+        sinks=io_recording.case_sinks(RunDir(out), p.truss, seed=cfg.seed, rerun="none"),
+        on_case=lambda c: order.append(c.name), progress=Reporter(log.append), workers=workers)
+    return res, log, order
+
+
+def test_parallel_cases_equal_serial_bitwise(tmp_path):
+    """Two cases on two worker processes: every covariance row and every recorded signal sample is
+    bitwise the one of the serial run (each case's noise and start come from its own named streams);
+    each case writes its own MCAP; on_case sees the configured order; the workers' progress lines and
+    the per-case result lines reach the parent's reporter."""
+    serial, _, _ = _run_cases(tmp_path / "serial", 1)
+    parallel, log, order = _run_cases(tmp_path / "parallel", 2)
+    assert order == [c.name for c in serial.cases]
+    for a, b in zip(serial.cases, parallel.cases):
+        assert a.status == b.status == closed_loop_stage.SIMULATED
+        assert a.rows == b.rows  # frozen dataclasses of floats: bitwise-equal fields
+        np.testing.assert_array_equal(a.trace_estimate_sigma_y, b.trace_estimate_sigma_y)
+        ra = record.read_recording(tmp_path / "serial" / "closed_loop" / f"{a.name}.mcap")
+        rb = record.read_recording(tmp_path / "parallel" / "closed_loop" / f"{b.name}.mcap")
+        for topic in io_recording.SIGNAL_TOPICS:
+            np.testing.assert_array_equal(ra.signals[topic].values, rb.signals[topic].values)
+    assert any("worker processes" in line for line in log)
+    for c in parallel.cases:
+        assert any(line.startswith(f"{c.name}: sigma_y MuJoCo") for line in log)
+        assert any(line.startswith(f"{c.name} measured") for line in log)

@@ -98,11 +98,14 @@ def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
     text = ("Sampled-data LQG (current estimator, T_c = "
             f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
             f"rho = {cl.rho:g}, simulated {length}, {start}; standard errors by batch means over "
-            f"{cl.n_batches} batches. (a) is the paper's continuous Eq. 38; (b) the discrete Lyapunov solution of "
+            f"{cl.n_batches} batches (for (c) - (d) corrected by the exact batch-means bias of the twin's own "
+            "series), and the predicted SE: the exact one of the twin's average. (a) is the paper's continuous "
+            "Eq. 38; (b) the discrete Lyapunov solution of "
             "the loop as implemented; (c) MuJoCo; (d) the exact linear sampled loop (b) describes, driven by the same "
             "noise from the same initial state. (c) - (d) is batch-paired, so the noise the two share cancels; the "
             "estimate (b) + (c) - (d) is MuJoCo's value with the standard error of the difference only. Pass: "
-            "(c) within 3 SE of (b), and (c) - (d) within 3 of its SE; a significant difference is a finding about "
+            "(c) within 3 SE of (b), SE = predicted SE + SE of (c) - (d) (a bound on SE(c) by Minkowski's "
+            "inequality), and (c) - (d) within 3 of its SE; a significant difference is a finding about "
             "the MuJoCo truss, listed below, not a failure.\n\n" + "\n".join(md) + "\n")
     if timing:
         text += "\n" + "; ".join(timing) + ".\n"
