@@ -308,16 +308,16 @@ def test_simulate_impulses_stops_between_chunks(plant):
         token.cancel()  # after the first chunk
 
     with pytest.raises(Cancelled):
-        impulse.simulate_impulses(plant, sample_rate_hz=1000.0, duration_s=0.2, chunk_samples=50, progress=progress,
-                                  cancel=token)
-    assert done == [50]
+        impulse.simulate_impulses(plant, sample_rate_hz=1000.0, duration_s=0.2, threads=3, chunk_samples=50,
+                                  progress=progress, cancel=token)
+    assert done == [3 * 50]  # samples read, summed over the 3 inputs
 
 
 @pytest.mark.mujoco
 def test_real_sigterm_stops_simulate_impulses_within_one_check_interval(plant):
     """SIGTERM from a timer thread 0.3 s into a 30 s (~20 s wall) impulse test: Cancelled within one
-    CANCEL_CHECK_SAMPLES chunk (3 inputs on 2 threads at ~0.5 ms per sample each: ~0.75 s of wall time;
-    bound 4x that plus the handler latency)."""
+    rollout call (one CANCEL_CHECK_SAMPLES chunk per thread at ~0.3-0.5 ms per sample; taken as 0.75 ms for
+    a loaded machine; bound 4x that plus the handler latency)."""
     from harness.sim import impulse
 
     timer = threading.Timer(0.3, os.kill, args=(os.getpid(), signal.SIGTERM))

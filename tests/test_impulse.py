@@ -20,11 +20,13 @@ SAMPLE_RATE_HZ = 1000.0
 #: difference over the max abs response); the two compute the same mj_step sequence from the same
 #: states, so they are checked bitwise as well (see the harness.sim.impulse docstring).
 STEPWISE_RTOL = 1e-12
-#: A short record for the path comparisons (0.3 s: 301 samples, ~0.4 s of stepwise wall time for 3
-#: inputs), cut into chunks of 7 samples so that 43 chunk restarts, including a last chunk of one
-#: sample period plus the reading step, are crossed.
+#: A short record for the path comparisons (0.3 s: 301 samples, 3001 steps per input, ~0.3 s of
+#: stepwise wall time for 3 inputs), cut into chunks of 13 samples (130 steps). On 2 threads the
+#: calls pair the inputs (0, 1), (2, 0), (1, 2), ...: 22 restarts per input, and near the end a
+#: call of 11 steps (input 0's last, 11 = 3001 - 2990) leaves input 2 between two sample times
+#: (step 2871), so reading from a misaligned start is exercised too.
 SHORT_S = 0.3
-SHORT_CHUNK = 7
+SHORT_CHUNK = 13
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +62,7 @@ def test_rollout_equals_the_stepwise_reference(plant, stepwise):
     done = []
     got = simulate_impulses(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=SHORT_S, threads=2,
                             chunk_samples=SHORT_CHUNK, progress=done.append)
-    assert done == [*range(SHORT_CHUNK, 301, SHORT_CHUNK), 301]
+    assert len(done) > 30 and np.all(np.diff(done) > 0) and done[-1] == 3 * 301  # samples read, all inputs
     rel = np.abs(got - stepwise).max() / np.abs(stepwise).max()
     assert rel <= STEPWISE_RTOL, f"rollout vs stepwise: {rel:.2e} relative"
     np.testing.assert_array_equal(got, stepwise)
@@ -68,8 +70,9 @@ def test_rollout_equals_the_stepwise_reference(plant, stepwise):
 
 @pytest.mark.mujoco
 def test_rollout_does_not_depend_on_the_thread_count_or_chunks(plant, stepwise):
-    # 1 thread: the rollouts run one after another on the calling thread; 2: two pool threads share three
-    # rollouts; 3: one thread each (more threads than this machine's 2 cores). Whole record in one chunk.
+    # 1 thread: the rollouts run one after another on the calling thread; 2: two pool threads, the three
+    # inputs taking turns (two of them in the first call, the third after); 3: one thread each (more threads
+    # than this machine's 2 cores), the whole record in one call
     for threads in (1, 2, 3):
         got = simulate_impulses(plant, sample_rate_hz=SAMPLE_RATE_HZ, duration_s=SHORT_S, threads=threads,
                                 chunk_samples=10_000)

@@ -29,12 +29,15 @@ per-call state (``harness/sim/_damping.c``), so threads cannot change a result.
 ``tests/test_impulse.py`` checks the equality bitwise, over chunk boundaries
 and for 1, 2 and 3 threads.
 
-Cancellation and progress. Rollout runs in C and cannot look at a
+Scheduling, cancellation and progress. Rollout runs in C and cannot look at a
 ``CancelToken``, so the record is rolled out in chunks of ``chunk_samples``
-samples (all inputs at once); between chunks the token is checked and progress
-reported. A chunk restarts from the full physics state (``mjSTATE_FULLPHYSICS``:
-time, qpos, qvel, act) that the previous chunk ended with, which continues the
-trajectory bit for bit.
+samples; between rollout calls the token is checked and progress reported.
+Each call advances the ``threads`` least advanced inputs by one chunk, so every
+call has one rollout per thread: three tests on two threads take 1.5 chunk
+times per chunk of record, not 2 (which one call of all three per chunk would
+take). A chunk restarts from the full physics state (``mjSTATE_FULLPHYSICS``:
+time, qpos, qvel, act) that the input's previous chunk ended with, which
+continues the trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -52,11 +55,10 @@ from harness.sim.plant import Plant, modal_damping
 
 #: Pulse amplitude, N (unit-sample pulse: impulse of 1 N x dt).
 PULSE_N = 1.0
-#: Samples per chunk, i.e. between cancellation checks and progress reports: 1 s of a
-#: 1 kHz test. A chunk of the three default tests (3 x 10^4 RK4 steps of the damped truss)
-#: took ~0.7 s of wall time on 2 threads here (~0.5 s per 1000 samples of one input
-#: serially), so a cancelled run stops within about a second; a chunk boundary costs one
-#: rollout call (thread hand-off, the state and control arrays), ~1 ms.
+#: Samples per input and rollout call, i.e. between cancellation checks and progress reports:
+#: 1 s of a 1 kHz test, 10^4 RK4 steps of the damped truss per thread, ~0.3 s of CPU here
+#: (~27 us per step), so a cancelled run stops within about a second even on a loaded
+#: machine; a call costs ~1 ms besides the steps (thread hand-off, state and control arrays).
 CANCEL_CHECK_SAMPLES = 1000
 #: The state a chunk hands to the next (everything ``mj_step`` reads that is not a user input).
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -88,9 +90,10 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
     sample_rate_hz : sensor sample rate, Hz; the physics step must divide its period.
     duration_s : record length, s; n_t = round(duration_s * sample_rate_hz) + 1 samples.
     threads : rollout threads, >= 1 (default ``default_threads``); the result does not depend on it.
-    chunk_samples : samples per rollout call, >= 1 (cancellation and progress granularity).
-    progress : called after each chunk with the number of samples done (of n_t, every input).
-    cancel : checked before each chunk.
+    chunk_samples : samples per input and rollout call, >= 1 (cancellation and progress granularity).
+    progress : called after each rollout call with the number of samples read so far, summed over
+        the inputs (n_u n_t at the end).
+    cancel : checked before each rollout call.
 
     Returns
     -------
@@ -116,20 +119,27 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
     data = [d0] + [mujoco.MjData(m) for _ in range(threads - 1)]
     Y = np.empty((n_t, len(plant.sensor_adr), n_u))
     # nthread = 0: the rollout runs on the calling thread (one MjData)
+    pos = np.zeros(n_u, dtype=int)  # physics steps done, per input
     with modal_damping(plant), mj_rollout.Rollout(nthread=threads if threads > 1 else 0) as pool:
-        for k0 in range(0, n_t, chunk_samples):
+        while (pos < n_steps).any():
             if cancel is not None:
                 cancel.check()
-            k1 = min(k0 + chunk_samples, n_t)
-            s0, s1 = k0 * n_sub, min(k1 * n_sub, n_steps)
-            ctrl = np.zeros((n_u, s1 - s0, m.nu))
-            pulse_steps = max(0, min(n_sub, s1) - s0)  # global steps 0 .. n_sub - 1 carry the pulse
-            ctrl[np.arange(n_u), :pulse_steps, plant.actuator_ids] = PULSE_N
-            states, sensordata = pool.rollout(m, data, state, ctrl)
-            Y[k0:k1] = sensordata[:, ::n_sub, plant.sensor_adr].transpose(1, 2, 0)
-            state = np.ascontiguousarray(states[:, -1, :])
+            # the `threads` least advanced inputs, one chunk each: every call keeps every thread busy
+            todo = [j for j in np.argsort(pos, kind="stable") if pos[j] < n_steps][:threads]
+            n = min(chunk_samples * n_sub, *(n_steps - pos[j] for j in todo))
+            ctrl = np.zeros((len(todo), n, m.nu))
+            for r, j in enumerate(todo):  # global steps 0 .. n_sub - 1 carry the pulse
+                ctrl[r, :max(0, n_sub - pos[j]), plant.actuator_ids[j]] = PULSE_N
+            states, sensordata = pool.rollout(m, data, state[todo], ctrl)
+            for r, j in enumerate(todo):
+                first = -pos[j] % n_sub  # the first step of this call that starts at a sample time
+                read = sensordata[r, first::n_sub][:, plant.sensor_adr]
+                k0 = (pos[j] + first) // n_sub
+                Y[k0:k0 + len(read), :, j] = read
+                state[j] = states[r, -1]
+                pos[j] += n
             if progress:
-                progress(k1)
+                progress(int(np.sum(-(-pos // n_sub))))  # samples read: ceil(steps / n_sub) per input
     return Y
 
 
@@ -181,10 +191,21 @@ def simulate_impulses_stepwise(plant: Plant, *, sample_rate_hz: float, duration_
     return Y
 
 
+def n_samples(*, sample_rate_hz: float, duration_s: float) -> int:
+    """Samples in a record, n_t = round(duration_s * sample_rate_hz) + 1 (t = 0 and the end included).
+
+    Parameters
+    ----------
+    sample_rate_hz : sensor sample rate, Hz.
+    duration_s : record length, s.
+    """
+    return int(round(duration_s * sample_rate_hz)) + 1
+
+
 def _sampling(plant: Plant, sample_rate_hz: float, duration_s: float) -> tuple[int, int]:
     """(n_sub, n_t): physics steps per sample period and samples in the record."""
     n_sub = integer_ratio("impulse.sample_rate_hz", 1.0 / sample_rate_hz, plant.timestep_s)
-    return n_sub, int(round(duration_s * sample_rate_hz)) + 1
+    return n_sub, n_samples(sample_rate_hz=sample_rate_hz, duration_s=duration_s)
 
 
 def add_noise(Y_clean: np.ndarray, *, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ import numpy as np
 from harness.cancel import CancelToken
 from harness.config import ImpulseConfig
 from harness.progress import Reporter
-from harness.sim.impulse import add_noise, default_threads, simulate_impulses
+from harness.sim.impulse import add_noise, default_threads, n_samples, simulate_impulses
 from harness.stages.plant import PlantResult
 from moms.sampling import discretize_zoh, markov_parameters
 
@@ -69,8 +69,8 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     cfg : sample rate (Hz), record length (s) and noise level (fraction of channel rms).
     rng : Generator of the measurement noise.
     seed : the run's seed, recorded with the data.
-    cancel : checked between chunks of ``harness.sim.impulse.CANCEL_CHECK_SAMPLES`` samples.
-    progress : counts the simulated seconds of the (parallel) tests: a bar, or lines with an ETA.
+    cancel : checked between rollout calls (chunks of ``harness.sim.impulse.CANCEL_CHECK_SAMPLES`` samples).
+    progress : counts the samples read, over all inputs: a bar, or lines with an ETA.
 
     Returns
     -------
@@ -79,13 +79,12 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     dt = 1.0 / cfg.sample_rate_hz
     n_u = len(plant.plant.actuator_ids)
     threads = default_threads(n_u)
-    desc = f"impulse tests ({n_u} inputs at once on {threads} thread{'s' if threads > 1 else ''})"
-    counter = progress.counter(desc, cfg.duration_s, unit="s simulated", scale=dt) if progress \
-        else contextlib.nullcontext(None)
-    with counter as count:  # count(k): k sample periods simulated; after a chunk ending at sample k1, k1 - 1
+    n_t = n_samples(sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s)
+    desc = f"impulse tests ({n_u} inputs on {threads} thread{'s' if threads > 1 else ''})"
+    counter = progress.counter(desc, n_u * n_t, unit="samples") if progress else contextlib.nullcontext(None)
+    with counter as count:
         Y = simulate_impulses(plant.plant, sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s,
-                              threads=threads, progress=(lambda k1: count(k1 - 1)) if count else None,
-                              cancel=cancel)
+                              threads=threads, progress=count, cancel=cancel)
     truth_ss = plant.truth.second_order.state_space()
     exact = markov_parameters(discretize_zoh(truth_ss, dt), Y.shape[0])
     Yn, noise_rms = add_noise(Y, fraction=cfg.noise_rms_fraction, rng=rng)
