@@ -22,7 +22,9 @@ run of the same repeat ("paired"):
   simulation patched in (the stage before) and as it is (after).
 
 Each run's result is compared with the stepwise one (bitwise, and the max relative
-difference is reported). Ratios are speed ratios: time of the reference over the
+difference is reported). Besides wall time, each case's CPU time (``time.process_time``:
+all threads of this process) is reported: on a machine loaded by other work the wall
+times mostly measure the load, while CPU time per case still compares the work done. Ratios are speed ratios: time of the reference over the
 case's time (> 1: the case is faster). ``ratio_vs_bare`` = bare / rollout,
 ``ratio_vs_stepwise`` = stepwise / rollout, ``stage_ratio`` = stage before / stage after.
 Timings on a shared machine: the load average before and after is reported.
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
     plant, m = p.plant, p.plant.model
     rate, seconds = icfg.sample_rate_hz, icfg.duration_s
     n_sub = round(1.0 / rate / plant.timestep_s)
-    n_t = int(round(seconds * rate)) + 1
+    n_t = sim.n_samples(sample_rate_hz=rate, duration_s=seconds)
     n_u = len(plant.actuator_ids)
     n_steps = n_u * (n_t - 1) * n_sub  # the tests' integrating steps (rollout takes one more per input)
     threads = sim.default_threads(n_u)
@@ -91,26 +93,25 @@ def main(argv=None) -> int:
 
     def bare():
         d = mujoco.MjData(m)
-        t0 = time.perf_counter()
         for act in plant.actuator_ids:
             mujoco.mj_resetData(m, d)
             d.ctrl[act] = sim.PULSE_N
-            for k in range(n_t - 1):
+            for _ in range(n_t - 1):
                 mujoco.mj_step(m, d, nstep=n_sub)
                 d.ctrl[act] = 0.0
-        return time.perf_counter() - t0
 
     def bare_damped():
         with modal_damping(plant):
-            return bare()
+            bare()
 
     def timed(name, f):
         def run():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             Y = f()
-            dt = time.perf_counter() - t0
-            check(name, Y)
-            return dt
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            if Y is not None:
+                check(name, Y)
+            return wall, cpu
         return run
 
     def stepwise_as_stage_calls(plant_, *, sample_rate_hz, duration_s, threads, progress, cancel):
@@ -124,8 +125,8 @@ def main(argv=None) -> int:
             return stage_run()
 
     cases = {
-        "bare": bare,
-        "bare + damping": bare_damped,
+        "bare": timed("bare", bare),
+        "bare + damping": timed("bare + damping", bare_damped),
         "stepwise": timed("stepwise", lambda: sim.simulate_impulses_stepwise(plant, sample_rate_hz=rate,
                                                                              duration_s=seconds)),
         "rollout, 1 thread": timed("rollout, 1 thread", lambda: sim.simulate_impulses(
@@ -136,10 +137,15 @@ def main(argv=None) -> int:
     }
     load_before = os.getloadavg()
     times = {name: [] for name in cases}
+    cpu = {name: [] for name in cases}
     for _ in range(args.repeat):
         for name, f in cases.items():
-            times[name].append(f())
+            wall, c = f()
+            times[name].append(wall)
+            cpu[name].append(c)
     load_after = os.getloadavg()
+    med_cpu = {name: float(np.median(t)) for name, t in cpu.items()}
+    cpu_vs_stepwise = {name: t / med_cpu["stepwise"] for name, t in med_cpu.items()}
     med = {name: float(np.median(t)) for name, t in times.items()}
     best = {name: float(np.min(t)) for name, t in times.items()}
     steps_s = {name: n_steps / t for name, t in med.items()}
@@ -155,12 +161,13 @@ def main(argv=None) -> int:
           f"median (best) of {args.repeat}; MuJoCo {mujoco.__version__}, numpy {np.__version__}, "
           f"{os.cpu_count()} CPUs, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
     print(f"  {'case':18s} {'median s':>9s} {'best s':>8s} {'steps/s':>9s} {'x bare':>7s} {'x bare (paired)':>15s} "
-          f"{'x stepwise':>10s}  same bits as stepwise")
+          f"{'x stepwise':>10s} {'CPU s':>7s} {'CPU / stepwise':>14s}  same bits as stepwise")
     for name in cases:
         same = diffs.get(name)
         same_txt = "-" if same is None else ("yes" if same[0] else f"NO (max rel diff {same[1]:.1e})")
         print(f"  {name:18s} {med[name]:9.3f} {best[name]:8.3f} {steps_s[name]:9.0f} {vs_bare[name]:7.2f} "
-              f"{vs_bare_paired[name]:15.2f} {vs_stepwise[name]:10.2f}  {same_txt}")
+              f"{vs_bare_paired[name]:15.2f} {vs_stepwise[name]:10.2f} {med_cpu[name]:7.2f} {cpu_vs_stepwise[name]:14.2f}"
+              f"  {same_txt}")
     print(f"  rollout: {vs_bare['rollout']:.2f} x the bare loop's speed, {vs_stepwise['rollout']:.2f} x the stepwise "
           f"path's; impulse stage {med['stage, stepwise']:.2f} s -> {med['stage']:.2f} s ({stage_ratio:.2f} x, "
           f"paired {stage_ratio_paired:.2f} x)")
@@ -170,6 +177,7 @@ def main(argv=None) -> int:
                            threads=threads, repeat=args.repeat, cpus=os.cpu_count(),
                            load_average_before=load_before, load_average_after=load_after,
                            times_s=times, median_s=med, best_s=best, steps_per_s=steps_s,
+                           cpu_s=cpu, median_cpu_s=med_cpu, cpu_vs_stepwise=cpu_vs_stepwise,
                            speed_vs_bare=vs_bare, speed_vs_bare_best=vs_bare_best, speed_vs_bare_paired=vs_bare_paired,
                            speed_vs_stepwise=vs_stepwise,
                            ratio_vs_bare=vs_bare["rollout"], ratio_vs_bare_paired=vs_bare_paired["rollout"],
