@@ -364,3 +364,27 @@ def test_guyan_and_kbar_validate_inputs():
         guyan_stiffness(np.ones((2, 3)), [0])
     with pytest.raises(ValueError, match="omega_rad_s"):
         kbar_from_shapes(np.ones((2, 3)), np.ones(2))
+
+
+def test_free_free_rigid_basis_rotated_and_omega_zero_gives_the_same_guyan():
+    """moms.rigid returns omega = 0 and *some* orthonormal rotation of the rigid basis: Eq. (15) is
+    invariant under both (Mbar, Kbar depend on phi_mr only through its column space and
+    phi_mr phi_mr^T)."""
+    t = build_truss(TrussSpec(fixed_nodes=()))
+    ret = [t.dof_names.index(r) for r in ("t9_z", "b6_z", "t3_z", "b9_x")]
+    modes, phi = exact_modes(t.M, t.K, ret)
+    q, _ = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))
+    rot = np.eye(modes.n_modes)
+    rot[:3, :3] = q
+    omega = modes.omega_rad_s.copy()
+    omega[:3] = 0.0
+    turned = NormalModes(omega_rad_s=omega, zeta=modes.zeta, phi_sensors=modes.phi_sensors @ rot,
+                         phi_inputs=modes.phi_inputs @ rot, Xi=modes.Xi, collocated=modes.collocated,
+                         complexity=modes.complexity)
+    D = modal_damping_matrix(t.M, phi, modes.omega_rad_s, modes.zeta)
+    cb = guyan_cb(t.M, t.K, D, ret)
+    mm = build_moms(turned)
+    assert mm.n_rigid == 3
+    assert rel(mm.Kbar, cb["Kbar"]) < RTOL_TRUSS
+    assert rel(mm.Mbar, cb["Mbar"]) < RTOL_TRUSS
+    assert rel(mm.omega_xi_rad_s**2, cb["lam_xi"]) < RTOL_TRUSS
