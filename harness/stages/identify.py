@@ -330,7 +330,10 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
                       f"{sel.dropped_index.size} dropped, {len(real.rejected)} poles rejected")
     elastic, fit = modes, None
     if rigid:  # free-free (moms.rigid): the pole cluster at z ~ 1 of the discrete model, normalized jointly
-        fit = rigid_modes(rigid_cluster(real.discrete), collocated=collocated, n_rigid=PLANAR_RIGID_MODES)
+        try:  # the data must agree with the physics (3 rigid-body modes): else one line, exit 2
+            fit = rigid_modes(rigid_cluster(real.discrete), collocated=collocated, n_rigid=PLANAR_RIGID_MODES)
+        except ValueError as exc:
+            raise IdentificationError(f"free-free truss (truss.fixed_nodes = []), order {order}: {exc}") from None
         modes = merge_modes(fit.modes, elastic)
         if progress:
             progress.line(f"rigid-body modes: {fit.cluster.n_poles} poles below {selection.RIGID_MAX_HZ:g} Hz "
