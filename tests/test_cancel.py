@@ -225,7 +225,8 @@ def test_simulate_stops_after_the_block_that_was_cancelled(plant):
 
     with pytest.raises(Cancelled, match="SIGTERM"):
         closed_loop.simulate(plant, idle_controller(plant), small_noise(plant), n_ticks=1000, burn_in_ticks=150,
-                             on_block=on_block, progress=lambda done, total: reports.append(done), cancel=token)
+                             block_ticks=100, on_block=on_block, progress=lambda done, total: reports.append(done),
+                             cancel=token)
     assert [len(b.t_s) for b in blocks] == [100, 50, 100]
     assert [b.burn_in for b in blocks] == [True, True, False]
     assert reports == [100, 150, 250]  # progress reported for every handed-over block
@@ -249,7 +250,7 @@ def test_simulate_completes_when_cancelled_during_its_last_block(plant):
         if len(blocks) == 3:
             token.cancel()
 
-    assert closed_loop.simulate(plant, idle_controller(plant), small_noise(plant), n_ticks=300,
+    assert closed_loop.simulate(plant, idle_controller(plant), small_noise(plant), n_ticks=300, block_ticks=100,
                                 on_block=on_block, cancel=token) == 300
     assert len(blocks) == 3 and token.requested
 

@@ -313,7 +313,7 @@ def test_real_sigint_inside_on_block_stops_the_loop_after_that_block(plant, wiri
     try:
         with pytest.raises(Cancelled, match="SIGINT"), signals_cancel() as token:
             closed_loop.simulate(plant, controller_of(wiring_design), noise_source(3, 1, AMPLITUDE_SCALE),
-                                 n_ticks=1000, on_block=on_block, cancel=token)
+                                 n_ticks=1000, block_ticks=100, on_block=on_block, cancel=token)
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
     finally:
         signal.signal(signal.SIGINT, old)

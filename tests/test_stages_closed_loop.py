@@ -56,6 +56,7 @@ from harness.io import record, view
 from harness.config import config_from_dict, to_toml
 from harness.config import rng_for
 from harness.progress import Reporter
+from harness.sim import closed_loop as sim_loop
 from moms import lqg, mass_stiffness, reduction, statistics
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
@@ -63,10 +64,10 @@ pytestmark = pytest.mark.mujoco
 
 RERUN = shutil.which("rerun")
 PERIOD_S = 1e-3
-BLOCK_TICKS = 100
+BLOCK_TICKS = sim_loop.DEFAULT_BLOCK_TICKS
 FRAME_RATE_HZ = record.DEFAULT_FRAME_RATE_HZ
 COV_RATE_HZ = view.DEFAULT_COVARIANCE_RATE_HZ
-#: Stage settings: start from rest with a burn-in of 0.45 s, not a multiple of the 0.1 s block,
+#: Stage settings: start from rest with a burn-in of 0.45 s, not a multiple of the 0.5 s block,
 #: so the burn-in boundary splits a block (the counts below must account for it). (From a
 #: stationary start there is no burn-in by default: tests/test_twin.py.)
 RHO = 1e-3
@@ -275,7 +276,7 @@ def test_mcap_structure_and_message_counts(stage_run, rerun_cli):
     assert out.returncode == 0, out.stdout + out.stderr
     burn, n = stage_run["burn"], stage_run["n"]
     blocks = block_starts(burn, n)
-    assert len(blocks) == math.ceil(burn / BLOCK_TICKS) + math.ceil(n / BLOCK_TICKS)  # 5 + 20
+    assert len(blocks) == math.ceil(burn / BLOCK_TICKS) + math.ceil(n / BLOCK_TICKS)
     t = np.arange(burn + n) * PERIOD_S
     frames = frame_indices(t, FRAME_RATE_HZ)
     blocks_with_frames = sum(np.any((frames >= s) & (frames < s + m)) for s, m in blocks)

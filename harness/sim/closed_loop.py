@@ -43,8 +43,11 @@ from harness.config import integer_ratio
 from harness.sim.plant import Plant, modal_damping
 from moms.types import StateSpace
 
-#: Ticks per recorded block (0.1 s at 1 kHz).
-DEFAULT_BLOCK_TICKS = 100
+#: Ticks per recorded block (0.5 s at 1 kHz): one MCAP message per signal per block, so the recorder's
+#: fixed cost per message (checks, protobuf, MCAP records: ~0.8 ms per block of all topics, measured)
+#: is spread over 500 ticks (~0.6 % of the loop instead of ~3 % at 100 ticks). Cancellation and
+#: progress act between blocks: every ~0.15 s of wall time.
+DEFAULT_BLOCK_TICKS = 500
 
 
 @dataclass(frozen=True, eq=False)
