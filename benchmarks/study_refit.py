@@ -10,7 +10,9 @@ each through CBSI and MOMS and scored against the truth with the identify stage'
   SVD projection (``moms.refit``, ``method="projection"``);
 * ``als``: the same, rank-one residues by weighted alternating least squares;
 * ``poles+als``: poles moved to the weighted least-squares optimum of the whole record
-  (variable projection), then ``als`` (``refine_poles=True``).
+  (variable projection), then ``als`` (``refine_poles=True``);
+* ``oracle``: ``als`` at the TRUE poles of the modes ERA found (a bound, not an
+  identification: what the best residue fit of this record gives with perfect poles).
 
 Data: the plant stage's truth gives exact ZOH Markov parameters (``moms.sampling``; MuJoCo's
 impulse responses agree with them to <= 0.1 % rms), with noise from
@@ -54,7 +56,7 @@ from moms.sampling import discretize_zoh, markov_parameters
 
 del harness
 
-VARIANTS = ("era", "projection", "als", "poles+als")
+VARIANTS = ("era", "projection", "als", "poles+als", "oracle")
 METRICS = ("static_completeness_pct", "kbar_err_pct", "shape_err_median_pct", "shape_err_mode1_pct",
            "mac_mode1_loss", "zeta1_rel_err_pct", "max_abs_freq_err_pct", "n_modes", "seconds")
 #: The issue's target for the median static-completeness error at 5 % noise (the paper's 0.0499 %).
@@ -68,6 +70,7 @@ def parse_args(argv):
     p.add_argument("--base-seed", type=int, default=Config().seed, help="seed of i = 0 (default: the config's)")
     p.add_argument("--mujoco-seeds", type=int, default=0,
                    help="also run the first K seeds of each level on MuJoCo impulse data (default %(default)s)")
+    p.add_argument("--from-json", default=None, help="only print the table of a (partial) JSON file of this script")
     p.add_argument("--json", default=None, help="write all per-seed results and the table to this JSON file")
     return p.parse_args(argv)
 
@@ -82,6 +85,13 @@ def evaluate(real, markov, variant: str, pl, collocated) -> dict[str, float]:
     t0 = time.perf_counter()
     if variant == "era":
         rz = real
+    elif variant == "oracle":  # truth used to bound, never to identify
+        tr = pl.truth
+        lam_t = -tr.zeta * tr.omega_rad_s + 1j * tr.omega_rad_s * np.sqrt(1 - tr.zeta**2)
+        j = np.argmin(np.abs(np.log(real.modes.lambda_c[:, None] / lam_t[None, :])), axis=1)
+        z_true = np.exp(lam_t[j] * real.discrete.dt_s)
+        fit = refit.refit_residues(z_true, markov, real.discrete.dt_s)
+        rz = dataclasses.replace(real, continuous=fit.continuous)
     else:
         rz, _ = refit.refit_realization(real, markov, method="projection" if variant == "projection" else "als",
                                         refine_poles=variant == "poles+als")
@@ -134,12 +144,37 @@ def table(rows, source: str, noise: float) -> tuple[list[str], dict]:
     return lines, out
 
 
+def report(rows) -> tuple[dict, list[str]]:
+    """Print and return the tables (per noise level and data source) and the 5 % verdict."""
+    noises = sorted({r["noise"] for r in rows})
+    summary, md = {}, []
+    for noise in noises:
+        for source in ("exact_zoh", "mujoco"):
+            if not any(r["source"] == source and r["noise"] == noise for r in rows):
+                continue
+            lines, out = table(rows, source, noise)
+            summary[f"{source}@{noise:g}"] = out
+            md += lines + [""]
+    print("\n".join(md))
+    key = "exact_zoh@0.05"
+    if key in summary:
+        for var in VARIANTS[1:]:
+            med = summary[key][var]["static_completeness_pct"]["median"]
+            print(f"{var}: median static completeness at 5 % noise {med:.4f} % "
+                  f"({'<=' if med <= TARGET_STATIC_PCT else '>'} {TARGET_STATIC_PCT} %)")
+    return summary, md
+
+
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            report(json.load(f)["rows"])
+        return 0
     noises = [float(x) for x in args.noise.split(",")]
     cfg0 = Config()
     idc = cfg0.identification
-    print(f"plant (default truss) ...", flush=True)
+    print("plant (default truss) ...", flush=True)
     pl = plant_stage(cfg0)
     dt = 1.0 / cfg0.impulse.sample_rate_hz
     n_t = int(round(cfg0.impulse.duration_s * cfg0.impulse.sample_rate_hz)) + 1
@@ -169,24 +204,14 @@ def main(argv=None) -> int:
                     line.append(f"{var} {r['static_completeness_pct']:.4f}")
                 print(f"noise {100 * noise:g} % seed {i + 1}/{args.seeds} ({source}, ERA {t_era:.1f} s): "
                       f"static completeness % " + ", ".join(line), flush=True)
-    summary, md = {}, []
-    for noise in noises:
-        for source in ("exact_zoh", "mujoco"):
-            if not any(r["source"] == source and r["noise"] == noise for r in rows):
-                continue
-            lines, out = table(rows, source, noise)
-            summary[f"{source}@{noise:g}"] = out
-            md += lines + [""]
-    print("\n".join(md))
-    key = "exact_zoh@0.05"
-    if key in summary:
-        for var in VARIANTS[1:]:
-            med = summary[key][var]["static_completeness_pct"]["median"]
-            print(f"{var}: median static completeness at 5 % noise {med:.4f} % "
-                  f"({'<=' if med <= TARGET_STATIC_PCT else '>'} {TARGET_STATIC_PCT} %)")
+                if args.json:  # partial results survive an interrupted study
+                    with open(args.json, "w") as f:
+                        json.dump({"args": vars(args), "rows": rows, "complete": False}, f, indent=1)
+    summary, md = report(rows)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "rows": rows, "summary": summary, "markdown": md}, f, indent=1)
+            json.dump({"args": vars(args), "rows": rows, "summary": summary, "markdown": md, "complete": True},
+                      f, indent=1)
         print(f"wrote {args.json}")
     return 0
 

@@ -71,7 +71,7 @@ METHODS = ("als", "projection")
 #: noise-level misfit in one sweep (a change of 1e-10 of the noise variance is far below
 #: the resolution of any estimate from 1e4 samples).
 ALS_RTOL = 1e-10
-#: ALS sweeps at most; measured: 3-8 sweeps on the default truss at 1-10 % noise.
+#: ALS sweeps at most; measured: 28-46 sweeps on the default truss at 5 % noise (ERA's poles).
 ALS_MAX_SWEEPS = 200
 #: Floor of the per-channel noise estimate, as a fraction of the channel's rms: keeps the
 #: ALS weights finite on noise-free data (any weights give the exact residues there).

@@ -107,6 +107,9 @@ def test_agrees_with_era_on_noise_free_truss(truss_markov):
     assert fit.weighted_misfit < 1e-2       # relative to the 1e-9 rms noise floor of exact data
     y_ref = markov_parameters(discretize_zoh(ref.continuous, DT_S), 2001)
     np.testing.assert_allclose(y_ref, truss_markov[:2001], rtol=0, atol=1e-8 * np.abs(truss_markov).max())
+    # exact poles are the least-squares optimum already: the refinement leaves them (ERA's are exact to ~1e-12)
+    _, fit_p = refit_realization(real, truss_markov, refine_poles=True)
+    assert np.abs(np.log(fit_p.z / real.modes.z)).max() < 1e-10 * np.abs(np.log(real.modes.z)).max()
 
 
 def test_least_squares_optimality_and_misfit_order():
