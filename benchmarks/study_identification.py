@@ -39,11 +39,16 @@ from moms.cbsi import normalize_modes
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import found_truth_modes
 
+#: The ``moms.era`` default Hankel size, blocks: used for the 12-bay truss (4-8x cheaper factorization
+#: than the configured 400 x 4000; on this shared 2-core machine the configured size took 1.5-3 min
+#: per 12-bay data set). Not for the 20-bay truss: its first mode (0.55 Hz) needs the configured
+#: 4.4 s window (with 200 x 2000 blocks, 2.2 s, it came out 1.1 % off at 20 % noise).
+LEAN_HANKEL = {"hankel_block_rows": 200, "hankel_block_cols": 2000}
 #: Truss layouts: TOML-like overrides of the ``truss`` and ``identification`` sections.
 LAYOUTS = {
     "default": ({}, {}),
     "12 bays": ({"n_bays": 12, "actuators": ["t12_z", "b8_z", "t4_z"], "extra_sensors": ["b12_x", "t9_z", "b5_z"]},
-                {"order": 0}),
+                {"order": 0, **LEAN_HANKEL}),
     "20 bays": ({"n_bays": 20, "actuators": ["t20_z", "b13_z", "t6_z"], "extra_sensors": ["b20_x", "t15_z", "b9_z"]},
                 {"order": 0}),
     "2 act + 4 extra": ({"actuators": ["t9_z", "b6_z"], "extra_sensors": ["b9_x", "t7_z", "b4_z", "t5_x"]}, {}),

@@ -97,6 +97,27 @@ def test_user_files_hold_the_result_fields(written):
     assert [float(r["sigma_y"]) for r in rows] == [r.sigma_y for r in written["control"].sweep]
 
 
+def test_modes_csv_lists_every_era_mode_and_pole_with_its_decision(written):
+    root, ident = written["run"].root, written["identify"]
+    sel, em, real = ident.selection, ident.score.era_match, ident.realization
+    with open(root / "modes.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == artifacts.MODES_COLUMNS
+    assert len(rows) == sel.n_modes + len(real.rejected)
+    modes, poles = rows[:sel.n_modes], rows[sel.n_modes:]
+    assert [int(r["kept"]) for r in modes] == sel.kept.astype(int).tolist()
+    assert [r["reason"] for r in modes] == list(sel.reasons)
+    assert all(r["reason"] for r in modes if r["kept"] == "0") and all(r["reason"] for r in poles)
+    assert [int(r["mode"]) for r in modes if r["kept"] == "1"] == list(range(1, ident.modes.n_modes + 1))
+    assert [int(r["truth_mode"]) for r in modes] == (em.truth_index + 1).tolist()
+    assert [int(r["spurious"]) for r in modes] == em.is_spurious.astype(int).tolist()
+    np.testing.assert_allclose([float(r["f_id_hz"]) for r in modes if r["kept"] == "1"],
+                               ident.modes.omega_rad_s / (2 * np.pi), rtol=1e-6)
+    with np.load(root / "era.npz") as f:
+        np.testing.assert_array_equal(f["kept"], sel.kept)
+        assert f["drop_reason"].tolist() == list(sel.reasons)
+
+
 def test_loading_the_wrong_type_is_refused(written):
     from harness.stages.impulse import ImpulseResult
 
