@@ -24,7 +24,12 @@ run of the same repeat ("paired"):
 Each run's result is compared with the stepwise one (bitwise, and the max relative
 difference is reported). Besides wall time, each case's CPU time (``time.process_time``:
 all threads of this process) is reported: on a machine loaded by other work the wall
-times mostly measure the load, while CPU time per case still compares the work done. Ratios are speed ratios: time of the reference over the
+times mostly measure the load, while CPU time per case still compares the work done.
+And an *idle-core estimate* of the wall time (``ThreadCpu``): the calling thread's CPU
+time plus the largest CPU time of one rollout pool thread, i.e. the wall time with a core
+per thread, which this shared machine cannot show while others' jobs take the cores
+(rollout's calls are balanced, one equal chunk per thread, so waiting inside a call is
+small). It is an estimate from CPU times, labelled as such. Ratios are speed ratios: time of the reference over the
 case's time (> 1: the case is faster). ``ratio_vs_bare`` = bare / rollout,
 ``ratio_vs_stepwise`` = stepwise / rollout, ``stage_ratio`` = stage before / stage after.
 Timings on a shared machine: the load average before and after is reported.
@@ -41,6 +46,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 from unittest import mock
 
@@ -48,6 +54,68 @@ import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is im
 
 DEFAULT_REPEAT = 5
 SEED = 20_261_216
+#: Seconds between two readings of the per-thread CPU times (``ThreadCpu``): the rollout pool's threads
+#: end with their call, so each one's CPU time is its last reading, at most this much short.
+WATCH_S = 0.05
+
+
+class ThreadCpu:
+    """CPU time of each thread of this process while a ``with`` block runs (Linux ``/proc/self/task``).
+
+    ``critical_s`` after the block: the calling thread's CPU time plus the largest CPU time of a
+    thread started during the block (a rollout pool thread), i.e. the wall time the block would
+    take with a core of its own per thread; ``None`` where ``/proc`` is missing.
+    """
+
+    def __init__(self):
+        self._stop = threading.Event()
+        self._watcher = threading.Thread(target=self._watch, daemon=True)
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else None
+        self.critical_s = None
+
+    @staticmethod
+    def _read():
+        out = {}
+        try:
+            tids = os.listdir("/proc/self/task")
+        except OSError:
+            return None
+        for tid in tids:
+            try:
+                with open(f"/proc/self/task/{tid}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:  # the thread ended meanwhile
+                continue
+            out[int(tid)] = int(fields[11]) + int(fields[12])  # utime + stime, clock ticks
+        return out
+
+    def _watch(self):
+        while not self._stop.wait(WATCH_S):
+            now = self._read() or {}
+            for tid, ticks in now.items():
+                if tid not in self._start:
+                    self._last[tid] = ticks
+
+    def __enter__(self):
+        self._main = threading.get_native_id()
+        self._start = self._read()
+        self._last = {}
+        if self._start is not None:
+            self._watcher.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self._start is None:
+            return
+        self._stop.set()
+        self._watcher.join()
+        end = self._read() or {}
+        for tid, ticks in end.items():
+            if tid not in self._start:
+                self._last[tid] = ticks
+        self._last.pop(self._watcher.native_id, None)
+        main = end.get(self._main, 0) - self._start.get(self._main, 0)
+        self.critical_s = (main + max(self._last.values(), default=0)) * self._tick_s
 
 
 def parse_args(argv):
@@ -106,12 +174,13 @@ def main(argv=None) -> int:
 
     def timed(name, f):
         def run():
-            t0, c0 = time.perf_counter(), time.process_time()
-            Y = f()
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            with ThreadCpu() as tc:
+                t0, c0 = time.perf_counter(), time.process_time()
+                Y = f()
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             if Y is not None:
                 check(name, Y)
-            return wall, cpu
+            return wall, cpu, tc.critical_s
         return run
 
     def stepwise_as_stage_calls(plant_, *, sample_rate_hz, duration_s, threads, progress, cancel):
@@ -138,14 +207,21 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     times = {name: [] for name in cases}
     cpu = {name: [] for name in cases}
+    critical = {name: [] for name in cases}
     for _ in range(args.repeat):
         for name, f in cases.items():
-            wall, c = f()
+            wall, c, crit = f()
             times[name].append(wall)
             cpu[name].append(c)
+            critical[name].append(crit)
     load_after = os.getloadavg()
     med_cpu = {name: float(np.median(t)) for name, t in cpu.items()}
     cpu_vs_stepwise = {name: t / med_cpu["stepwise"] for name, t in med_cpu.items()}
+    med_crit = {name: float(np.median(t)) if None not in t else None for name, t in critical.items()}
+    crit_speed_vs_stepwise = {name: med_crit["stepwise"] / t if t and med_crit["stepwise"] else None
+                              for name, t in med_crit.items()}
+    crit_speed_vs_bare = {name: med_crit["bare"] / t if t and med_crit["bare"] else None
+                          for name, t in med_crit.items()}
     med = {name: float(np.median(t)) for name, t in times.items()}
     best = {name: float(np.min(t)) for name, t in times.items()}
     steps_s = {name: n_steps / t for name, t in med.items()}
@@ -156,18 +232,22 @@ def main(argv=None) -> int:
     stage_ratio = med["stage, stepwise"] / med["stage"]
     stage_ratio_paired = float(np.median(np.array(times["stage, stepwise"]) / np.array(times["stage"])))
 
+    def fmt(x, spec):
+        return format(x, spec) if x is not None else format("-", spec[:-2].split(".")[0] + "s")
+
     print(f"Impulse benchmark: {n_u} inputs x {n_t} samples at {rate:g} Hz ({seconds:g} s), {n_steps} "
           f"{cfg.physics.integrator} steps of {plant.timestep_s:g} s in all; rollout on {threads} threads; "
           f"median (best) of {args.repeat}; MuJoCo {mujoco.__version__}, numpy {np.__version__}, "
           f"{os.cpu_count()} CPUs, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
     print(f"  {'case':18s} {'median s':>9s} {'best s':>8s} {'steps/s':>9s} {'x bare':>7s} {'x bare (paired)':>15s} "
-          f"{'x stepwise':>10s} {'CPU s':>7s} {'CPU / stepwise':>14s}  same bits as stepwise")
+          f"{'x stepwise':>10s} {'CPU s':>7s} {'CPU / stepwise':>14s} {'idle-core s':>11s} {'x stepwise':>10s}"
+          f"  same bits as stepwise")
     for name in cases:
         same = diffs.get(name)
         same_txt = "-" if same is None else ("yes" if same[0] else f"NO (max rel diff {same[1]:.1e})")
         print(f"  {name:18s} {med[name]:9.3f} {best[name]:8.3f} {steps_s[name]:9.0f} {vs_bare[name]:7.2f} "
               f"{vs_bare_paired[name]:15.2f} {vs_stepwise[name]:10.2f} {med_cpu[name]:7.2f} {cpu_vs_stepwise[name]:14.2f}"
-              f"  {same_txt}")
+              f" {fmt(med_crit[name], '11.2f')} {fmt(crit_speed_vs_stepwise[name], '10.2f')}  {same_txt}")
     print(f"  rollout: {vs_bare['rollout']:.2f} x the bare loop's speed, {vs_stepwise['rollout']:.2f} x the stepwise "
           f"path's; impulse stage {med['stage, stepwise']:.2f} s -> {med['stage']:.2f} s ({stage_ratio:.2f} x, "
           f"paired {stage_ratio_paired:.2f} x)")
@@ -178,6 +258,13 @@ def main(argv=None) -> int:
                            load_average_before=load_before, load_average_after=load_after,
                            times_s=times, median_s=med, best_s=best, steps_per_s=steps_s,
                            cpu_s=cpu, median_cpu_s=med_cpu, cpu_vs_stepwise=cpu_vs_stepwise,
+                           idle_core_estimate_s=critical, median_idle_core_estimate_s=med_crit,
+                           idle_core_speed_vs_stepwise=crit_speed_vs_stepwise,
+                           idle_core_speed_vs_bare=crit_speed_vs_bare,
+                           idle_core_ratio_vs_stepwise=crit_speed_vs_stepwise["rollout"],
+                           idle_core_ratio_vs_bare=crit_speed_vs_bare["rollout"],
+                           idle_core_stage_ratio=(med_crit["stage, stepwise"] / med_crit["stage"]
+                                                  if med_crit["stage"] and med_crit["stage, stepwise"] else None),
                            speed_vs_bare=vs_bare, speed_vs_bare_best=vs_bare_best, speed_vs_bare_paired=vs_bare_paired,
                            speed_vs_stepwise=vs_stepwise,
                            ratio_vs_bare=vs_bare["rollout"], ratio_vs_bare_paired=vs_bare_paired["rollout"],
