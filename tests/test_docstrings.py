@@ -32,7 +32,7 @@ import moms
 EXTRA_MODULES: tuple[str, ...] = (
     "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
     "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
-    "harness.io.artifacts", "harness.io.recording", "harness.run")
+    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse")
 
 MOMS_MODULES = tuple(sorted(f"moms.{m.name}" for m in pkgutil.iter_modules(moms.__path__)))
 PARAMETER_SECTIONS = ("Parameters", "Other Parameters")

@@ -118,8 +118,8 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
     state[1:] = state[0]
     data = [d0] + [mujoco.MjData(m) for _ in range(threads - 1)]
     Y = np.empty((n_t, len(plant.sensor_adr), n_u))
-    # nthread = 0: the rollout runs on the calling thread (one MjData)
     pos = np.zeros(n_u, dtype=int)  # physics steps done, per input
+    # nthread = 0: no pool, the rollouts run on the calling thread (one MjData)
     with modal_damping(plant), mj_rollout.Rollout(nthread=threads if threads > 1 else 0) as pool:
         while (pos < n_steps).any():
             if cancel is not None:
