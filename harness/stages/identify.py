@@ -162,7 +162,9 @@ class IdentifyResult:
             "n_modes_dropped": int(sel.dropped_index.size),
             "dropped": [f"{sel.freq_hz[i]:.2f} Hz: {sel.reasons[i]}" for i in sel.dropped_index],
             "spurious_kept": [f"{sel.freq_hz[i]:.2f} Hz" for i in spurious],
-            "missed_truth_modes": [int(i) + 1 for i in m.missed],
+            # free-free: the first truth modes are the rigid-body ones, identified by moms.rigid (self.rigid)
+            "missed_truth_modes": [int(i) + 1 for i in m.missed if i >= (0 if self.rigid is None else
+                                                                         self.rigid.modes.n_modes)],
             "max_abs_freq_err_percent": float(100 * np.abs(m.freq_err).max()),
             "median_abs_freq_err_percent": float(100 * np.median(np.abs(m.freq_err))),
             "max_abs_zeta_err": float(np.abs(m.zeta_err).max()),
