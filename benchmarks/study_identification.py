@@ -18,6 +18,7 @@ re-run here). Every ERA mode at the chosen order is labelled with the truth (sco
 Usage::
 
     nice -n 10 python benchmarks/study_identification.py --json /tmp/study.json
+    python benchmarks/study_identification.py --rescore /tmp/study.json    # tables again, today's thresholds
     python benchmarks/study_identification.py --seeds 2 --noise 0.05 --layouts default
 """
 
@@ -32,14 +33,18 @@ import numpy as np
 
 from harness.config import config_from_dict, rng_for, validate
 from harness.sim.impulse import add_noise
+from harness.sim.truss import build_truss, normal_modes
 from harness.stages.identify import identify
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import plant
 from moms.cbsi import normalize_modes
 from moms.sampling import discretize_zoh, markov_parameters
-from moms.scoring import found_truth_modes
+from moms.era import ModeTable
+from moms.scoring import found_truth_modes, match_frequencies
+from moms.selection import SelectionCriteria, select_modes
 
-#: The ``moms.era`` default Hankel size, blocks: used for the 12-bay truss (4-8x cheaper factorization
+#: The ``moms.era`` default Hankel size, blocks: used for the 12-bay truss and the two 9-bay variants
+#: (the default layout keeps the configured size; 4-8x cheaper factorization
 #: than the configured 400 x 4000; on this shared 2-core machine the configured size took 1.5-3 min
 #: per 12-bay data set). Not for the 20-bay truss: its first mode (0.55 Hz) needs the configured
 #: 4.4 s window (with 200 x 2000 blocks, 2.2 s, it came out 1.1 % off at 20 % noise).
@@ -51,8 +56,9 @@ LAYOUTS = {
                 {"order": 0, **LEAN_HANKEL}),
     "20 bays": ({"n_bays": 20, "actuators": ["t20_z", "b13_z", "t6_z"], "extra_sensors": ["b20_x", "t15_z", "b9_z"]},
                 {"order": 0}),
-    "2 act + 4 extra": ({"actuators": ["t9_z", "b6_z"], "extra_sensors": ["b9_x", "t7_z", "b4_z", "t5_x"]}, {}),
-    "x-braced": ({"pattern": "x-braced"}, {}),
+    "2 act + 4 extra": ({"actuators": ["t9_z", "b6_z"], "extra_sensors": ["b9_x", "t7_z", "b4_z", "t5_x"]},
+                        {**LEAN_HANKEL}),
+    "x-braced": ({"pattern": "x-braced"}, {**LEAN_HANKEL}),
 }
 NOISE_LEVELS = (0.01, 0.05, 0.10, 0.20)
 SEEDS = (20261213, 1, 2, 3, 4)
@@ -102,7 +108,7 @@ def one_case(layout: str, noise: float, seed: int) -> dict:
     share = res.score.energy_share
     return {
         "layout": layout, "noise": noise, "seed": seed, "order": res.realization.order,
-        "seconds": time.perf_counter() - t0, "n_truth": int(f_true.size),
+        "seconds": time.perf_counter() - t0, "n_truth": int(f_true.size), "f_true_hz": f_true.tolist(),
         "modes": [{"freq_hz": float(sel.freq_hz[i]), "spurious": bool(em.is_spurious[i]), "kept": bool(sel.kept[i]),
                    "truth_mode": int(em.truth_index[i]) + 1, "reason": sel.reasons[i],
                    "normalizable": i not in bad,
@@ -112,10 +118,43 @@ def one_case(layout: str, noise: float, seed: int) -> dict:
     }
 
 
+def truth_freq_hz(layout: str) -> np.ndarray:
+    """(n,) truth natural frequencies of a layout, Hz (the hand-assembled truss, no MuJoCo)."""
+    cfg = config_from_dict({"truss": LAYOUTS[layout][0]}, stages=("plant",))
+    t = build_truss(cfg.truss.spec())
+    return normal_modes(t.M, t.K)[0] / (2 * np.pi)
+
+
+def rescore(cases: list[dict], criteria: SelectionCriteria = SelectionCriteria()) -> list[dict]:
+    """The cases with ``kept`` re-decided by ``criteria`` from the stored indicators (and CBSI's
+    normalizability), and ``found`` of the truth modes updated: thresholds can be tried without
+    re-running ERA."""
+    out = []
+    for c in cases:
+        f = np.array([x["freq_hz"] for x in c["modes"]])
+        fm = match_frequencies(f, truth_freq_hz=np.array(c["f_true_hz"]) if "f_true_hz" in c else truth_freq_hz(c["layout"]))
+        m = [dict(x, spurious=bool(s_), truth_mode=int(j) + 1) for x, s_, j in zip(c["modes"], fm.is_spurious, fm.truth_index)]
+        n = len(m)
+        zeta = np.array([x["zeta"] for x in m])
+        lam = 2 * np.pi * f * (-zeta + 1j * np.sqrt(np.clip(1 - zeta**2, 0, None)))
+        table = ModeTable(lambda_c=lam, z=np.exp(lam * 1e-3), omega_rad_s=2 * np.pi * f, freq_hz=f, zeta=zeta,
+                          b_modal=np.zeros((n, 1), complex), c_modal=np.zeros((1, n), complex),
+                          msv=np.array([x["msv"] for x in m]), emac=np.array([x["emac"] for x in m]),
+                          mpc=np.array([x["mpc"] for x in m]))
+        sel = select_modes(table, persistence=np.array([x["persistence"] for x in m]),
+                           complexity=np.array([x["complexity"] for x in m]), criteria=criteria)
+        kept = sel.kept & np.array([x["normalizable"] for x in m], dtype=bool)
+        modes = [dict(x, kept=bool(k)) for x, k in zip(m, kept)]
+        found = {x["truth_mode"] for x in modes if x["kept"] and not x["spurious"]}
+        out.append(dict(c, modes=modes, truth=[dict(t, found=t["mode"] in found) for t in c["truth"]]))
+    return out
+
+
 def table(cases: list[dict]) -> str:
     """Markdown table: noise level x (ERA modes, kept, spurious kept, true lost, strong truth modes missed)."""
     lines = ["| noise | data sets | ERA modes | kept | spurious in ERA | spurious kept | true modes dropped | "
-             f"truth modes with share > {ENERGY_FACTOR:g} noise^2 | of them not found | weaker truth modes found |",
+             f"truth modes with share > {ENERGY_FACTOR:g} noise^2 | of them not found (not in ERA's output) | "
+             "weaker truth modes found |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for nu in sorted({c["noise"] for c in cases}):
         cs = [c for c in cases if c["noise"] == nu]
@@ -125,7 +164,8 @@ def table(cases: list[dict]) -> str:
         lines.append(f"| {100 * nu:g} % | {len(cs)} | {len(m)} | {sum(x['kept'] for x in m)} | "
                      f"{sum(x['spurious'] for x in m)} | {sum(x['kept'] and x['spurious'] for x in m)} | "
                      f"{sum(not x['kept'] and not x['spurious'] for x in m)} | {len(strong)} | "
-                     f"{sum(not t['found'] for t in strong)} | {sum(t['found'] for t in weak)} of {len(weak)} |")
+                     f"{sum(not t['found'] for t in strong)} ({sum(not t['found_by_era'] for t in strong)}) | "
+                     f"{sum(t['found'] for t in weak)} of {len(weak)} |")
     return "\n".join(lines)
 
 
@@ -148,13 +188,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", nargs="*", type=float, default=list(NOISE_LEVELS))
     ap.add_argument("--seeds", type=int, default=len(SEEDS), help=f"first N of {SEEDS}")
     ap.add_argument("--json", help="write every case (per-mode indicators and labels) to this file")
+    ap.add_argument("--rescore", nargs="*", metavar="JSON",
+                    help="no ERA: re-decide the cases stored in these --json files with today's criteria, print the tables")
     args = ap.parse_args(argv)
+    if args.rescore:
+        stored = {}
+        for name in args.rescore:
+            with open(name) as f:
+                for c in json.load(f):
+                    stored[(c["layout"], c["noise"], c["seed"])] = c
+        cases = rescore(list(stored.values()))
+        print(f"{len(cases)} stored cases: " + ", ".join(
+            f"{lay} ({sum(c['layout'] == lay for c in cases)})" for lay in dict.fromkeys(c["layout"] for c in cases)))
+        print(table(cases))
+        print()
+        print(distributions(cases))
+        return 0
     cases = []
     t0 = time.perf_counter()
     total = len(args.layouts) * len(args.noise) * args.seeds
     for layout in args.layouts:
-        for nu in args.noise:
-            for seed in SEEDS[:args.seeds]:
+        for seed in SEEDS[:args.seeds]:      # seeds outside: a partial run covers every noise level
+            for nu in args.noise:
                 c = one_case(layout, nu, seed)
                 cases.append(c)
                 m = c["modes"]

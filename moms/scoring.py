@@ -105,14 +105,15 @@ SPURIOUS_FREQ_RTOL = 0.005
 
 @dataclass(frozen=True, eq=False)
 class FrequencyMatch:
-    """Nearest truth mode of each of a set of frequencies (e.g. every ERA mode, kept or not).
+    """Truth mode of each of a set of frequencies (e.g. every ERA mode, kept or not).
 
     Attributes
     ----------
-    truth_index : (N,) int, 0-based nearest truth mode (smallest |ln(f / f_true)|).
-    freq_err : (N,) relative frequency error (f - f_true) / f_true.
-    is_spurious : (N,) bool, |freq_err| > ``SPURIOUS_FREQ_RTOL`` or a second mode on the
-        same truth mode (the one farther from it).
+    truth_index : (N,) int, 0-based truth mode: the one paired with it (see
+        ``match_frequencies``), else the nearest (smallest |ln(f / f_true)|).
+    freq_err : (N,) relative frequency error (f - f_true) / f_true against ``truth_index``.
+    is_spurious : (N,) bool, not paired with a truth mode: no truth mode within
+        ``SPURIOUS_FREQ_RTOL`` that another frequency has not taken.
     """
 
     truth_index: np.ndarray
@@ -122,13 +123,18 @@ class FrequencyMatch:
 
 def match_frequencies(freq_hz: np.ndarray, *, truth_freq_hz: np.ndarray,
                       rtol: float = SPURIOUS_FREQ_RTOL) -> FrequencyMatch:
-    """Pair frequencies with their nearest truth modes; flag the ones no truth mode explains.
+    """Pair frequencies one-to-one with truth modes within ``rtol``; the unpaired ones are spurious.
+
+    Pairs (i, j) with |f_i / f_true,j - 1| <= ``rtol`` are taken greedily in order of
+    increasing |ln(f_i / f_true,j)|, each frequency and each truth mode at most once, so a
+    mode between two close truth modes pairs with the one still free, and a second mode on
+    a truth mode (a split mode) is spurious.
 
     Parameters
     ----------
     freq_hz : (N,) identified natural frequencies, Hz, > 0.
     truth_freq_hz : (n_true,) truth natural frequencies, Hz, > 0.
-    rtol : relative frequency tolerance of a match.
+    rtol : relative frequency tolerance of a pair.
 
     Returns
     -------
@@ -141,15 +147,18 @@ def match_frequencies(freq_hz: np.ndarray, *, truth_freq_hz: np.ndarray,
     if f.size == 0:
         return FrequencyMatch(truth_index=np.zeros(0, int), freq_err=np.zeros(0), is_spurious=np.zeros(0, bool))
     with np.errstate(divide="ignore", invalid="ignore"):
-        dist = np.abs(np.log(np.abs(f)[:, None] / ft[None, :]))
-    idx = np.argmin(np.nan_to_num(dist, nan=np.inf), axis=1)
+        dist = np.nan_to_num(np.abs(np.log(np.abs(f)[:, None] / ft[None, :])), nan=np.inf)
+    idx = np.argmin(dist, axis=1)
+    close = np.abs(f[:, None] / ft[None, :] - 1.0) <= rtol
+    paired = np.zeros(f.size, bool)
+    taken = np.zeros(ft.size, bool)
+    ii, jj = np.nonzero(close)
+    for q in np.argsort(dist[ii, jj], kind="stable"):
+        i, j = ii[q], jj[q]
+        if not paired[i] and not taken[j]:
+            paired[i], taken[j], idx[i] = True, True, j
     err = (f - ft[idx]) / ft[idx]
-    spur = ~(np.abs(err) <= rtol)
-    for j in np.unique(idx[~spur]):
-        same = np.flatnonzero((idx == j) & ~spur)
-        if same.size > 1:
-            spur[same[np.argsort(np.abs(err[same]), kind="stable")[1:]]] = True
-    return FrequencyMatch(truth_index=idx, freq_err=err, is_spurious=spur)
+    return FrequencyMatch(truth_index=idx, freq_err=err, is_spurious=~paired)
 
 
 def found_truth_modes(freq_hz: np.ndarray, *, truth_freq_hz: np.ndarray, rtol: float = SPURIOUS_FREQ_RTOL) -> np.ndarray:

@@ -3,32 +3,28 @@
 ERA fits every pole the Hankel matrix needs to reproduce the data at the chosen order,
 and over-specifying the order (the standard practice, Juang 1994 Sec. 5.6; Pappa et al.
 1993) also returns *computational* modes that fit noise. They are told apart from the
-structure's modes by indicators ERA and CBSI compute anyway:
+structure's modes by indicators ERA and CBSI compute anyway. A mode is kept if it passes
+every test; a dropped mode carries the reasons of all the tests it failed:
 
-* **persistence** (stabilization): a physical mode reappears, at the same frequency and
-  with the same shape at the sensors, in the realizations of the other orders of the
-  order sweep; a noise mode moves (fraction of the other orders in which it is found,
-  ``persistence``);
-* **EMAC** (extended modal amplitude coherence, Pappa et al. 1993): a physical mode's
-  observability / controllability rows predicted forward by z^T agree with the ones
-  identified T steps later; a noise mode's do not (EMAC ~ 0);
-* **MPC** (modal phase collinearity) of the sensor shape and the CBSI **complexity** of
-  its residue: a proportionally damped structure has real (collinear) modes;
-* **damping range**: a physical mode of a lightly damped structure has 0 < zeta <
-  ``ZETA_MAX``;
+* **coherent or strong**: EMAC (extended modal amplitude coherence, Pappa et al. 1993: the
+  mode's identified dynamics predict its observability / controllability rows T steps
+  later) >= ``EMAC_COHERENT``, or MSV (modal singular value, Juang 1994 eq. 5.50,
+  normalized to the strongest mode) >= ``MSV_WEAK``. Noise modes have EMAC ~ 0 *and* an MSV
+  at the noise floor; a true mode near the top of the spectrum may have a low EMAC (its
+  response has decayed into the noise within T steps) but stands above the floor;
+* **real**: MPC (modal phase collinearity of the sensor shape) >= ``MPC_MIN`` and CBSI
+  complexity of the residue <= ``COMPLEXITY_MAX`` (a proportionally damped structure has
+  real, rank-one residues);
+* **damping range**: 0 < zeta < ``ZETA_MAX``;
 * **rigid-body band**: poles below ``moms.rigid.RIGID_MAX_HZ`` are not elastic modes:
   rigid-body modes of a free-free structure (taken from the discrete model by
-  ``moms.rigid``) or, for a fixed structure, noise.
+  ``moms.rigid``) or, for a fixed structure, noise;
+* **persistence** (stabilization across the order sweep) is computed and reported, and is a
+  test only if ``SelectionCriteria.persistence_min`` > 0 (default 0: see ``PERSISTENCE_MIN``).
 
-Default thresholds were chosen from ``benchmarks/study_identification.py`` (noise
-1-20 %, 5 seeds, five truss layouts; the numbers are in the README): see the
-constants below. A mode is kept if it passes every test; every dropped mode carries
-all the reasons it failed.
-
-MSV (modal singular value, Juang 1994 eq. 5.50) is reported but is *not* a test: a weakly
-excited physical mode has a small MSV too (0.08 for the 280 Hz mode of the default
-truss at 10 % noise against 0.026 for the spurious 372 Hz one), and a ranking
-criterion (MT-MSV) already uses it downstream.
+Then CBSI drops the modes it cannot mass-normalize (``moms.cbsi.normalize_modes``).
+The thresholds come from ``benchmarks/study_identification.py`` (noise 1-20 %, 5 seeds,
+five truss layouts; its tables are in the README).
 
 References
 ----------
@@ -57,17 +53,27 @@ PERSIST_MAC_MIN = 0.9
 #: weakly excited true mode first appears near the order that has room for it: over the whole
 #: 40..80 sweep of the default truss the top modes are found in only 1/3 of the orders).
 PERSIST_WINDOW = 10
-#: A mode must be found in at least this fraction of those other orders.
-PERSISTENCE_MIN = 0.5
-#: Smallest EMAC of a physical mode, 0..1 (study: spurious modes <= 0.02 at every noise level;
-#: true modes below 0.05 only where they are also spurious-looking by persistence).
-EMAC_MIN = 0.05
-#: Smallest MPC of a physical mode (real, proportionally damped modes give 1).
-MPC_MIN = 0.7
-#: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0).
+#: Smallest persistence of a kept mode: 0, i.e. persistence is reported but is not a test. All
+#: orders of the sweep come from one Hankel factorization, so a noise mode persists as well as
+#: a physical one: in the study spurious modes were found in up to 100 % of the nearby orders,
+#: while true modes near the top of the spectrum, which first appear at the chosen order, were
+#: found in 0 % (the reference run's 252 Hz mode). A user may raise it (``SelectionCriteria``).
+PERSISTENCE_MIN = 0.0
+#: A mode with EMAC below this is *incoherent* (its identified dynamics do not predict its own
+#: response T steps later, Pappa et al. 1993); an incoherent mode is kept only if it is not weak.
+EMAC_COHERENT = 0.2
+#: A mode with MSV (normalized to the strongest mode) below this is *weak*. Study: every spurious
+#: mode at 1-20 % noise had MSV <= SEE README, every true mode with EMAC < EMAC_COHERENT that mattered
+#: (energy share above 0.1 noise^2) had MSV >= it.
+MSV_WEAK = 0.03
+#: Smallest MPC of a physical mode (real, proportionally damped modes give 1; study: spurious
+#: modes down to 0.01, true modes >= 0.67 with two exceptions at 20 % noise).
+MPC_MIN = 0.6
+#: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0;
+#: study: true modes <= 0.35 at 20 % noise, spurious modes >= 0.12, mostly >= 0.2).
 COMPLEXITY_MAX = 0.3
 #: Damping ratio of a physical mode is in (0, ZETA_MAX): a lightly damped structure (the
-#: truss: 0.1 %) has no mode near critical damping; noise poles often have zeta > 0.1.
+#: truss: 0.1 %) has no mode near critical damping; noise poles reached zeta = 0.29.
 ZETA_MAX = 0.2
 #: Reason given to a pole below ``RIGID_MAX_HZ`` when rigid-body modes are expected.
 RIGID_REASON = "rigid-body (handled by moms.rigid)"
@@ -80,10 +86,11 @@ class SelectionCriteria:
     Attributes
     ----------
     persistence_min : smallest fraction of the other sweep orders (within ``PERSIST_WINDOW``)
-        in which the mode is found.
+        in which the mode is found (0: not a test).
     freq_rtol : persistence match, relative frequency tolerance.
     mac_min : persistence match, smallest MAC of the sensor shapes.
-    emac_min : smallest EMAC.
+    emac_coherent : EMAC below which a mode is incoherent.
+    msv_weak : MSV below which a mode is weak; an incoherent weak mode is dropped.
     mpc_min : smallest MPC.
     complexity_max : largest CBSI complexity.
     zeta_max : largest damping ratio (the smallest is 0, exclusive).
@@ -93,7 +100,8 @@ class SelectionCriteria:
     persistence_min: float = PERSISTENCE_MIN
     freq_rtol: float = PERSIST_FREQ_RTOL
     mac_min: float = PERSIST_MAC_MIN
-    emac_min: float = EMAC_MIN
+    emac_coherent: float = EMAC_COHERENT
+    msv_weak: float = MSV_WEAK
     mpc_min: float = MPC_MIN
     complexity_max: float = COMPLEXITY_MAX
     zeta_max: float = ZETA_MAX
@@ -236,10 +244,11 @@ def select_modes(modes: ModeTable, *, persistence: np.ndarray, complexity: np.nd
          f"below {c.rigid_max_hz:g} Hz with no rigid-body mode expected (noise): f = {modes.freq_hz[i]:.3g} Hz"),
         ((modes.zeta <= 0) | (modes.zeta >= c.zeta_max),
          lambda i: f"damping out of range: zeta = {modes.zeta[i]:.3g} not in (0, {c.zeta_max:g})"),
-        (pers < c.persistence_min,
+        (~(pers >= c.persistence_min),
          lambda i: f"not persistent: found in {100 * pers[i]:.0f} % of the other orders < {100 * c.persistence_min:.0f} %"),
-        (~(modes.emac >= c.emac_min),
-         lambda i: f"EMAC {modes.emac[i]:.3f} < {c.emac_min:g}"),
+        (~((modes.emac >= c.emac_coherent) | (modes.msv >= c.msv_weak)),
+         lambda i: f"incoherent and weak: EMAC {modes.emac[i]:.3f} < {c.emac_coherent:g} and MSV "
+                   f"{modes.msv[i]:.3f} < {c.msv_weak:g}"),
         (~(modes.mpc >= c.mpc_min),
          lambda i: f"MPC {modes.mpc[i]:.3f} < {c.mpc_min:g}"),
         (~(cx <= c.complexity_max),

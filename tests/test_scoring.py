@@ -136,4 +136,9 @@ def test_match_frequencies_flags_far_and_duplicate_modes():
     np.testing.assert_array_equal(m.is_spurious, [False, True, True, False, True])
     np.testing.assert_allclose(m.freq_err, [1e-4, 2e-3, 1e-2, -1 / 3000, 0.5], rtol=1e-12)
     np.testing.assert_array_equal(found_truth_modes(np.array([10.001, 29.99]), truth_freq_hz=ft), [True, False, True])
+    # a mode between two close truth modes pairs with the free one (nearest is taken)
+    close = match_frequencies(np.array([100.0, 100.02]), truth_freq_hz=np.array([99.8, 100.05]))
+    np.testing.assert_array_equal(close.truth_index, [0, 1])  # 100.0's nearest (100.05) went to 100.02
+    np.testing.assert_array_equal(close.is_spurious, [False, False])
+    np.testing.assert_allclose(close.freq_err, [0.2 / 99.8, -0.03 / 100.05], rtol=1e-9)
     assert match_frequencies(np.zeros(0), truth_freq_hz=ft).truth_index.shape == (0,)

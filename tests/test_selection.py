@@ -25,7 +25,7 @@ from moms.types import StateSpace
 DT_S = 1e-3
 
 
-def table(freq_hz, *, zeta=1e-3, emac=0.9, mpc=0.99, c_modal=None) -> ModeTable:
+def table(freq_hz, *, zeta=1e-3, emac=0.9, mpc=0.99, msv=None, c_modal=None) -> ModeTable:
     f = np.asarray(freq_hz, dtype=float)
     n = f.size
     w = 2 * np.pi * f
@@ -33,7 +33,8 @@ def table(freq_hz, *, zeta=1e-3, emac=0.9, mpc=0.99, c_modal=None) -> ModeTable:
     lam = -z * w + 1j * w * np.sqrt(1 - z**2)
     c = np.ones((3, n), complex) if c_modal is None else c_modal
     return ModeTable(lambda_c=lam, z=np.exp(lam * DT_S), omega_rad_s=w, freq_hz=f, zeta=z,
-                     b_modal=np.ones((n, 2), complex), c_modal=c, msv=np.linspace(1, 0.1, n),
+                     b_modal=np.ones((n, 2), complex), c_modal=c,
+                     msv=np.linspace(1, 0.1, n) if msv is None else np.broadcast_to(np.asarray(msv, float), (n,)).copy(),
                      emac=np.broadcast_to(np.asarray(emac, float), (n,)).copy(),
                      mpc=np.broadcast_to(np.asarray(mpc, float), (n,)).copy())
 
@@ -42,14 +43,16 @@ def test_each_test_drops_with_its_reason():
     c = SelectionCriteria()
     f = [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 0.5 * c.rigid_max_hz]
     zeta = [1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1.5 * c.zeta_max, -1e-4, 1e-3]
-    emac = [0.9, 0.5 * c.emac_min, 0.9, 0.9, 0.9, 0.9, 0.9, 0.9]
+    emac = [0.9, 0.5 * c.emac_coherent, 0.9, 0.9, 0.9, 0.9, 0.9, 0.9]
     mpc = [0.99, 0.99, 0.5 * c.mpc_min, 0.99, 0.99, 0.99, 0.99, 0.99]
     cx = np.array([0.01, 0.01, 0.01, 1.5 * c.complexity_max, 0.01, 0.01, 0.01, 0.01])
-    pers = np.array([1.0, 1.0, 1.0, 1.0, 0.5 * c.persistence_min, 1.0, 1.0, 1.0])
-    sel = select_modes(table(f, zeta=zeta, emac=emac, mpc=mpc), persistence=pers, complexity=cx)
+    msv = [1.0, 0.5 * c.msv_weak, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    pers = np.array([1.0, 1.0, 1.0, 1.0, 0.2, 1.0, 1.0, 1.0])
+    sel = select_modes(table(f, zeta=zeta, emac=emac, mpc=mpc, msv=msv), persistence=pers, complexity=cx,
+                       criteria=dataclasses.replace(c, persistence_min=0.5))
     assert sel.kept.tolist() == [True] + [False] * 7
     assert sel.reasons[0] == ""
-    for i, pattern in [(1, "EMAC"), (2, "MPC"), (3, "complexity"), (4, "not persistent"), (5, "damping out of range"),
+    for i, pattern in [(1, "incoherent and weak"), (2, "MPC"), (3, "complexity"), (4, "not persistent"), (5, "damping out of range"),
                        (6, "damping out of range"), (7, "no rigid-body mode expected")]:
         assert pattern in sel.reasons[i], (i, sel.reasons[i])
         assert ";" not in sel.reasons[i]  # one failed test each
@@ -58,23 +61,30 @@ def test_each_test_drops_with_its_reason():
 
 def test_thresholds_are_inclusive_at_the_boundary():
     c = SelectionCriteria()
-    sel = select_modes(table([10.0], emac=c.emac_min, mpc=c.mpc_min), persistence=np.array([c.persistence_min]),
-                       complexity=np.array([c.complexity_max]))
-    assert sel.kept.tolist() == [True]
+    sel = select_modes(table([10.0, 20.0], emac=[c.emac_coherent, 0.0], mpc=c.mpc_min, msv=[0.0, c.msv_weak]),
+                       persistence=np.zeros(2), complexity=np.full(2, c.complexity_max))
+    assert sel.kept.tolist() == [True, True]  # coherent but weak; incoherent but strong
+
+
+def test_default_persistence_is_reported_not_tested():
+    sel = select_modes(table([10.0]), persistence=np.zeros(1), complexity=np.zeros(1))
+    assert sel.kept.tolist() == [True] and sel.persistence.tolist() == [0.0]
 
 
 def test_several_failures_are_all_reported_and_rigid_body_label():
     c = SelectionCriteria()
-    sel = select_modes(table([20.0, 0.01], emac=0.0, mpc=0.1), persistence=np.zeros(2), complexity=np.ones(2),
-                       rigid_body_expected=True)
-    assert sel.reasons[0].count(";") == 3  # persistence, EMAC, MPC, complexity
+    sel = select_modes(table([20.0, 0.01], emac=0.0, mpc=0.1, msv=0.0), persistence=np.zeros(2),
+                       complexity=np.ones(2), rigid_body_expected=True,
+                       criteria=dataclasses.replace(c, persistence_min=0.5))
+    assert sel.reasons[0].count(";") == 3  # persistence, incoherent and weak, MPC, complexity
     assert sel.reasons[1].startswith(RIGID_REASON)
     assert not sel.kept.any()
     assert c.rigid_max_hz == selection.RIGID_MAX_HZ
 
 
 def test_nan_indicators_fail_their_tests():
-    sel = select_modes(table([10.0], emac=np.nan, mpc=np.nan), persistence=np.ones(1), complexity=np.full(1, np.nan))
+    sel = select_modes(table([10.0], emac=np.nan, mpc=np.nan, msv=np.nan), persistence=np.ones(1),
+                       complexity=np.full(1, np.nan))
     assert not sel.kept[0] and sel.reasons[0].count(";") == 2
 
 
