@@ -55,6 +55,7 @@ from harness.stages.plant import plant as plant_stage
 from harness.io import record, view
 from harness.config import config_from_dict, to_toml
 from harness.config import rng_for
+from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.sim import closed_loop as sim_loop
 from moms import lqg, mass_stiffness, reduction, statistics
@@ -460,3 +461,48 @@ def test_parallel_cases_equal_serial_bitwise(tmp_path):
     for c in parallel.cases:
         assert any(line.startswith(f"{c.name}: sigma_y MuJoCo") for line in log)
         assert any(line.startswith(f"{c.name} measured") for line in log)
+
+
+@pytest.mark.slow
+def test_sigint_with_cases_in_workers_finalizes_every_recording(identified_run):
+    """SIGINT to ``harness simulate`` while two cases run on two worker processes: exit 130, manifest
+    incomplete, and both cases' MCAPs finished under their final names (no partial file left), each
+    readable with its summary (workers ignore the signal; the parent's token reaches their loops)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+    names = ("MOMS_nc12_collocated", "MOMS_nc8_collocated")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "harness", "simulate", "--run", str(identified_run), "--case", "MOMS:12:collocated",
+         "--case", "MOMS:8:collocated", "--duration-s", "60", "--rerun", "none"], stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+    seen: set[str] = set()
+    log: list[str] = []
+    deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
+    try:
+        while time.monotonic() < deadline and len(seen) < 2:
+            try:
+                line = lines.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            assert line is not None, f"harness simulate ended early: {proc.stderr.read()[-2000:]}"
+            log.append(line)
+            seen |= {n for n in names if f"{n} measured:" in line}
+        assert len(seen) == 2, "no progress lines of both cases before the timeout"
+        if default_workers() >= 2:  # the run's workers = 0: one per core
+            assert any("2 cases on 2 worker processes" in x for x in log), log
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=SUBPROCESS_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stderr = proc.stderr.read()
+    assert rc == 130, stderr[-2000:]
+    sim_dir = max(identified_run.glob("simulations/*/"), key=lambda p: p.stat().st_mtime)
+    manifest = json.loads((sim_dir / "manifest.json").read_text())
+    assert manifest["status"] == "incomplete" and manifest["error"] == "interrupted"
+    assert not list((sim_dir / "closed_loop").glob("*.partial.*"))
+    for n in names:
+        rec = record.read_recording(sim_dir / "closed_loop" / f"{n}.mcap")
+        assert 0 < rec.signals[record.TOPIC_Y].t_s[-1] < 60
