@@ -32,7 +32,10 @@ acceptance number) is ``loop + record`` over ``bare``; target >= 0.9.
 ``ratio_vs_bare_rrd`` is ``loop + record + rrd`` over ``bare``;
 ``ratio_damped_vs_bare`` is ``bare + damping`` over ``bare`` (the damping's own cost).
 The 1-, 5- and 15-minute load averages before and after are reported (``os.getloadavg``):
-on a shared machine the ratios are only as good as the load was steady.
+on a shared machine the wall-time ratios are only as good as the load was steady. The same
+ratios from the process's CPU time (``time.process_time``: all its threads, so the .rrd
+encoder's too) are reported as ``ratios_vs_bare_cpu``: they do not count time the process
+waited for a core, so they measure the work itself on a loaded machine.
 
 Usage::
 
@@ -164,10 +167,13 @@ def main(argv=None) -> int:
              "loop + record + rrd": loop_record_rrd}
     load_before = os.getloadavg()
     times = {name: [] for name in cases}
+    cpu = {name: [] for name in cases}  # process CPU time (all threads): robust to other processes' load
     try:
         for rep in range(args.repeat):
             for name, f in cases.items():
+                c0 = time.process_time()
                 times[name].append(f(rep))
+                cpu[name].append(time.process_time() - c0)
         mb_mcap = sum(p.stat().st_size for p in tmp.glob("*-none.mcap")) / 1e6 / args.repeat
         mb_per_run = sum(p.stat().st_size for p in tmp.glob("*-save.*")) / 1e6 / args.repeat
     finally:
@@ -181,6 +187,7 @@ def main(argv=None) -> int:
     ratios_best = {name: steps_s_best[name] / steps_s_best["bare"] for name in cases}
     # per repeat, each case over the bare run just before it: robust to slow drifts of the VM's load
     ratios_paired = {name: float(np.median(np.array(times["bare"]) / np.array(t))) for name, t in times.items()}
+    ratios_cpu = {name: float(np.median(cpu["bare"]) / np.median(t)) for name, t in cpu.items()}
 
     print(f"Closed-loop benchmark: {CASE} (N_C = {plan.n_c}), rho = {plan.rho:g}, T_c = {period * 1e3:g} ms; "
           f"{args.seconds:g} s simulated per run ({n_ticks} ticks, {n_steps} {cfg.physics.integrator} steps of "
@@ -198,6 +205,9 @@ def main(argv=None) -> int:
           f"{'met' if ratio >= TARGET_RATIO else 'NOT met'}); bare + damping / bare = {ratios['bare + damping']:.2f} "
           f"(best {ratios_best['bare + damping']:.2f}, paired {ratios_paired['bare + damping']:.2f}); "
           f"with the .rrd: {ratios['loop + record + rrd']:.2f} (paired {ratios_paired['loop + record + rrd']:.2f}); "
+          f"CPU-time ratios (process CPU time, all threads; robust to other processes' load): loop + record "
+          f"{ratios_cpu['loop + record']:.3f}, loop {ratios_cpu['loop']:.3f}, bare + damping "
+          f"{ratios_cpu['bare + damping']:.3f}, with the .rrd {ratios_cpu['loop + record + rrd']:.3f}; "
           f"recordings {mb_mcap:.1f} MB per run (MCAP), {mb_per_run:.1f} MB (MCAP + .rrd); load average "
           f"{load_before[0]:.2f} before, {load_after[0]:.2f} after ({os.cpu_count()} cores)")
     if args.json:
@@ -215,7 +225,8 @@ def main(argv=None) -> int:
                            ratio_vs_bare_rrd_paired=ratios_paired["loop + record + rrd"],
                            recordings_mb_per_run=mb_per_run, mcap_mb_per_run=mb_mcap,
                            load_average_before=list(load_before), load_average_after=list(load_after),
-                           cpu_count=os.cpu_count()), fh, indent=1)
+                           cpu_count=os.cpu_count(), cpu_s=cpu, ratios_vs_bare_cpu=ratios_cpu,
+                           ratio_vs_bare_cpu=ratios_cpu["loop + record"]), fh, indent=1)
     return 0
 
 
