@@ -62,12 +62,13 @@ PERSISTENCE_MIN = 0.0
 #: A mode with EMAC below this is *incoherent* (its identified dynamics do not predict its own
 #: response T steps later, Pappa et al. 1993); an incoherent mode is kept only if it is not weak.
 EMAC_COHERENT = 0.2
-#: A mode with MSV (normalized to the strongest mode) below this is *weak*. Study: every spurious
-#: mode at 1-20 % noise had MSV <= SEE README, every true mode with EMAC < EMAC_COHERENT that mattered
-#: (energy share above 0.1 noise^2) had MSV >= it.
-MSV_WEAK = 0.03
+#: A mode with MSV (normalized to the strongest mode) below this is *weak*. Study (README): with
+#: EMAC_COHERENT = 0.2 this is the smallest MSV that kept no spurious mode over 74 data sets and
+#: 5 diagnosed cases (spurious modes: MSV <= 0.083; at 0.075 a 315 Hz spurious mode of a 12-bay
+#: truss at 20 % noise, MSV 0.069, was close); true modes with EMAC < 0.2 had MSV 0.05-0.2.
+MSV_WEAK = 0.08
 #: Smallest MPC of a physical mode (real, proportionally damped modes give 1; study: spurious
-#: modes down to 0.01, true modes >= 0.67 with two exceptions at 20 % noise).
+#: modes down to 0.05, true modes >= 0.5 at 20 % noise, >= 0.7 at <= 10 %).
 MPC_MIN = 0.6
 #: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0;
 #: study: true modes <= 0.35 at 20 % noise, spurious modes >= 0.12, mostly >= 0.2).

@@ -1,8 +1,13 @@
-"""Stage 3, identify: ERA (order study, stabilization) -> CBSI normal modes -> MOMS.
+"""Stage 3, identify: ERA (order study, stabilization) -> physical-mode criterion -> CBSI -> MOMS.
 
-Everything the identification decides comes from the test data alone. The truth
-(known because the data are simulated) enters only ``TruthScore``, which says how
-well the identification did; no choice depends on it.
+ERA runs over an order sweep from one Hankel factorization (the order: configured, or
+``moms.era.auto_order`` from the Hankel singular values when ``order = 0``); at every order
+the criterion of ``moms.selection`` decides which ERA modes are physical and CBSI
+mass-normalizes those it can (``moms.cbsi.normalize_modes``); only the kept modes of the
+chosen order go on to MOMS and the ROMs. Every dropped mode keeps its reasons
+(``IdentifyResult.selection``). Everything the identification decides comes from the test
+data alone. The truth (known because the data are simulated) enters only ``TruthScore``,
+which says how well the identification did; no choice depends on it.
 """
 
 from __future__ import annotations
