@@ -89,6 +89,18 @@ def test_rollout_at_another_sample_rate_equals_the_stepwise_reference(plant):
 
 
 @pytest.mark.mujoco
+def test_an_unstable_integration_is_an_error(truss):
+    # RK4 is stable for omega h < 2.83; the top mode's omega = 1820 rad/s at h = 5 ms gives 9.1: the
+    # response grows until MuJoCo warns (huge qacc) and resets, and rollout stops stepping
+    from harness.sim.plant import load_plant
+    from harness.sim.truss import to_mjcf
+
+    coarse = load_plant(to_mjcf(truss), truss, zeta=1e-3, timestep_s=5e-3)
+    with pytest.raises(RuntimeError, match="MuJoCo stopped stepping between t = 0 s and 1 s"):
+        simulate_impulses(coarse, sample_rate_hz=200.0, duration_s=2.0, chunk_samples=200)
+
+
+@pytest.mark.mujoco
 @pytest.mark.parametrize("simulate", [simulate_impulses, simulate_impulses_stepwise])
 def test_bad_sample_rate_is_rejected(plant, simulate):
     with pytest.raises(ValueError, match="integer"):

@@ -104,6 +104,7 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
     harness.cancel.Cancelled : ``cancel`` was requested (no partial result is returned).
     ValueError : the sample period is not a whole number of physics steps, or
         ``threads`` / ``chunk_samples`` < 1.
+    RuntimeError : MuJoCo stopped a rollout after a simulation warning (an unstable integration).
     """
     m = plant.model
     n_sub, n_t = _sampling(plant, sample_rate_hz, duration_s)
@@ -132,6 +133,7 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
                 ctrl[r, :max(0, n_sub - pos[j]), plant.actuator_ids[j]] = PULSE_N
             states, sensordata = pool.rollout(m, data, state[todo], ctrl)
             for r, j in enumerate(todo):
+                _check_not_stopped(plant, j, states[r, -1, 0], pos[j], pos[j] + n)  # [0]: time
                 first = -pos[j] % n_sub  # the first step of this call that starts at a sample time
                 read = sensordata[r, first::n_sub][:, plant.sensor_adr]
                 k0 = (pos[j] + first) // n_sub
@@ -200,6 +202,21 @@ def n_samples(*, sample_rate_hz: float, duration_s: float) -> int:
     duration_s : record length, s.
     """
     return int(round(duration_s * sample_rate_hz)) + 1
+
+
+def _check_not_stopped(plant: Plant, input_index: int, t_end_s: float, step0: int, step1: int) -> None:
+    """Raise if rollout stopped stepping between global steps ``step0`` and ``step1``.
+
+    After a MuJoCo warning (a non-finite or huge value: an unstable integration) ``mj_step``
+    resets the state, and rollout then copies that state into the rest of its outputs instead of
+    stepping on (the stepwise path would go on from the reset state). The state's time then
+    lags the steps taken; half a step tells the two apart far above the rounding of t += h.
+    """
+    h = plant.timestep_s
+    if not t_end_s > (step1 - 0.5) * h:
+        raise RuntimeError(f"impulse test on input {plant.truss.actuator_names[input_index]}: MuJoCo stopped "
+                           f"stepping between t = {step0 * h:.6g} s and {step1 * h:.6g} s after a simulation warning "
+                           f"(unstable or non-finite state); check physics.timestep_s and the integrator")
 
 
 def _sampling(plant: Plant, sample_rate_hz: float, duration_s: float) -> tuple[int, int]:
