@@ -60,7 +60,8 @@ class ImpulseResult:
 
 
 def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator, seed: int,
-            cancel: CancelToken | None = None, progress: Reporter | None = None) -> ImpulseResult:
+            threads: int | None = None, cancel: CancelToken | None = None,
+            progress: Reporter | None = None) -> ImpulseResult:
     """One impulse test per actuator on the MuJoCo truss, plus noise from ``rng``.
 
     Parameters
@@ -69,6 +70,8 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     cfg : sample rate (Hz), record length (s) and noise level (fraction of channel rms).
     rng : Generator of the measurement noise.
     seed : the run's seed, recorded with the data.
+    threads : rollout threads (default ``harness.sim.impulse.default_threads``: one per input, at most
+        one per core); the data do not depend on it.
     cancel : checked between rollout calls (chunks of ``harness.sim.impulse.CANCEL_CHECK_SAMPLES`` samples).
     progress : counts the samples read, over all inputs: a bar, or lines with an ETA.
 
@@ -78,7 +81,7 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     """
     dt = 1.0 / cfg.sample_rate_hz
     n_u = len(plant.plant.actuator_ids)
-    threads = default_threads(n_u)
+    threads = default_threads(n_u) if threads is None else threads
     n_t = n_samples(sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s)
     desc = f"impulse tests ({n_u} inputs on {threads} thread{'s' if threads > 1 else ''})"
     counter = progress.counter(desc, n_u * n_t, unit="samples") if progress else contextlib.nullcontext(None)
