@@ -1,8 +1,10 @@
 """Study: residues (and poles) refit over the whole record vs ERA's, over noise seeds (issue 10 item 3).
 
 For each noise level and seed: the default truss's test data, ERA at the configured order
-and Hankel size (``harness.config.IdentificationConfig``), then four identified models,
-each through CBSI and MOMS and scored against the truth with the identify stage's
+and Hankel size (``harness.config.IdentificationConfig``), the identify stage's physical-mode
+criterion (``moms.selection``) on ERA's modes, then identified models of the kept modes,
+each through CBSI (``moms.cbsi.normalize_modes``: modes that cannot be mass-normalized are
+dropped) and MOMS and scored against the truth with the identify stage's
 ``TruthScore`` definitions:
 
 * ``era``: ERA's residues (the identify stage today);
@@ -48,7 +50,7 @@ from harness.config import Config, rng_for
 from harness.sim.impulse import add_noise
 from harness.stages.impulse import impulse
 from harness.stages.plant import plant as plant_stage
-from moms import cbsi, era, refit
+from moms import cbsi, era, refit, selection
 from moms import reduction
 from moms.mass_stiffness import build_moms, guyan_stiffness
 from moms.scoring import match_modes
@@ -57,7 +59,7 @@ from moms.sampling import discretize_zoh, markov_parameters
 del harness
 
 VARIANTS = ("era", "projection", "als", "poles+als", "oracle")
-METRICS = ("static_completeness_pct", "kbar_err_pct", "shape_err_median_pct", "shape_err_mode1_pct",
+METRICS = ("n_kept_era_modes", "static_completeness_pct", "kbar_err_pct", "shape_err_median_pct", "shape_err_mode1_pct",
            "mac_mode1_loss", "zeta1_rel_err_pct", "max_abs_freq_err_pct", "n_modes", "seconds")
 #: The issue's target for the median static-completeness error at 5 % noise (the paper's 0.0499 %).
 TARGET_STATIC_PCT = 0.05
@@ -80,22 +82,33 @@ def mac(a: np.ndarray, b: np.ndarray) -> float:
     return float((a @ b) ** 2 / ((a @ a) * (b @ b)))
 
 
-def evaluate(real, markov, variant: str, pl, collocated) -> dict[str, float]:
-    """Scores of one identified model (variant) against the truth."""
+def kept_modes(real) -> np.ndarray:
+    """The identify stage's physical-mode criterion on ERA's modes (``moms.selection``), no truth.
+
+    Persistence enters the criterion with threshold 0 (``moms.selection``), so it is passed as 1
+    here instead of running the order sweep.
+    """
+    sel = selection.select_modes(real.modes, persistence=np.ones(real.modes.n_modes),
+                                 complexity=cbsi.complexity(real.continuous))
+    return sel.kept_index
+
+
+def evaluate(real, markov, variant: str, pl, collocated, idx) -> dict[str, float]:
+    """Scores of one identified model (variant) against the truth; ``idx``: the kept ERA modes."""
     t0 = time.perf_counter()
+    dt = real.discrete.dt_s
     if variant == "era":
-        rz = real
+        ss = era.continuous_subset(real, idx)
     elif variant == "oracle":  # truth used to bound, never to identify
         tr = pl.truth
         lam_t = -tr.zeta * tr.omega_rad_s + 1j * tr.omega_rad_s * np.sqrt(1 - tr.zeta**2)
-        j = np.argmin(np.abs(np.log(real.modes.lambda_c[:, None] / lam_t[None, :])), axis=1)
-        z_true = np.exp(lam_t[j] * real.discrete.dt_s)
-        fit = refit.refit_residues(z_true, markov, real.discrete.dt_s)
-        rz = dataclasses.replace(real, continuous=fit.continuous)
+        j = np.argmin(np.abs(np.log(real.modes.lambda_c[idx, None] / lam_t[None, :])), axis=1)
+        ss = refit.refit_residues(np.exp(lam_t[j] * dt), markov, dt).continuous
     else:
-        rz, _ = refit.refit_realization(real, markov, method="projection" if variant == "projection" else "als",
-                                        refine_poles=variant == "poles+als")
-    modes = cbsi.cbsi(rz.continuous, collocated=collocated)
+        ss = refit.refit_residues(real.modes.z[idx], markov, dt,
+                                  method="projection" if variant == "projection" else "als",
+                                  refine_poles=variant == "poles+als").continuous
+    modes = cbsi.normalize_modes(ss, collocated=collocated).modes   # drops non-normalizable modes
     mm = build_moms(modes)
     elapsed = time.perf_counter() - t0
     truth = pl.truth
@@ -115,6 +128,7 @@ def evaluate(real, markov, variant: str, pl, collocated) -> dict[str, float]:
         "mac_mode1_loss": 1 - mac(modes.phi_sensors[:, i1], phi_true[:, 0]) if i1 is not None else float("nan"),
         "zeta1_rel_err_pct": float(100 * m.zeta_err[i1] / truth.zeta[0]) if i1 is not None else float("nan"),
         "max_abs_freq_err_pct": float(100 * np.abs(m.freq_err).max()),
+        "n_kept_era_modes": int(len(idx)),
         "n_modes": modes.n_modes,
         "seconds": elapsed,
     }
@@ -198,8 +212,9 @@ def main(argv=None) -> int:
                                n_block_cols=idc.hankel_block_cols or None)
                 t_era = time.perf_counter() - t0
                 line = []
+                idx = kept_modes(real)
                 for var in VARIANTS:
-                    r = evaluate(real, y, var, pl, collocated)
+                    r = evaluate(real, y, var, pl, collocated, idx)
                     rows.append({"noise": noise, "seed": cfg.seed, "source": source, "variant": var, **r})
                     line.append(f"{var} {r['static_completeness_pct']:.4f}")
                 print(f"noise {100 * noise:g} % seed {i + 1}/{args.seeds} ({source}, ERA {t_era:.1f} s): "
