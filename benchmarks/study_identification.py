@@ -187,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layouts", nargs="*", default=list(LAYOUTS), choices=list(LAYOUTS))
     ap.add_argument("--noise", nargs="*", type=float, default=list(NOISE_LEVELS))
     ap.add_argument("--seeds", type=int, default=len(SEEDS), help=f"first N of {SEEDS}")
+    ap.add_argument("--skip-seeds", type=int, default=0, help="leave out the first K of those (resume)")
     ap.add_argument("--json", help="write every case (per-mode indicators and labels) to this file")
     ap.add_argument("--rescore", nargs="*", metavar="JSON",
                     help="no ERA: re-decide the cases stored in these --json files with today's criteria, print the tables")
@@ -206,9 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     cases = []
     t0 = time.perf_counter()
-    total = len(args.layouts) * len(args.noise) * args.seeds
+    seeds = SEEDS[args.skip_seeds:args.seeds]
+    total = len(args.layouts) * len(args.noise) * len(seeds)
     for layout in args.layouts:
-        for seed in SEEDS[:args.seeds]:      # seeds outside: a partial run covers every noise level
+        for seed in seeds:      # seeds outside: a partial run covers every noise level
             for nu in args.noise:
                 c = one_case(layout, nu, seed)
                 cases.append(c)

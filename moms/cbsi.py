@@ -45,10 +45,11 @@ NO_COLLOCATED_SENSOR = -1
 SENSOR_DERIVATIVE = {"displacement": 0, "velocity": 1, "acceleration": 2}
 #: Largest admissible share of negative driving-point residue of a collocated pair,
 #: sum_i max(-g_i, 0) / sum_i |g_i| over modes i. A physical collocated pair has g_i =
-#: phi_u,i^2 >= 0 for every mode; noise only makes nodal (g_i ~ 0) modes slightly
-#: negative (measured <= 8e-5 at 5 % noise on the truss, 3 seeds); a sign-flipped sensor
-#: gives 1, two swapped collocated sensors give 0.5.
-MAX_NEGATIVE_DRIVING_POINT_FRACTION = 0.05
+#: phi_u,i^2 >= 0 for every mode; noise makes weakly excited (nodal) modes negative: <= 8e-5 at
+#: 5 % noise on the default truss, but 5.8 % on the 20-bay truss at 10 % noise over the order
+#: sweep (``benchmarks/study_identification.py``); a sign-flipped sensor gives 1, two swapped
+#: collocated sensors about 0.5.
+MAX_NEGATIVE_DRIVING_POINT_FRACTION = 0.25
 
 
 @dataclass(frozen=True, eq=False)
