@@ -23,8 +23,10 @@ with seed ``base + i`` (so seed 0 is the default run's noise). ``--mujoco-seeds 
 runs the first K seeds on MuJoCo impulse data (``harness.stages.impulse.impulse``, the
 identify stage's input) to confirm.
 
-Scores (truth only scores, it decides nothing): static completeness (% error norm of
-Eq. 29), Kbar error (%) as in the identify stage's ``TruthScore`` (recomputed here with the
+Scores (truth only scores, it decides nothing): static completeness of Eq. 29, both as the
+paper's Table 2 measures it ("percentage difference in the norm of the system receptance",
+``static_norm_diff_pct``; the paper: 0.0499 %) and as the norm of the difference
+(``static_completeness_pct``), Kbar error (%) as in the identify stage's ``TruthScore`` (recomputed here with the
 same functions), mode-shape error at the sensors (mass-normalized,
 ``moms.scoring.match_modes``: median over modes and mode 1), MAC of mode 1, the first
 mode's damping error and the largest frequency error. Table: median, quartiles, max.
@@ -59,7 +61,8 @@ from moms.sampling import discretize_zoh, markov_parameters
 del harness
 
 VARIANTS = ("era", "projection", "als", "poles+als", "oracle")
-METRICS = ("n_kept_era_modes", "static_completeness_pct", "kbar_err_pct", "shape_err_median_pct", "shape_err_mode1_pct",
+METRICS = ("n_kept_era_modes", "static_norm_diff_pct", "static_completeness_pct", "kbar_err_pct",
+           "shape_err_median_pct", "shape_err_mode1_pct",
            "mac_mode1_loss", "zeta1_rel_err_pct", "max_abs_freq_err_pct", "n_modes", "seconds")
 #: The issue's target for the median static-completeness error at 5 % noise (the paper's 0.0499 %).
 TARGET_STATIC_PCT = 0.05
@@ -121,6 +124,7 @@ def evaluate(real, markov, variant: str, pl, collocated, idx) -> dict[str, float
     kbar_err = np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)
     i1 = int(np.flatnonzero(m.truth_index == 0)[0]) if np.any(m.truth_index == 0) else None
     return {
+        "static_norm_diff_pct": static.percent_norm_difference,
         "static_completeness_pct": static.percent_error_norm,
         "kbar_err_pct": float(100 * kbar_err),
         "shape_err_median_pct": float(100 * np.median(m.shape_err)),
@@ -173,9 +177,10 @@ def report(rows) -> tuple[dict, list[str]]:
     key = "exact_zoh@0.05"
     if key in summary:
         for var in VARIANTS[1:]:
-            med = summary[key][var]["static_completeness_pct"]["median"]
-            print(f"{var}: median static completeness at 5 % noise {med:.4f} % "
-                  f"({'<=' if med <= TARGET_STATIC_PCT else '>'} {TARGET_STATIC_PCT} %)")
+            for met in ("static_norm_diff_pct", "static_completeness_pct"):
+                med = summary[key][var][met]["median"]
+                print(f"{var}: median {met} at 5 % noise {med:.4f} % "
+                      f"({'<=' if med <= TARGET_STATIC_PCT else '>'} {TARGET_STATIC_PCT} %)")
     return summary, md
 
 
@@ -216,9 +221,9 @@ def main(argv=None) -> int:
                 for var in VARIANTS:
                     r = evaluate(real, y, var, pl, collocated, idx)
                     rows.append({"noise": noise, "seed": cfg.seed, "source": source, "variant": var, **r})
-                    line.append(f"{var} {r['static_completeness_pct']:.4f}")
+                    line.append(f"{var} {r['static_norm_diff_pct']:.4f}/{r['static_completeness_pct']:.4f}")
                 print(f"noise {100 * noise:g} % seed {i + 1}/{args.seeds} ({source}, ERA {t_era:.1f} s): "
-                      f"static completeness % " + ", ".join(line), flush=True)
+                      "static completeness % (norm difference / error norm) " + ", ".join(line), flush=True)
                 if args.json:  # partial results survive an interrupted study
                     with open(args.json, "w") as f:
                         json.dump({"args": vars(args), "rows": rows, "complete": False}, f, indent=1)

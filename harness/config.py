@@ -113,6 +113,20 @@ class IdentificationConfig:
     the 10 s record: over 4 noise seeds it halved the static-completeness error of the
     identified model (mean 0.08 % vs 0.18 %) at equal frequency accuracy (<= 0.03 %),
     for ~4 s of ERA instead of ~0.6 s.
+
+    ``residue_refit``: refit the poles and rank-one residues of the kept modes at the chosen
+    order to all samples of all channels (``moms.refit``: variable projection, then weighted
+    alternating least squares) before CBSI; the order study keeps ERA's own models.
+    ``benchmarks/study_refit.py``, 20 noise seeds at 5 %, static completeness (Eq. 29) as the
+    paper's Table 2 measures it (difference of the receptance norms; the paper: 0.0499 %):
+    median 0.052 % [quartiles 0.032, 0.069], max 0.12 %, against ERA's 0.083 % [0.031, 0.129],
+    max 0.26 %; as the norm of the difference 0.075 % vs 0.119 %; Kbar error 0.047 % vs
+    0.073 %; largest frequency error 0.005 % vs 0.007 %; about 4 s more per run. Off by
+    default: the issue's rule (on if the median reaches <= 0.05 %) is missed, narrowly (the
+    median's standard error is ~0.01 %). With the TRUE poles the same residue fit gives
+    0.018 % (0.048 % as error norm): the rest is the first mode's damping, which 10 s at 5 %
+    noise do not pin down better. Residues alone at ERA's poles do not help (0.115 %).
+    Not for free-free trusses (refused).
     """
 
     order: int = 70
@@ -121,6 +135,7 @@ class IdentificationConfig:
     order_sweep_min: int = 0
     order_sweep_max: int = 0
     order_sweep_step: int = 2
+    residue_refit: bool = False
 
 
 @dataclass(frozen=True)
@@ -256,6 +271,10 @@ def _check_type(key: str, value: object, tp: object) -> object:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key} = {value!r}: must be a string")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r}: must be true or false")
         return value
     raise TypeError(f"unsupported config type {tp} for {key}")  # programming error
 
@@ -427,6 +446,10 @@ def validate(cfg: Config) -> None:
     if n_t < 200:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
     idc = cfg.identification
+    if idc.residue_refit and not cfg.truss.fixed_nodes:
+        raise ConfigError("identification.residue_refit = true with truss.fixed_nodes = [] (free-free): not supported "
+                          "(the refit fits the elastic modes only, and the rigid-body response would bias them); "
+                          "set it to false")
     n_modes = t.n_dof
     n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
     if idc.order and (not 2 <= idc.order or idc.order % 2):

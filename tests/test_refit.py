@@ -91,7 +91,7 @@ def test_real_block_convention_is_eras():
 def truss_markov(truss):
     a, b, c = hand_state_space(truss)
     ss = StateSpace(a=a, b=b, c=c, d=np.zeros((c.shape[0], b.shape[1])))
-    return markov_parameters(discretize_zoh(ss, DT_S), 10_001)
+    return markov_parameters(discretize_zoh(ss, DT_S), 4001)   # 4 s: enough for a 200 x 2000 Hankel matrix
 
 
 def test_agrees_with_era_on_noise_free_truss(truss_markov):
@@ -201,3 +201,18 @@ def test_bad_inputs():
         refit_residues(np.array([-0.5 + 0j]), y, DT_S)
     with pytest.raises(ValueError, match="n_samples"):
         refit_residues(np.array([0.9 + 0.1j]), y, DT_S, n_samples=100)
+
+
+@pytest.mark.mujoco  # harness.stages.identify imports the MuJoCo plant module; no simulation runs
+def test_identify_stage_refit_path_on_noise_free_truss(truss, truss_markov):
+    """``identification.residue_refit``: the identify stage's selection + refit + CBSI gives the ERA modes on exact data."""
+    from harness.stages.identify import select_and_normalize  # lazy: pulls in MuJoCo
+
+    reals = era_mod.era_orders(truss_markov, DT_S, orders=[70, 72], n_block_rows=200, n_block_cols=2000)
+    coll = np.array(truss.collocated_rows)
+    sel0, m0 = select_and_normalize(reals[1], reals, coll, rigid_body_expected=False)
+    sel1, m1 = select_and_normalize(reals[1], reals, coll, rigid_body_expected=False, refit_markov=truss_markov)
+    np.testing.assert_array_equal(sel0.kept_index, sel1.kept_index)
+    assert m1.n_modes == m0.n_modes == 36
+    np.testing.assert_allclose(m1.omega_rad_s, m0.omega_rad_s, rtol=1e-10)
+    np.testing.assert_allclose(m1.phi_inputs, m0.phi_inputs, rtol=0, atol=1e-6 * np.abs(m0.phi_inputs).max())

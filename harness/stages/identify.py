@@ -21,7 +21,7 @@ from harness.config import ConfigError, ControlConfig, IdentificationConfig
 from harness.progress import Reporter
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult
-from moms import cbsi, era, ranking, reduction, selection
+from moms import cbsi, era, ranking, reduction, refit, selection
 from moms.era import Realization, RejectedPole, StabilizationDiagram
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S, MomsModel, build_moms, guyan_stiffness, kbar_from_shapes
 from moms.ranking import Ranking
@@ -210,7 +210,8 @@ def required_modes(ctl: ControlConfig, n_u: int) -> int:
 
 
 def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
-                         rigid_body_expected: bool) -> tuple[ModeSelection, NormalModes]:
+                         rigid_body_expected: bool,
+                         refit_markov: np.ndarray | None = None) -> tuple[ModeSelection, NormalModes]:
     """The physical-mode criterion on one realization, then CBSI of the kept modes.
 
     Parameters
@@ -219,6 +220,9 @@ def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
     sweep : all realizations of the order sweep (persistence).
     collocated : (n_u,) collocated sensor row of each input.
     rigid_body_expected : free-free structure (poles below ``RIGID_MAX_HZ`` are rigid-body).
+    refit_markov : (n_t, n_y, n_u) the Markov data ERA ran on: if given, the kept modes' poles
+        and residues are refit to the whole record (``moms.refit``, ``refine_poles=True``)
+        before CBSI; ``None``: ERA's own (``IdentificationConfig.residue_refit``).
 
     Returns
     -------
@@ -227,7 +231,11 @@ def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
     sel = selection.select_modes(real.modes, persistence=selection.persistence(real, sweep),
                                  complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected)
     idx = sel.kept_index
-    res = cbsi.normalize_modes(era.continuous_subset(real, idx), collocated=collocated)
+    if refit_markov is not None and idx.size:
+        ss = refit.refit_residues(real.modes.z[idx], refit_markov, real.discrete.dt_s, refine_poles=True).continuous
+    else:
+        ss = era.continuous_subset(real, idx)
+    res = cbsi.normalize_modes(ss, collocated=collocated)
     for d in res.dropped:
         sel = sel.drop([idx[d.index]], f"CBSI: {d.reason}")
     return sel, res.modes
@@ -326,6 +334,11 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     study = OrderStudy(orders=np.array(orders), kbar_norm=np.array(norms), kbar6_norm=np.array(norms6),
                        converged_order=converged, stabilization=era.stabilization_diagram(reals))
     real, sel, modes = chosen
+    if cfg.residue_refit:  # the chosen order only: the order study compares ERA's own models across orders
+        sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y)
+        if progress:
+            progress.line(f"residue refit: poles and residues of the kept modes fitted to all {Y.shape[0] - 1} "
+                          f"samples of all {Y.shape[1] * Y.shape[2]} channels (moms.refit)")
     if modes.n_modes < min_modes:
         raise IdentificationError(
             f"identification at order {order}: {modes.n_modes} of {real.modes.n_modes} ERA modes kept "
