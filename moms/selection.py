@@ -61,7 +61,9 @@ PERSIST_WINDOW = 10
 PERSISTENCE_MIN = 0.0
 #: A mode with EMAC below this is *incoherent* (its identified dynamics do not predict its own
 #: response T steps later, Pappa et al. 1993); an incoherent mode is kept only if it is not weak.
-EMAC_COHERENT = 0.2
+#: Study: 99 % of the spurious modes had EMAC < 0.11 (max 0.137; the four at >= 0.1 all had
+#: complexity >= 0.30); 0.1 rather than 0.2 keeps the reference run's 252 Hz mode (EMAC 0.116).
+EMAC_COHERENT = 0.1
 #: A mode with MSV (normalized to the strongest mode) below this is *weak*. Study (README): with
 #: EMAC_COHERENT = 0.2 this is the smallest MSV that kept no spurious mode over 74 data sets and
 #: 5 diagnosed cases (spurious modes: MSV <= 0.083; at 0.075 a 315 Hz spurious mode of a 12-bay
@@ -71,8 +73,9 @@ MSV_WEAK = 0.08
 #: modes down to 0.05, true modes >= 0.5 at 20 % noise, >= 0.7 at <= 10 %).
 MPC_MIN = 0.6
 #: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0;
-#: study: true modes <= 0.35 at 20 % noise, spurious modes >= 0.12, mostly >= 0.2).
-COMPLEXITY_MAX = 0.3
+#: study: 99 % of the true modes <= 0.31, spurious modes >= 0.08, median 0.39; the coherent-looking
+#: spurious modes (EMAC >= 0.1) all >= 0.30, hence 0.27).
+COMPLEXITY_MAX = 0.27
 #: Damping ratio of a physical mode is in (0, ZETA_MAX): a lightly damped structure (the
 #: truss: 0.1 %) has no mode near critical damping; noise poles reached zeta = 0.29.
 ZETA_MAX = 0.2
