@@ -24,7 +24,7 @@ every test; a dropped mode carries the reasons of all the tests it failed:
 
 Then CBSI drops the modes it cannot mass-normalize (``moms.cbsi.normalize_modes``).
 The thresholds come from ``benchmarks/study_identification.py`` (noise 1-20 %, 5 seeds,
-five truss layouts; its tables are in the README).
+five truss layouts, 100 data sets: no spurious mode kept; its tables are in the README).
 
 References
 ----------
@@ -61,7 +61,7 @@ PERSIST_WINDOW = 10
 PERSISTENCE_MIN = 0.0
 #: A mode with EMAC below this is *incoherent* (its identified dynamics do not predict its own
 #: response T steps later, Pappa et al. 1993); an incoherent mode is kept only if it is not weak.
-#: Study: 99 % of the spurious modes had EMAC < 0.11 (max 0.137; the four at >= 0.1 all had
+#: Study: 99 % of the spurious modes had EMAC < 0.11 (max 0.137; the ones at >= 0.1 all had
 #: complexity >= 0.30); 0.1 rather than 0.2 keeps the reference run's 252 Hz mode (EMAC 0.116).
 EMAC_COHERENT = 0.1
 #: A mode with MSV (normalized to the strongest mode) below this is *weak*. Study (README): with
@@ -73,8 +73,9 @@ MSV_WEAK = 0.08
 #: modes down to 0.05, true modes >= 0.5 at 20 % noise, >= 0.7 at <= 10 %).
 MPC_MIN = 0.6
 #: Largest CBSI complexity ||Im G|| / ||G|| of a physical mode (proportional damping gives 0;
-#: study: 99 % of the true modes <= 0.31, spurious modes >= 0.08, median 0.39; the coherent-looking
-#: spurious modes (EMAC >= 0.1) all >= 0.30, hence 0.27).
+#: study: 95 % of the true modes <= 0.17 (the rest mostly in clusters of nearly coincident modes,
+#: which ERA mixes), spurious modes >= 0.08, median 0.40; the coherent-looking spurious modes
+#: (EMAC >= 0.1) all >= 0.30, hence 0.27).
 COMPLEXITY_MAX = 0.27
 #: Damping ratio of a physical mode is in (0, ZETA_MAX): a lightly damped structure (the
 #: truss: 0.1 %) has no mode near critical damping; noise poles reached zeta = 0.29.

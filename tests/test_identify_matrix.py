@@ -11,11 +11,12 @@ to score:
   (``moms.scoring.modal_energy_share``, the truth's modal decomposition of the noise-free
   Markov parameters) exceeds ``ENERGY_FACTOR`` x noise^2 is found by a kept mode within 0.5 %.
   The noise energy of the record is noise^2 times the signal energy, so the threshold says:
-  a mode carrying at least twice the noise energy of the whole record must be found. Over
-  the study (``benchmarks/study_identification.py``, noise 1-20 %, five layouts; README) the
-  strongest truth mode that ERA found but the criterion dropped had a share of
-  ``STUDY_MAX_DROPPED_RATIO`` x noise^2 (a 20-bay truss at 5 %); ``ENERGY_FACTOR`` is twice
-  that. (One stronger miss, 5.9 noise^2, was not in ERA's output at all: the 0.55 Hz first
+  a mode carrying at least five times the noise energy of the whole record must be found.
+  Over the study (``benchmarks/study_identification.py``: 100 data sets, noise 1-20 %, five
+  layouts; README) the strongest truth mode that ERA found but the criterion dropped had a
+  share of ``STUDY_MAX_DROPPED_RATIO`` x noise^2 (one of four modes within 0.2 % of each other
+  at 228 Hz in the 20-bay truss, at 5 %, which ERA mixes: complexity 0.49); ``ENERGY_FACTOR``
+  is about twice that. (One stronger miss, 5.9 noise^2, was not in ERA's output at all: the 0.55 Hz first
   mode of the 20-bay diagonal truss at 20 % noise, 2.4 cycles in the 4.4 s Hankel window, a
   record-length limit rather than the criterion's.)
 
@@ -47,9 +48,9 @@ from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import found_truth_modes
 
 #: Largest energy share / noise^2 of a truth mode ERA found and the criterion dropped, over the study.
-STUDY_MAX_DROPPED_RATIO = 1.0
+STUDY_MAX_DROPPED_RATIO = 2.3
 #: A truth mode with a share of the response energy above ENERGY_FACTOR x noise^2 must be found.
-ENERGY_FACTOR = 2 * STUDY_MAX_DROPPED_RATIO
+ENERGY_FACTOR = 5.0
 #: The moms.era default Hankel size, blocks (lean points).
 LEAN_HANKEL = {"hankel_block_rows": 200, "hankel_block_cols": 2000}
 
