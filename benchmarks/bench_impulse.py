@@ -34,6 +34,13 @@ case's time (> 1: the case is faster). ``ratio_vs_bare`` = bare / rollout,
 ``ratio_vs_stepwise`` = stepwise / rollout, ``stage_ratio`` = stage before / stage after.
 Timings on a shared machine: the load average before and after is reported.
 
+Measured here (2 cores, MuJoCo 4.1.0, 10 s records, bit-identical results throughout): in a
+quiet moment (load average 1.4, median of 3) the impulse stage took 8.07 s before and 4.18 s
+after (1.93x; rollout 1.70x the stepwise path, 1.61x the bare loop; one thread alone 1.08x
+the stepwise path); under the other engineers' load (load average 8-10, median of 5) the wall
+times were all ~18 s (stage 1.05x) while the idle-core estimate gave 2.07x, which the quiet
+run's best times confirm (rollout 4.00 s measured vs 3.93 s estimated).
+
 Usage::
 
     python benchmarks/bench_impulse.py                        # 10 s records, 5 repeats
