@@ -89,7 +89,8 @@ def test_rollout_at_another_sample_rate_equals_the_stepwise_reference(plant):
 
 
 @pytest.mark.mujoco
-def test_an_unstable_integration_is_an_error(truss):
+def test_an_unstable_integration_is_an_error(truss, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     # RK4 is stable for omega h < 2.83; the top mode's omega = 1820 rad/s at h = 5 ms gives 9.1: the
     # response grows until MuJoCo warns (huge qacc) and resets, and rollout stops stepping
     from harness.sim.plant import load_plant
