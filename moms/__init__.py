@@ -9,6 +9,8 @@ Reduced-Order Control"):
 ``moms.era``              ERA: Markov parameters -> ``Realization`` (Sec. II, Eq. 1)
 ``moms.cbsi``             CBSI: realization -> mass-normalized ``NormalModes`` (Sec. II)
 ``moms.selection``        which identified modes are physical (persistence, EMAC, MPC, complexity)
+``moms.refit``            poles and residues refit to the whole record (least squares)
+``moms.rigid``            rigid-body modes of a free-free structure from the ERA pole cluster at s = 0
 ``moms.mass_stiffness``   ``NormalModes`` -> ``MomsModel`` (Eqs. 13-20, 15); Guyan Kbar (Eq. 7)
 ``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
@@ -25,7 +27,8 @@ those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); consta
 are reached through their modules.
 """
 
-from moms import cbsi, era, lqg, mass_stiffness, ranking, reduction, sampling, scoring, selection, statistics, types
+from moms import (cbsi, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, sampling, scoring, selection,
+                  statistics, types)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
@@ -34,15 +37,18 @@ from moms.era import (
 from moms.lqg import (
     ClosedLoopCovariance, FeedbackSet, LqgDesign, LqgWeights, SampledLoopCovariance, SampledLqgDesign, SweepRow,
     assemble_closed_loop, assemble_sampled_loop, design_lqg, design_sampled_lqg, evaluate_closed_loop,
-    evaluate_sampled_loop, feedback_sets, sampled_cost, sweep_rho, to_modal_coordinates,
+    evaluate_sampled_loop, feedback_sets, remove_rigid_displacements, sampled_cost, sweep_rho, to_modal_coordinates,
 )
 from moms.mass_stiffness import MomsModel, build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
 from moms.reduction import (
-    ReducedModel, StaticCompleteness, Table1Row, Table2Row, balanced_rom, build_rom, full_order_model,
-    modal_truncation, moms_rom, mt_msm_rom, mt_msv_rom, normal_mode_state_space, static_completeness,
-    static_receptance, table1_rows, table2_rows,
+    ReducedModel, StaticCompleteness, Table1Row, Table2Row, balanced_rom, build_rom, elastic_part, full_order_model,
+    modal_truncation, moms_rom, msm_ranking, mt_msm_rom, mt_msv_rom, normal_mode_state_space, rigid_first, rigid_mask,
+    static_completeness, static_receptance, table1_rows, table2_rows,
 )
+from moms.refit import ResidueFit, design_matrix, modal_state_space, pole_powers, refit_realization, refit_residues
+from moms.rigid import (RigidCluster, RigidModes, merge_modes, planar_rigid_shapes, rigid_cluster, rigid_modes,
+                        unreached_rigid_motion)
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import FrequencyMatch, ModeMatch, found_truth_modes, match_frequencies, match_modes, modal_energy_share
 from moms.selection import ModeSelection, SelectionCriteria, persistence, select_modes
@@ -52,7 +58,8 @@ from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 __all__ = [
     # submodules
-    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "sampling", "scoring", "selection", "statistics", "types",
+    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "sampling", "scoring", "selection",
+    "statistics", "types",
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
     # moms.sampling
@@ -68,13 +75,15 @@ __all__ = [
     # moms.ranking
     "Ranking", "effective_interface_mass", "mode_shape_magnitude", "msv_ranking", "rank_by",
     # moms.reduction
-    "ReducedModel", "StaticCompleteness", "Table1Row", "Table2Row", "balanced_rom", "build_rom", "full_order_model",
-    "modal_truncation", "moms_rom", "mt_msm_rom", "mt_msv_rom", "normal_mode_state_space", "static_completeness",
-    "static_receptance", "table1_rows", "table2_rows",
+    "ReducedModel", "StaticCompleteness", "Table1Row", "Table2Row", "balanced_rom", "build_rom", "elastic_part",
+    "full_order_model", "modal_truncation", "moms_rom", "msm_ranking", "mt_msm_rom", "mt_msv_rom",
+    "normal_mode_state_space", "rigid_first", "rigid_mask", "static_completeness", "static_receptance", "table1_rows",
+    "table2_rows",
     # moms.lqg
     "ClosedLoopCovariance", "FeedbackSet", "LqgDesign", "LqgWeights", "SampledLoopCovariance", "SampledLqgDesign",
     "SweepRow", "assemble_closed_loop", "assemble_sampled_loop", "design_lqg", "design_sampled_lqg",
-    "evaluate_closed_loop", "evaluate_sampled_loop", "feedback_sets", "sampled_cost", "sweep_rho",
+    "evaluate_closed_loop", "evaluate_sampled_loop", "feedback_sets", "remove_rigid_displacements", "sampled_cost",
+    "sweep_rho",
     "to_modal_coordinates",
     # moms.statistics
     "PairedBatchMeans", "TraceEstimatorVariance", "paired_batch_means", "stationary_draw", "trace_estimator_variance",
@@ -82,4 +91,9 @@ __all__ = [
     "FrequencyMatch", "ModeMatch", "found_truth_modes", "match_frequencies", "match_modes", "modal_energy_share",
     # moms.selection
     "ModeSelection", "SelectionCriteria", "persistence", "select_modes",
+    # moms.refit
+    "ResidueFit", "design_matrix", "modal_state_space", "pole_powers", "refit_realization", "refit_residues",
+    # moms.rigid
+    "RigidCluster", "RigidModes", "merge_modes", "planar_rigid_shapes", "rigid_cluster", "rigid_modes",
+    "unreached_rigid_motion",
 ]
