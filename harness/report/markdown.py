@@ -7,7 +7,7 @@ import numpy as np
 from harness.config import Config
 from harness.report.claims import claims_markdown, table2_comparison_markdown
 from harness.report.tables import table_to_markdown
-from harness.stages.closed_loop import BURN_IN_TIME_CONSTANTS, ClosedLoopResult
+from harness.stages.closed_loop import BURN_IN_TIME_CONSTANTS, MIN_RUN_TIME_CONSTANTS, ClosedLoopResult
 from harness.stages.control import ControlResult
 from harness.stages.identify import IdentifyResult
 
@@ -94,7 +94,8 @@ def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
                  "closed-loop time constants")
     length = (f"{cl.duration_s:g} s per case" if cl.duration_s > 0 else
               f"long enough for a predicted relative standard error of MuJoCo's own averages of "
-              f"{100 * cl.target_rel_se:g} % (at most {cl.max_duration_s:g} s)")
+              f"{100 * cl.target_rel_se:g} % and at least {MIN_RUN_TIME_CONSTANTS:g} slowest closed-loop time "
+              f"constants (at most {cl.max_duration_s:g} s)")
     text = ("Sampled-data LQG (current estimator, T_c = "
             f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
             f"rho = {cl.rho:g}, simulated {length}, {start}; standard errors by batch means over "
