@@ -40,6 +40,9 @@ TINY_BASE = {
     "control.n_rho": 3,
     "control.methods": ["MOMS", "BR"],
     "control.feedback_sets": ["collocated"],
+    # Table 1 up to N_C = 50 needs 25 identified modes: the 5 % cells keep 34, the 100 % cells ~16 (the physical-mode
+    # criterion drops the rest), so those cells fail in the identify stage, which is what the failing-cell tests need
+    "control.table1_n_c": 50,
 }
 STAGES = ["plant", "impulse", "identify", "control"]
 #: Columns that differ between two runs of the same cells (timings and where they ran).
@@ -129,7 +132,7 @@ def test_failing_cell_is_recorded_and_others_complete(reference):
     for cid, c in state["cells"].items():
         by_noise.setdefault(c["values"]["impulse.noise_rms_fraction"], []).append(c)
     assert all(c["status"] == "complete" and c["error"] is None for c in by_noise[0.05])
-    assert all(c["status"] == "failed" and "driving-point residue" in c["error"] for c in by_noise[1.0])
+    assert all(c["status"] == "failed" and "ERA modes kept" in c["error"] for c in by_noise[1.0])
     rows = read_csv(reference / cp.CELLS_CSV)
     assert [r["status"] for r in rows].count("failed") == 2
     summary = (reference / cp.SUMMARY_MD).read_text()

@@ -396,11 +396,14 @@ def test_modal_parameters(pipe):
     n = omega.size
     assert md["phi_sensors"].shape == (6, n) and md["phi_inputs"].shape == (3, n)
     assert md["Xi"].shape == (n, n)
-    assert e["A_c"].shape == (2 * n, 2 * n)
-    # omega and zeta are the moduli and damping ratios of the continuous poles (Im > 0), ascending
+    # era.npz's continuous model holds every stable oscillatory ERA mode; the criterion's kept ones are modal.npz's
+    kept = e["kept"]
+    assert e["A_c"].shape == (2 * kept.size, 2 * kept.size) and kept.sum() == n
+    assert np.all((e["drop_reason"] == "") == kept)  # every dropped mode says why, no kept one has a reason
+    # omega and zeta are the moduli and damping ratios of the kept continuous poles (Im > 0), ascending
     lam = np.linalg.eigvals(e["A_c"])
     lam = lam[lam.imag > 0]
-    lam = lam[np.argsort(np.abs(lam))]
+    lam = lam[np.argsort(np.abs(lam))][kept]
     np.testing.assert_allclose(omega, np.abs(lam), rtol=1e-10)
     np.testing.assert_allclose(md["zeta"], -lam.real / np.abs(lam), rtol=0, atol=1e-10)
     # modal damping matrix Xi = diag(2 zeta omega)
