@@ -30,6 +30,7 @@ from harness import cli
 from harness.config import ConfigError, config_from_dict, to_toml
 from harness.io.artifacts import load_result
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S
+from moms.rigid import RIGID_MAX_HZ
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "models" / "free_free.toml"
 #: Cheaper than the example: shorter record, fewer ERA orders and ROMs, three rho values.
@@ -91,6 +92,10 @@ def test_run_completes_through_control(run):
     assert m["stages_done"] == ["plant", "impulse", "identify", "control"]
     f = m["summary"]["identify"]["rigid_body_pole_freq_hz"]
     assert len(f) >= 3 and max(f) < 0.01  # acceptance: rigid-body modes identified below 0.01 Hz
+    # modes.csv: the ERA poles of the rigid-body cluster pair with rigid-body truth modes, never "spurious"
+    with (run / "modes.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["f_id_hz"] and float(r["f_id_hz"]) < RIGID_MAX_HZ]
+    assert rows and all(r["spurious"] == "0" and "rigid-body" in r["reason"] for r in rows), rows
 
 
 @pytest.mark.mujoco

@@ -24,6 +24,7 @@ from harness.stages.control import ControlResult
 from harness.stages.identify import IdentifyResult, rejected_reason
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult, model_for, plant_from_mjcf, plant_result
+from moms.rigid import RIGID_MAX_HZ
 
 TRUTH = "truth.npz"
 MODEL_XML = "model.xml"
@@ -234,8 +235,12 @@ def modes_csv(res: IdentifyResult, plant: PlantResult) -> str:
         f = abs(pole.lambda_c) / (2 * np.pi)
         j = int(np.argmin(np.abs(f - f_true)))
         zeta = -pole.lambda_c.real / abs(pole.lambda_c) if abs(pole.lambda_c) > 0 else float("nan")
-        rows.append(["", "0", "", f"{j + 1}", f"{f_true[j]:.6f}", f"{f:.6f}",
-                     f"{100 * (f - f_true[j]) / f_true[j]:.5f}", "1", f"{zeta:.6g}", "", "", "", "", "", "", "",
+        # a pole of a free-free truss's rigid-body cluster (moms.rigid) pairs with a rigid-body truth mode:
+        # not spurious, and a relative frequency error against ~0 Hz means nothing
+        rigid = not plant.truss.spec.fixed_nodes and f < RIGID_MAX_HZ
+        err, spurious = ("", "0") if rigid else (f"{100 * (f - f_true[j]) / f_true[j]:.5f}", "1")
+        rows.append(["", "0", "", f"{j + 1}", f"{f_true[j]:.6f}", f"{f:.6f}", err, spurious, f"{zeta:.6g}",
+                     "", "", "", "", "", "", "",
                      _csv_text(rejected_reason(pole, rigid_body_expected=not plant.truss.spec.fixed_nodes))])
     return "\n".join([",".join(MODES_COLUMNS), *(",".join(r) for r in rows)]) + "\n"
 

@@ -395,6 +395,15 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
                                       n_t=n_t, dt_s=dt_s)
     with np.errstate(divide="ignore"):
         era_match = match_frequencies(real.modes.freq_hz, truth_freq_hz=truth.omega_rad_s / (2 * np.pi))
+    rigid_era = real.modes.freq_hz < selection.RIGID_MAX_HZ
+    if rigid_era.any() and not flex.all():
+        # an ERA pair of the rigid-body cluster (moms.rigid) belongs to the rigid-body truth modes: not spurious;
+        # its frequency error against 0 Hz means nothing (NaN)
+        rigid_truth = np.flatnonzero(~flex)
+        idx, err = era_match.truth_index.copy(), era_match.freq_err.copy()
+        idx[rigid_era] = rigid_truth[np.arange(rigid_era.sum()) % rigid_truth.size]
+        err[rigid_era] = np.nan
+        era_match = FrequencyMatch(truth_index=idx, freq_err=err, is_spurious=era_match.is_spurious & ~rigid_era)
     return TruthScore(era_match=era_match, energy_share=energy,
                       match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
                       kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
