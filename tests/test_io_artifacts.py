@@ -77,7 +77,7 @@ def test_closed_loop_round_trip_holds_both_outcomes(written):
     cases = artifacts.load_result(written["run"].root, "closed_loop").cases
     assert [c.status for c in cases] == ["simulated", "unstable"]
     assert cases[0].rows[0].quantity == "sigma_y" and cases[1].rows == ()
-    assert cases[0].rows[2].predicted_std_error is None
+    assert all(r.predicted_std_error > 0 for r in cases[0].rows)  # the traces' and every channel's (S = e_i e_i^T)
 
 
 def test_user_files_hold_the_result_fields(written):

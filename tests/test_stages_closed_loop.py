@@ -228,10 +228,14 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
     noise = np.hstack([rec.signals[record.TOPIC_W].values, rec.signals[record.TOPIC_V].values])
     _, twin_out, _ = scipy.signal.dlsim((loop.a, loop.b, loop.c, loop.d, PERIOD_S), noise)
     twin_out = twin_out[burn:]
-    for q, topic, analytic_c, analytic_s, sl in (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6)),
-                                                 ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u,
-                                                  slice(6, None))):
-        x = rec.signals[topic].values[burn:]
+    names = stage_run["truss"].sensor_names[0], stage_run["truss"].actuator_names[0]
+    quantities = (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6), slice(None)),
+                  ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u, slice(6, None), slice(None)),
+                  # one sensor's and one actuator's variance: the same columns, with S = e_i e_i^T
+                  (names[0], record.TOPIC_Y, cont.y_var[0], samp.y_var[0], slice(0, 1), slice(0, 1)),
+                  (names[1], record.TOPIC_U, cont.u_var[0], samp.u_var[0], slice(6, 7), slice(0, 1)))
+    for q, topic, analytic_c, analytic_s, sl, cols in quantities:
+        x = rec.signals[topic].values[burn:, cols]
         assert x.shape[0] == n
         sq = np.sum(x**2, axis=1)
         batches = sq.reshape(N_BATCHES, per_batch).mean(axis=1)

@@ -46,8 +46,9 @@ a few tau, and with few batches it is itself uncertain: chi-square with n_batche
 freedom). ``difference_se`` has no analytic prediction (what MuJoCo adds is nonlinear): it is the
 batch-means SE of the per-batch differences divided by sqrt(kappa), kappa the exact ratio of the
 expected batch-means variance to the true variance for the twin's own series of the same quantity
-(sigma_y, sigma_u; ``CaseResult.batch_kappa_sigma_y`` / ``_sigma_u``); the per-channel rows keep
-the raw batch means.
+(``CaseResult.batch_kappa_sigma_y`` / ``_sigma_u`` for the traces). The per-channel rows (one
+sensor's or actuator's variance, S = e_i e_i^T) are treated alike: their own exact predicted SE
+and their own kappa.
 
 Pass criteria per case: |(c) - (b)| <= 3 (``predicted_std_error`` + ``difference_se``), and
 |(c) - (d)| <= 3 SE((c) - (d)).
@@ -134,6 +135,8 @@ class CasePlan:
     continuous, sampled : analytic covariances (a) and (b).
     loop : the discrete closed loop at the ticks (``moms.lqg.assemble_sampled_loop``).
     predicted_y, predicted_u : variance of the twin's sigma_y / sigma_u time averages (exact).
+    predicted_channels : the same for each channel's variance (S = e_i e_i^T), sensors then
+        actuators, in the order of the covariance rows.
     n_ticks, burn_ticks : measured and burn-in ticks.
     slowest_time_constant_s : -1 / max Re(pole) of the sampled loop, s.
     start : ``"stationary"`` or ``"rest"`` (module docstring).
@@ -154,6 +157,7 @@ class CasePlan:
     loop: StateSpace
     predicted_y: TraceEstimatorVariance
     predicted_u: TraceEstimatorVariance
+    predicted_channels: tuple[TraceEstimatorVariance, ...]
     n_ticks: int
     burn_ticks: int
     slowest_time_constant_s: float
@@ -207,14 +211,14 @@ class CovarianceRow:
 
     ``quantity`` is ``sigma_y``, ``sigma_u`` (traces, (m/s)^2 and N^2) or a sensor / actuator
     name (its variance). ``predicted_std_error`` (the exact SE of the twin's average over the
-    measured ticks, module docstring) is ``None`` for the per-channel rows.
+    measured ticks, module docstring) is given for every row (a channel's with S = e_i e_i^T).
     ``simulated`` ± ``std_error`` is MuJoCo's time average (c); ``twin_simulated`` the
     linear twin's (d) over the same ticks and noise; ``difference`` ± ``difference_se``
     their paired difference (c) - (d) (batch means of the per-batch differences);
     ``estimate`` = ``analytic_sampled`` + ``difference`` ± ``estimate_se`` (=
     ``difference_se``) the combined estimate of MuJoCo's value. ``std_error`` is the raw batch-means
     SE of (c), reported only. ``within_3se`` is |(c) - (b)| <= 3 ``criterion_std_error`` (=
-    ``predicted_std_error`` + ``difference_se``, or ``std_error`` where there is no prediction),
+    ``predicted_std_error`` + ``difference_se``),
     ``within_3se_difference`` |difference| <= 3 ``difference_se``.
     """
 
@@ -468,6 +472,8 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
     n_y = plant.truss.C_vel.shape[0]
     pred = {q: statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e)
             for q, sl in (("sigma_y", slice(0, n_y)), ("sigma_u", slice(n_y, None)))}
+    per_channel = tuple(statistics.trace_estimator_variance(loop.a, loop.b, loop.c[[i]], loop.d[[i]], e)
+                        for i in range(loop.c.shape[0]))   # y rows, then u rows
     tau = -1.0 / samp.max_real_pole
     if cfg.duration_s > 0:
         n_req = int(round(cfg.duration_s / period))
@@ -485,7 +491,8 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
         burn = int(round(cfg.burn_in_s / period))  # stationary from tick 0: only an explicit burn-in
     return CasePlan(case=case, method_label=label["method_label"], n_c=label["n_c"], rho=cfg.rho, period_s=period,
                     rom=r.system, design=design, feedback_rows=tuple(fb.rows), continuous=cont, sampled=samp,
-                    loop=loop, predicted_y=pred["sigma_y"], predicted_u=pred["sigma_u"], n_ticks=n_ticks,
+                    loop=loop, predicted_y=pred["sigma_y"], predicted_u=pred["sigma_u"],
+                    predicted_channels=per_channel, n_ticks=n_ticks,
                     burn_ticks=burn, slowest_time_constant_s=tau, start=cfg.start,
                     modal_to_physical=_modal_to_physical(plant, truth_modal))
 
@@ -586,8 +593,10 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
     label = dict(method=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback, rho=plan.rho)
     quantities = [("sigma_y", cont.sigma_y, samp.sigma_y, plan.predicted_y),
                   ("sigma_u", cont.sigma_u, samp.sigma_u, plan.predicted_u)]
-    quantities += [(ch, float(cont.y_var[i]), float(samp.y_var[i]), None) for i, ch in enumerate(truss.sensor_names)]
-    quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), None)
+    n_y = len(truss.sensor_names)
+    quantities += [(ch, float(cont.y_var[i]), float(samp.y_var[i]), plan.predicted_channels[i])
+                   for i, ch in enumerate(truss.sensor_names)]
+    quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), plan.predicted_channels[n_y + i])
                    for i, ch in enumerate(truss.actuator_names)]
     nb, bt = stats.complete_batches, stats.batch_ticks
     kappa = [batch_kappa(p, nb, bt) for p in (plan.predicted_y, plan.predicted_u)]
@@ -596,7 +605,8 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
         sim_v, se = float(est.mean_a[i]), float(est.std_error_a[i])
         diff, diff_se = float(est.difference[i]), float(est.difference_std_error[i])
         if p is not None:
-            diff_se /= np.sqrt(kappa[i])  # sigma_y, sigma_u: the batch-means bias removed (module docstring)
+            # every quantity (sigma_y, sigma_u and each channel): the batch-means bias removed (module docstring)
+            diff_se /= np.sqrt(batch_kappa(p, nb, bt))
         pred = None if p is None else p.finite_standard_error(nb * bt)
         crit = se if pred is None else pred + diff_se
         rows.append(CovarianceRow(**label, quantity=q, analytic_continuous=a_val, analytic_sampled=b_val,
