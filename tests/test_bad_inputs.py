@@ -109,6 +109,14 @@ CASES: list[tuple[str, list[str], Callable[[Path], list[str]] | None]] = [
     ("case MOMS too small", *run_with('[closed_loop]\ncases = ["MOMS:6:collocated"]\n')),
     ("case syntax", *run_with('[closed_loop]\ncases = ["MOMS-24"]\n')),
     ("empty noncollocated", *run_with('[truss]\nextra_sensors = []\n')),
+    ("free-free, no input reaches x", *run_with('stages = ["plant", "impulse", "identify"]\n[truss]\nfixed_nodes = []\n')),
+    ("free-free closed loop", *run_with('[truss]\nfixed_nodes = []\nactuators = ["t9_z", "b6_z", "t3_z", "b9_x"]\n'
+                                        'extra_sensors = ["t0_x", "t7_z", "b4_z"]\n')),
+    ("free-free residue refit", *run_with('stages = ["plant", "impulse", "identify"]\n[truss]\nfixed_nodes = []\n'
+                                          'actuators = ["t9_z", "b6_z", "t3_z", "b9_x"]\n'
+                                          'extra_sensors = ["t0_x", "t7_z", "b4_z"]\n[identification]\n'
+                                          'residue_refit = true\n')),
+    ("refit not a bool", *run_with("[identification]\nresidue_refit = 1\n")),
     ("duration inf", *run_with("[closed_loop]\nduration_s = inf\n")),
     ("duration huge", *run_with("[closed_loop]\nduration_s = 1e12\n")),
     ("rho nan", *run_with("[closed_loop]\nrho = nan\n")),
