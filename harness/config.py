@@ -232,8 +232,8 @@ class Config:
     """The whole experiment. ``seed`` seeds every random draw (via ``numpy.random.SeedSequence``).
 
     ``workers``: processes for independent jobs (the LQG sweeps and the closed-loop cases;
-    ``harness.parallel``); 0 means
-    one per core. Results do not depend on it.
+    ``harness.parallel``) and C threads of the impulse rollouts; 0 means one per core (threads:
+    one per input, at most one per core). Results do not depend on it.
     """
 
     seed: int = 20261213

@@ -128,8 +128,10 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
             prog.summary["plant"] = p.summary()
         if "impulse" in wanted:
             with prog.stage("impulse"):
+                # cfg.workers bounds the cores a run may use (a campaign cell runs with 1): the rollout threads too;
+                # the data do not depend on the thread count
                 imp = impulse(p, cfg.impulse, rng=rng_for(cfg, "impulse-noise"), seed=cfg.seed, cancel=cancel,
-                              progress=inner)
+                              progress=inner, threads=cfg.workers or None)
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
                 plots.plot_impulse(run, imp)
