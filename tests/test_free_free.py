@@ -96,6 +96,9 @@ def test_run_completes_through_control(run):
     with (run / "modes.csv").open() as fh:
         rows = [r for r in csv.DictReader(fh) if r["f_id_hz"] and float(r["f_id_hz"]) < RIGID_MAX_HZ]
     assert rows and all(r["spurious"] == "0" and "rigid-body" in r["reason"] for r in rows), rows
+    # the report says what static completeness means with rigid-body modes
+    report = (run / "report.md").read_text()
+    assert "rigid-body cluster" in report and "elastic receptance" in report
 
 
 @pytest.mark.mujoco

@@ -36,6 +36,14 @@ def identify_markdown(res: IdentifyResult) -> str:
             f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
             f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "
             f"stabilization.png, Khat.png (Fig. 4), Mhat.png (Fig. 5), frf_identified.png.\n")
+    rigid_f = s.get("rigid_body_pole_freq_hz") or []
+    if rigid_f:
+        text += (f"Free-free: {len(rigid_f)} ERA poles below {c.rigid_max_hz:g} Hz (max {max(rigid_f):.2g} Hz) form the "
+                 f"rigid-body cluster (moms.rigid); their summed residue, split through the driving points, gives "
+                 f"{res.moms.n_rigid} mass-normalized rigid-body modes (omega = 0; any rotation within the rigid "
+                 f"subspace is an equally valid basis), which MOMS treats by Eq. 15. Static completeness with "
+                 f"rigid-body modes is that of the elastic receptance (the rigid-body inertia phi_r phi_r^T / s^2 has "
+                 f"no static value): sum over the elastic modes of phi_y phi_u^T / omega^2, here and in Table 2.\n")
     return text + "\n" + modes_table_markdown(res)
 
 
