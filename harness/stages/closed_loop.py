@@ -599,18 +599,17 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
     quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), plan.predicted_channels[n_y + i])
                    for i, ch in enumerate(truss.actuator_names)]
     nb, bt = stats.complete_batches, stats.batch_ticks
-    kappa = [batch_kappa(p, nb, bt) for p in (plan.predicted_y, plan.predicted_u)]
+    # every quantity (sigma_y, sigma_u and each channel) has its exact prediction and batch-means bias kappa
+    kappa = [batch_kappa(p, nb, bt) for *_, p in quantities]
     rows = []
     for i, (q, a_val, b_val, p) in enumerate(quantities):
         sim_v, se = float(est.mean_a[i]), float(est.std_error_a[i])
-        diff, diff_se = float(est.difference[i]), float(est.difference_std_error[i])
-        if p is not None:
-            # every quantity (sigma_y, sigma_u and each channel): the batch-means bias removed (module docstring)
-            diff_se /= np.sqrt(batch_kappa(p, nb, bt))
-        pred = None if p is None else p.finite_standard_error(nb * bt)
-        crit = se if pred is None else pred + diff_se
+        diff = float(est.difference[i])
+        diff_se = float(est.difference_std_error[i]) / np.sqrt(kappa[i])  # batch-means bias removed (module docstring)
+        pred = p.finite_standard_error(nb * bt)
         rows.append(CovarianceRow(**label, quantity=q, analytic_continuous=a_val, analytic_sampled=b_val,
-                                  simulated=sim_v, std_error=se, within_3se=bool(abs(sim_v - b_val) <= N_SE * crit),
+                                  simulated=sim_v, std_error=se,
+                                  within_3se=bool(abs(sim_v - b_val) <= N_SE * (pred + diff_se)),
                                   predicted_std_error=pred, twin_simulated=float(est.mean_b[i]), difference=diff,
                                   difference_se=diff_se, estimate=b_val + diff, estimate_se=diff_se,
                                   within_3se_difference=bool(abs(diff) <= N_SE * diff_se)))
@@ -624,7 +623,7 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
                       batch_lag1_corr=float(est.lag1_corr_a[0]),
                       batch_lag1_corr_difference=float(est.lag1_corr_difference[0]),
                       batch_kappa_sigma_y=kappa[0], batch_kappa_sigma_u=kappa[1],
-                      finding=_finding(rows[:2], kappa=kappa, batch_s=stats.batch_ticks * period),
+                      finding=_finding(rows[:2], kappa=kappa[:2], batch_s=stats.batch_ticks * period),
                       trace_t_s=np.array(stats.trace_t), trace_sigma_y=trace[:, 0, 0], trace_sigma_u=trace[:, 0, 1],
                       trace_twin_sigma_y=trace[:, 1, 0], trace_twin_sigma_u=trace[:, 1, 1],
                       trace_estimate_sigma_y=samp.sigma_y + trace[:, 0, 0] - trace[:, 1, 0],
