@@ -361,17 +361,38 @@ def _pump(stream, q: queue.Queue) -> None:
 
 
 @pytest.mark.slow
+def _start_simulate(run: Path, *args: str) -> tuple[subprocess.Popen, queue.Queue]:
+    """``harness simulate --run RUN ARGS`` as a child process, its stdout lines pumped into a queue.
+
+    SIG_DFL in the child: a shell's background job inherits SIGINT ignored, and Python keeps it so.
+    """
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
+    proc = subprocess.Popen([sys.executable, "-m", "harness", "simulate", "--run", str(run), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+    return proc, lines
+
+
+def _interrupt(proc: subprocess.Popen) -> int:
+    """SIGINT to ``proc``; its exit code."""
+    proc.send_signal(signal.SIGINT)
+    return proc.wait(timeout=SUBPROCESS_TIMEOUT_S)
+
+
+def _reap(proc: subprocess.Popen) -> None:
+    """Kill and wait for ``proc`` if it still runs (a test that failed before its interrupt)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
     """SIGINT during ``harness simulate``: exit 130, manifest incomplete, MCAP and .rrd finalized with
     every tick simulated up to the signal (at least as far as the last progress line reported)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
-    # SIG_DFL in the child: a shell's background job inherits SIGINT ignored, and Python keeps it so
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "harness", "simulate", "--run", str(identified_run), "--case", "MOMS:12:collocated",
-         "--duration-s", "60", "--rerun", "save"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    lines: queue.Queue = queue.Queue()
-    threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+    proc, lines = _start_simulate(identified_run, "--case", "MOMS:12:collocated", "--duration-s", "60",
+                                  "--rerun", "save")
     progress = re.compile(r"MOMS_nc12_collocated measured: ([0-9.]+)/([0-9.]+) s simulated")
     deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
     reported_s, mcap, growing, size0 = None, None, None, None
@@ -394,12 +415,9 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
                 break
         else:
             pytest.fail("no progress line / growing MCAP before the timeout")
-        proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=SUBPROCESS_TIMEOUT_S)
+        rc = _interrupt(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     stderr = proc.stderr.read()
     assert rc == 130, stderr[-2000:]
     assert "harness: interrupted" in stderr
@@ -472,14 +490,9 @@ def test_sigint_with_cases_in_workers_finalizes_every_recording(identified_run):
     """SIGINT to ``harness simulate`` while two cases run on two worker processes: exit 130, manifest
     incomplete, and both cases' MCAPs finished under their final names (no partial file left), each
     readable with its summary (workers ignore the signal; the parent's token reaches their loops)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
     names = ("MOMS_nc12_collocated", "MOMS_nc8_collocated")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "harness", "simulate", "--run", str(identified_run), "--case", "MOMS:12:collocated",
-         "--case", "MOMS:8:collocated", "--duration-s", "60", "--rerun", "none"], stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    lines: queue.Queue = queue.Queue()
-    threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+    proc, lines = _start_simulate(identified_run, "--case", "MOMS:12:collocated", "--case", "MOMS:8:collocated",
+                                  "--duration-s", "60", "--rerun", "none")
     seen: set[str] = set()
     log: list[str] = []
     deadline = time.monotonic() + SUBPROCESS_TIMEOUT_S
@@ -495,12 +508,9 @@ def test_sigint_with_cases_in_workers_finalizes_every_recording(identified_run):
         assert len(seen) == 2, "no progress lines of both cases before the timeout"
         if default_workers() >= 2:  # the run's workers = 0: one per core
             assert any("2 cases on 2 worker processes" in x for x in log), log
-        proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=SUBPROCESS_TIMEOUT_S)
+        rc = _interrupt(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     stderr = proc.stderr.read()
     assert rc == 130, stderr[-2000:]
     sim_dir = max(identified_run.glob("simulations/*/"), key=lambda p: p.stat().st_mtime)
