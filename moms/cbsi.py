@@ -50,6 +50,13 @@ SENSOR_DERIVATIVE = {"displacement": 0, "velocity": 1, "acceleration": 2}
 #: sweep (``benchmarks/study_identification.py``); a sign-flipped sensor gives 1, two swapped
 #: collocated sensors about 0.5.
 MAX_NEGATIVE_DRIVING_POINT_FRACTION = 0.25
+#: A mode's driving-point block phi_u phi_u^T is positive semidefinite of rank one: its other
+#: eigenvalues are rounding, +-1e-16 of the largest |eigenvalue| on noise-free data (measured on
+#: OpenBLAS's Haswell, SkylakeX and Sandybridge kernels, with signs that differ between them). A
+#: largest eigenvalue at most this fraction of the block's largest |eigenvalue| is such rounding, not a
+#: positive residue (it would give phi_u ~1e-6 of the mode's size): 4000x above the rounding,
+#: far below anything noise produces (noise eigenvalues are comparable to the block's).
+POSITIVE_DRIVING_POINT_RTOL = 1e-12
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,10 +167,11 @@ def normalize_modes(ss: StateSpace, *, collocated, sensor_type: str = "velocity"
     block = g_re[:, j_out][:, :, j_in]                            # (N, m, m) ~ phi_u phi_u^T
     mu, vec = np.linalg.eigh(0.5 * (block + block.transpose(0, 2, 1)))
     mu_top, v_top = mu[:, -1], vec[:, :, -1]
-    ok = mu_top > 0
+    ok = mu_top > POSITIVE_DRIVING_POINT_RTOL * np.abs(mu).max(axis=1)
     dropped = tuple(DroppedMode(index=int(i), omega_rad_s=float(abs(lam[i])),
                                 reason=f"no positive driving-point residue at the collocated pairs (largest "
-                                       f"eigenvalue {mu_top[i]:.3g}): cannot be mass-normalized")
+                                       f"eigenvalue {mu_top[i]:.3g}, of largest |eigenvalue| "
+                                       f"{np.abs(mu[i]).max():.3g}): cannot be mass-normalized")
                     for i in np.flatnonzero(~ok))
     keep = np.flatnonzero(ok)
     lam, g_re, mu_top, v_top = lam[keep], g_re[keep], mu_top[keep], v_top[keep]

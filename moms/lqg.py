@@ -524,6 +524,15 @@ def remove_rigid_displacements(ss: StateSpace, *, max_hz: float = RIGID_MAX_HZ) 
 # --------------------------------------------------------------------------- helpers
 
 
+def _symmetric(a: np.ndarray) -> np.ndarray:
+    """(a + a^T) / 2: python-control's Riccati solvers refuse a weight whose transpose differs by more
+    than eps in absolute value (``control.mateqn._is_symmetric``), and a product such as C^T C or
+    B W B^T is symmetric to the bit only for some BLAS kernels' summation orders (OpenBLAS's Nehalem
+    kernel gives a one-ulp asymmetry, and any q_weight that is not a power of two does everywhere).
+    Where the product is already symmetric this returns the same bits."""
+    return 0.5 * (a + a.T)
+
+
 def _feedback_rows(feedback: FeedbackSet, n_y: int) -> tuple[str, tuple[int, ...]]:
     if not isinstance(feedback, FeedbackSet):
         raise TypeError(f"feedback = {feedback!r}: must be a FeedbackSet (see feedback_sets)")
@@ -632,8 +641,9 @@ def _design_lqg(rom, t, t_inv, *, feedback: FeedbackSet, rho: float, weights: Lq
     a_m, b_m, c_m = t_inv @ a @ t, t_inv @ b, c @ t
     common = dict(rom=rom, feedback=label, feedback_rows=rows, rho=rho, weights=weights)
     try:
-        k_m, s_m, e_reg = ct.lqr(a_m, b_m, q_weight * c_m.T @ c_m, r_eff)
-        l_m, p_m, e_est = ct.lqe(a_m, b_m, c_m[list(rows)], w, v)  # Eq. 34, H_R = B_R
+        k_m, s_m, e_reg = ct.lqr(a_m, b_m, _symmetric(q_weight * c_m.T @ c_m), r_eff)
+        # Eq. 34, H_R = B_R: the process-noise intensity B_R W B_R^T passed with G = I, symmetric
+        l_m, p_m, e_est = ct.lqe(a_m, np.eye(n), c_m[list(rows)], _symmetric(b_m @ w @ b_m.T), v)
         for name, eig in (("regulator A_R + B_R G", e_reg), ("estimator A_R - K M_R", e_est)):
             if not np.max(np.real(eig)) < 0:
                 raise _NotStabilizing(f"{name} has max Re eig = {np.max(np.real(eig)):.3g} >= 0")
@@ -895,7 +905,8 @@ def design_sampled_lqg(rom: StateSpace, *, feedback: FeedbackSet, rho: float, pe
     s_cost_rom = to_rom.T @ s_cost @ to_rom
     try:
         kd_m, sd_m, e_reg = ct.dlqr(ad_m, bd_m, q_d, r_d, n_d)
-        lp_m, p_m, e_est = ct.dlqe(ad_m, bd_m, m_m, w_d, v_d)  # predictor form, P a priori
+        # predictor form, P a priori; B_d W_d B_d^T passed with G = I, symmetric (see _symmetric)
+        lp_m, p_m, e_est = ct.dlqe(ad_m, np.eye(n), m_m, _symmetric(bd_m @ w_d @ bd_m.T), v_d)
         for name, eig in (("regulator A_d + B_d G_d", e_reg), ("predictor A_d - L M_R", e_est)):
             if not np.max(np.abs(eig)) < 1:
                 raise _NotStabilizing(f"{name} has spectral radius {np.max(np.abs(eig)):.6g} >= 1")

@@ -42,6 +42,11 @@ import scipy.linalg
 #: Relative size of a negative eigenvalue that ``stationary_draw`` treats as rounding (of the
 #: largest one); a Lyapunov solution in modal coordinates is accurate to ~1e-11 (``moms.lqg``).
 INDEFINITE_TOLERANCE = 1e-8
+#: Eigenvalues of a covariance within this many ulps of the largest, per dimension, are rounding
+#: and drawn as zero (``stationary_draw``): LAPACK's symmetric eigensolvers have a backward error
+#: of O(n eps ||cov||) (Anderson et al., *LAPACK Users' Guide*, 3rd ed., Sec. 4.7), so such an
+#: eigenvalue's sign and size are set by the BLAS kernel's summation order, not by ``cov``.
+EIGENVALUE_ROUNDING_ULPS = 8.0
 
 @dataclass(frozen=True, eq=False)
 class TraceEstimatorVariance:
@@ -316,6 +321,11 @@ def stationary_draw(cov: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     The square root is from the eigendecomposition, with eigenvalues below zero
     (rounding of a Lyapunov solution, relative ~1e-12) set to zero, so a singular
     or slightly indefinite ``cov`` is accepted; a clearly indefinite one is refused.
+    Eigenvalues at the eigensolver's rounding level (at most
+    ``EIGENVALUE_ROUNDING_ULPS`` n eps times the largest) are zero as well: their square
+    root (~1e-7 of the largest standard deviation) would otherwise put kernel-dependent
+    variance into the null space of a singular ``cov``, so a draw is orthogonal to that
+    null space to rounding (~n eps of its norm) on every machine.
 
     Parameters
     ----------
@@ -336,4 +346,5 @@ def stationary_draw(cov: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     top = max(float(lam[-1]), 0.0)
     if lam[0] < -INDEFINITE_TOLERANCE * top:
         raise ValueError(f"cov has eigenvalue {lam[0]:.3g} < -{INDEFINITE_TOLERANCE:g} x {top:.3g}: not a covariance")
-    return vec @ (np.sqrt(np.clip(lam, 0.0, None)) * rng.standard_normal(lam.size))
+    floor = EIGENVALUE_ROUNDING_ULPS * lam.size * np.finfo(float).eps * top
+    return vec @ (np.sqrt(np.where(lam > floor, lam, 0.0)) * rng.standard_normal(lam.size))

@@ -3,14 +3,28 @@
 from __future__ import annotations
 
 import harness  # first: it pins BLAS to one thread before numpy loads (see harness/__init__.py)
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
+import tolerance_audit
 
 from harness.config import ControlConfig
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.lqg import feedback_sets
 
 del harness
+
+if os.environ.get(tolerance_audit.ENV):
+    tolerance_audit.install(Path(os.environ[tolerance_audit.ENV]))
+
+
+def pytest_report_header(config):
+    """The BLAS kernels this session runs on: the numbers of ``numerics`` tests depend on them."""
+    from harness.io.rundir import blas_kernels
+
+    return f"BLAS: {blas_kernels()} (OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', 'unset')})"
 
 ZETA = 1e-3
 #: The paper's LQG weights (Eqs. 33, 35): Q = 0.25 I per (m/s)^2, R = 0.01 I per N^2,

@@ -13,10 +13,12 @@ import pytest
 
 from conftest import ZETA, hand_state_space
 from harness.sim.truss import modal_damping_matrix, normal_modes
-from moms.cbsi import NO_COLLOCATED_SENSOR, cbsi, complexity, normalize_modes
+from moms.cbsi import NO_COLLOCATED_SENSOR, POSITIVE_DRIVING_POINT_RTOL, _residues, cbsi, complexity, normalize_modes
 from moms.era import continuous_subset, era
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
+
+pytestmark = pytest.mark.numerics
 
 DT_S = 1e-3
 N_T = 10_001
@@ -167,13 +169,21 @@ def exact_realization(exact):
 
 
 def test_a_mode_without_positive_driving_point_residue_is_dropped(exact, exact_realization):
-    # Flip one weak mode's residue: its driving-point block becomes -phi_u phi_u^T (no positive
-    # eigenvalue), while each pair's negative share stays below MAX_NEGATIVE_DRIVING_POINT_FRACTION.
+    """Flip one weak mode's residue: its driving-point block becomes -phi_u phi_u^T, while each pair's
+    negative share stays below MAX_NEGATIVE_DRIVING_POINT_FRACTION.
+
+    The flipped block's largest eigenvalue is rounding, +-1e-16 of its largest |eigenvalue| with a sign
+    set by the BLAS kernel; the test checks it is at least 1000x below POSITIVE_DRIVING_POINT_RTOL
+    (1e-12), so the mode is clearly on the "not normalizable" side on every kernel."""
     real = exact_realization
     m = real.modes
     k = int(np.argmin(np.abs(m.b_modal).sum(axis=1) * np.abs(m.c_modal[:3]).sum(axis=0)))
     flipped = dataclasses.replace(real, modes=dataclasses.replace(m, b_modal=m.b_modal * np.where(
         np.arange(m.n_modes) == k, -1.0, 1.0)[:, None]))
+    _, g_re, _ = _residues(continuous_subset(flipped, np.arange(m.n_modes)), "velocity")
+    block = g_re[k][np.ix_(COLLOCATED, COLLOCATED)]
+    mu = np.linalg.eigvalsh(0.5 * (block + block.T))  # as normalize_modes reads it
+    assert mu[-1] <= 1e-3 * POSITIVE_DRIVING_POINT_RTOL * np.abs(mu).max()
     res = normalize_modes(continuous_subset(flipped, np.arange(m.n_modes)), collocated=COLLOCATED)
     assert [d.index for d in res.dropped] == [k]
     assert "cannot be mass-normalized" in res.dropped[0].reason

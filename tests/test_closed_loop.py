@@ -44,7 +44,7 @@ from moms.sampling import discretize_zoh
 from moms.types import SecondOrderModel
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
-pytestmark = pytest.mark.mujoco
+pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
 PERIOD_S = 1e-3
 #: Wiring run: 250 burn-in ticks (not a multiple of the 100-tick block: the split

@@ -29,6 +29,8 @@ from moms.era import (
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
+pytestmark = pytest.mark.numerics
+
 DT_S = 1e-3
 N_T = 10_001
 NOISE_FRACTION = 0.05

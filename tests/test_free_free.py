@@ -32,6 +32,8 @@ from harness.io.artifacts import load_result
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S
 from moms.rigid import RIGID_MAX_HZ
 
+pytestmark = pytest.mark.numerics
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "models" / "free_free.toml"
 #: Cheaper than the example: shorter record, fewer ERA orders and ROMs, three rho values.
 SHORT = {"seed": 5,

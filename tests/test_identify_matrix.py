@@ -47,6 +47,8 @@ from harness.stages.plant import plant
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import found_truth_modes
 
+pytestmark = pytest.mark.numerics
+
 #: Largest energy share / noise^2 of a truth mode ERA found and the criterion dropped, over the study.
 STUDY_MAX_DROPPED_RATIO = 2.3
 #: A truth mode with a share of the response energy above ENERGY_FACTOR x noise^2 must be found.

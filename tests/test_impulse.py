@@ -9,6 +9,8 @@ import pytest
 from harness.sim.impulse import add_noise, simulate_impulses, simulate_impulses_stepwise
 from moms.sampling import discretize_zoh, markov_parameters
 
+pytestmark = pytest.mark.numerics
+
 #: Per-channel rms error of MuJoCo (RK4, h = 1e-4 s, damping evaluated at every stage) vs the
 #: exact ZOH Markov parameters, as a fraction of the channel rms. RK4's phase error per unit
 #: time is (omega h)^4 / 120 * omega: 1.1e-5 * 1820 rad/s at the top mode, which has decayed by

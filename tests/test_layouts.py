@@ -24,6 +24,8 @@ from harness.stages.impulse import impulse
 from harness.stages.plant import plant
 from moms.lqg import FEEDBACK_NAMES, feedback_sets
 
+pytestmark = pytest.mark.numerics
+
 #: name -> (actuators, extra sensors)
 LAYOUTS = {
     "default": (("t9_z", "b6_z", "t3_z"), ("b9_x", "t7_z", "b4_z")),

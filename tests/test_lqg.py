@@ -25,6 +25,8 @@ from harness.sim.truss import build_truss, modal_damping_matrix, normal_modes
 from moms import lqg
 from moms.types import StateSpace
 
+pytestmark = pytest.mark.numerics
+
 TRUSS_ZETA = 1e-3  # the paper's 0.1 % modal damping
 
 # Small test structure: a fixed-free chain of unit masses, springs CHAIN_K N/m,

@@ -23,6 +23,8 @@ from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, norm
 from moms.mass_stiffness import build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
 from moms.types import NormalModes
 
+pytestmark = pytest.mark.numerics
+
 ZETA = 1e-3
 #: Relative tolerance for MOMS vs Guyan/CB on the truss (see module docstring).
 RTOL_TRUSS = 1e-10

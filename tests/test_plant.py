@@ -15,7 +15,7 @@ import harness.sim
 from harness.sim.plant import NATIVE_DAMPING, linearize, load_plant, load_native_damping, modal_damping
 from harness.sim.truss import TrussSpec, build_truss, to_mjcf
 
-pytestmark = pytest.mark.mujoco
+pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
 #: Native vs Python damping callback, one RK4 step: the same products summed in a possibly
 #: different order (numpy's BLAS kernel is CPU-dependent), a few ulp of qacc.

@@ -18,6 +18,8 @@ from moms.mass_stiffness import build_moms
 from moms.ranking import effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
 from moms.types import NormalModes
 
+pytestmark = pytest.mark.numerics
+
 #: Sums of O(N) positive terms of size <= 1: round-off <= N eps ~ 1e-14.
 RTOL_SUM = 1e-12
 

@@ -28,6 +28,8 @@ from moms.reduction import (
 )
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
+pytestmark = pytest.mark.numerics
+
 ZETA = 1e-3
 ORDERS = (24, 12)
 #: Largest ROM order of the seed's Table 1 (15 second-order DOF).

@@ -19,6 +19,8 @@ from moms.refit import design_matrix, modal_state_space, pole_powers, refit_real
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
+pytestmark = pytest.mark.numerics
+
 DT_S = 1e-3
 #: Relative tolerance of exact recovery: the design matrix of these systems has a condition
 #: number below 1e3 (checked in the test), so residues come back to ~1e3 eps ~ 1e-13; 1e-9 is slack.

@@ -19,6 +19,8 @@ from moms.mass_stiffness import build_moms
 from moms.reduction import Table1Row, Table2Row, table1_rows, table2_rows
 from moms.types import NormalModes, SecondOrderModel
 
+pytestmark = pytest.mark.numerics
+
 ZETA = 1e-3
 
 T1 = (Table1Row(1, None, None, 3, 1.0, 2, 1.0),

@@ -27,6 +27,8 @@ from moms.mass_stiffness import RIGID_OMEGA_RAD_S, build_moms, guyan_stiffness
 from moms.sampling import discretize_zoh, markov_parameters
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
+pytestmark = pytest.mark.numerics
+
 ZETA = 1e-3
 DT_S = 1e-3
 N_T = 3001
@@ -36,6 +38,8 @@ RTOL_RESIDUE = 1e-8
 RTOL_MOMS_ERA = 1e-6
 RICCATI_TOL = 1e-6
 LYAPUNOV_TOL = 1e-12
+#: Rounding allowance of a transfer function evaluated by a linear solve, in units of cond(sI - A) eps.
+COND_ULPS = 1.0
 WEIGHTS = lqg.LqgWeights(q_weight=0.25, r_weight=0.01, w_intensity=1.0, v_intensity=0.01)
 
 
@@ -161,13 +165,23 @@ def test_roms_keep_rigid_modes(ff):
 
 
 def test_remove_rigid_displacements_keeps_transfer_function(ff):
+    """G(s) of the velocity-minimal model equals the full one's to the rounding of the solve.
+
+    Tolerance: a linear solve's forward error is ~cond(sI - A) eps (Higham, *Accuracy and Stability
+    of Numerical Algorithms*, 2nd ed., Sec. 7.1), and the neglected rigid-body stiffness W^T A N is
+    the rounding of K q_r, ~eps ||A||; both scale as cond(sI - A) eps (4.0e7 eps = 8.9e-9 at s =
+    0.3j, where the rigid poles at 0 make the solve worst). Bound: ``COND_ULPS`` x that, per s.
+    Measured on OpenBLAS's Haswell, SkylakeX, Sandybridge and Nehalem kernels: at most 0.125 cond eps
+    (1.1e-9, Haswell, s = 0.3j), 8x inside; a wrong reduction (a rigid displacement left in, a state
+    lost) is off by O(1)."""
     truth = ff["truth"]
     red = lqg.remove_rigid_displacements(truth)
     assert red.n_states == truth.n_states - 3
     for s in (0.3j, 5.0 + 40j, 1e3j):
-        g = truth.c @ np.linalg.solve(s * np.eye(truth.n_states) - truth.a, truth.b)
+        pencil = s * np.eye(truth.n_states) - truth.a
+        g = truth.c @ np.linalg.solve(pencil, truth.b)
         g_r = red.c @ np.linalg.solve(s * np.eye(red.n_states) - red.a, red.b)
-        assert rel(g_r, g) < 1e-9
+        assert rel(g_r, g) < COND_ULPS * np.linalg.cond(pencil) * np.finfo(float).eps
     cant = build_truss(TrussSpec())
     fixed = SecondOrderModel(M=cant.M, D=1e-3 * cant.K, K=cant.K, B=cant.B_force, C_vel=cant.C_vel).state_space()
     assert lqg.remove_rigid_displacements(fixed) is fixed  # no rigid-body modes: the same object

@@ -27,6 +27,8 @@ from harness.config import STAGES, ROM_METHODS, load_config
 from harness.io.rundir import save_npz, write_text
 from moms import lqg
 
+pytestmark = pytest.mark.numerics
+
 SEED = 7
 #: A short impulse test: 2 s at 1 kHz, 2001 samples per channel.
 SHORT_TOML = """\

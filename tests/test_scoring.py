@@ -13,6 +13,8 @@ from harness.sim.truss import TrussSpec, build_truss, normal_modes
 from moms.scoring import ModeMatch, found_truth_modes, match_frequencies, match_modes, modal_energy_share
 from moms.types import NormalModes
 
+pytestmark = pytest.mark.numerics
+
 ZETA = 1e-3
 
 

@@ -22,6 +22,8 @@ from moms.sampling import discretize_zoh, markov_parameters
 from moms.selection import RIGID_REASON, SelectionCriteria, persistence, select_modes
 from moms.types import StateSpace
 
+pytestmark = pytest.mark.numerics
+
 DT_S = 1e-3
 
 

@@ -61,7 +61,7 @@ from harness.sim import closed_loop as sim_loop
 from moms import lqg, mass_stiffness, reduction, statistics
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
-pytestmark = pytest.mark.mujoco
+pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
 RERUN = shutil.which("rerun")
 PERIOD_S = 1e-3

@@ -27,7 +27,9 @@ import pytest
 import scipy.linalg
 import scipy.stats
 
-from moms.statistics import paired_batch_means, stationary_draw, trace_estimator_variance
+from moms.statistics import EIGENVALUE_ROUNDING_ULPS, paired_batch_means, stationary_draw, trace_estimator_variance
+
+pytestmark = pytest.mark.numerics
 
 #: Lags in the brute-force sums: the slowest pole used here has |lambda| = 0.9,
 #: so the truncated tail is below 0.9^(2 * 2000) ~ 1e-183 of the first term.
@@ -301,11 +303,19 @@ def test_paired_difference_se_is_unbiased():
 def test_stationary_draw_has_the_covariance():
     """50000 draws of a rank-3 4x4 covariance: each sample covariance entry within 4 of its standard
     error sqrt((C_ii C_jj + C_ij^2) / N) (Gaussian fourth moments); every draw orthogonal to the null
-    vector (1e-12 of its norm); an indefinite matrix is refused."""
+    vector (1e-12 of its norm); an indefinite matrix is refused.
+
+    Orthogonality holds on every BLAS kernel because the null eigenvalue, which rounding makes
+    +-1e-16 of the largest (its sign set by the kernel), is drawn as zero: the test checks that it
+    is at least 10x below ``stationary_draw``'s rounding floor (8 n eps = 7e-15 of the largest), so
+    the case is clearly on one side. What is left is the eigenvectors' rounding, ~n eps = 1e-15 of a
+    draw's norm, 1000x below the bound (before the floor: 5e-9, decided by the kernel)."""
     rng = np.random.default_rng(23)
     f = rng.standard_normal((4, 3))
     cov = f @ f.T
     null = np.linalg.svd(f.T)[2][-1]
+    lam = np.linalg.eigvalsh(cov)
+    assert abs(lam[0]) <= 0.1 * EIGENVALUE_ROUNDING_ULPS * 4 * np.finfo(float).eps * lam[-1]
     n = 50_000
     draws = np.array([stationary_draw(cov, rng) for _ in range(n)])
     emp = draws.T @ draws / n

@@ -9,6 +9,8 @@ import pytest
 
 from harness.sim.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes, to_mjcf
 
+pytestmark = pytest.mark.numerics
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

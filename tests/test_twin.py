@@ -51,7 +51,7 @@ from moms import lqg, mass_stiffness, statistics
 from moms.types import StateSpace
 from conftest import exact_modes
 
-pytestmark = pytest.mark.mujoco
+pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
 CASE = "MOMS:12:collocated"
 #: Replicas of the paired-difference test and of the start tests.

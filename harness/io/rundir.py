@@ -32,6 +32,8 @@ from importlib import metadata as _md
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg  # noqa: F401  (loads scipy's own OpenBLAS, so that blas_kernels lists it too)
+import threadpoolctl
 
 #: Packages whose versions go into every manifest and recording.
 VERSIONED_PACKAGES = ("numpy", "scipy", "mujoco", "control", "slycot", "mcap", "mcap-protobuf-support",
@@ -60,14 +62,28 @@ REPLACED_INFIX = ".replaced-"
 
 
 def versions() -> dict[str, str]:
-    """Python and package versions, for manifests and MCAP metadata."""
+    """Python and package versions, and the BLAS libraries with their kernels, for manifests and MCAP metadata.
+
+    ``blas`` names each BLAS library loaded (numpy's and scipy's each bundle one OpenBLAS) with its
+    version and the kernel it runs (``architecture``: chosen from the CPU, or by
+    ``OPENBLAS_CORETYPE``): runs on two kernels agree within the tolerances of
+    ``tests/test_reference.py``, not bit for bit, so a comparison of two runs needs it.
+    """
     out = {"python": platform.python_version()}
     for p in VERSIONED_PACKAGES:
         try:
             out[p] = _md.version(p)
         except _md.PackageNotFoundError:
             out[p] = "not installed"
+    out["blas"] = blas_kernels()
     return out
+
+
+def blas_kernels() -> str:
+    """The loaded BLAS libraries as ``"prefix version kernel"``, ``"; "``-separated (threadpoolctl)."""
+    libs = sorted({f"{i.get('prefix', '?')} {i.get('version', '?')} {i.get('architecture', '?')}"
+                   for i in threadpoolctl.threadpool_info() if i.get("user_api") == "blas"})
+    return "; ".join(libs) or "none found"
 
 
 def save_npz(path: Path, **arrays: object) -> None:

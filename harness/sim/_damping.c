@@ -12,25 +12,31 @@
  * clears it after removing it, and refuses to nest; the matrix is only read
  * while the callback is installed, so stepping from several threads is safe.
  *
- * Summation order: exactly numpy's D @ v on x86-64 with AVX2, i.e. OpenBLAS's
- * dgemv_t (kernel/x86_64/dgemv_t_4.c and its Haswell micro-kernel, which the
- * Haswell, Zen and SkylakeX cores share), applied to the rows of D:
+ * Summation order: OpenBLAS's dgemv_t order (kernel/x86_64/dgemv_t_4.c and its Haswell
+ * micro-kernel), applied to the rows of D:
  *   rows in groups of 4: four lanes, lane l fma-accumulates D_ij v_j for j = l mod 4
  *     in j order, then (l0 + l2) + (l1 + l3);
  *   then 2 rows if n mod 4 >= 2: two lanes (even j, odd j), rounded products, l0 + l1;
  *   then 1 row if n is odd: four lanes as above, rounded products;
  *   the n mod 4 leftover columns, every row: y = fma(D_i0, v_0, y) for one,
  *     y + fma(D_i0, v_0, D_i1 v_1) for two, y + fma(D_i2, v_2, fma(D_i0, v_0, D_i1 v_1)) for three;
- * then qfrc_passive_i -= y_i (numpy's np.subtract). Checked bitwise against numpy 2.4
- * (OpenBLAS 0.3.31, SkylakeX core) for every n from 1 to 200; from n = 2048 on OpenBLAS
- * blocks the columns, so the slot refuses such sizes. Why bitwise: a bar's spring force
- * k (L - L0) is rounded at ulp(L) ~ 2e-16 m against deflections ~1e-8 m, so one ulp
- * anywhere soon flips a tendon length's rounding and a run then differs at ~1e-8
- * relative (measured: 6e-9 on the reference run's impulse responses with a plain
- * j-order sum), far above tests/test_reference.py's 1e-12. The order does not depend
- * on the CPU: fma is correctly rounded everywhere (AVX2/FMA instructions where the
- * CPU has them, picked at run time, C's fma() otherwise), and setup.py compiles with
- * -ffp-contract=off so that no other product is fused.
+ * then qfrc_passive_i -= y_i. The order is fixed here, not by the CPU: fma is correctly rounded
+ * everywhere (AVX2/FMA instructions where the CPU has them, picked at run time, C's fma()
+ * otherwise), and setup.py compiles with -ffp-contract=off so that no other product is fused;
+ * tests/test_plant.py checks it bitwise against a rational-arithmetic oracle for n = 1 .. 40.
+ *
+ * What it matches: numpy's D @ v bit for bit where numpy's OpenBLAS runs its Haswell, Zen or
+ * SkylakeX core (checked on OpenBLAS 0.3.31 for every n from 1 to 200); under another core
+ * (OPENBLAS_CORETYPE=Sandybridge, Nehalem, ...) or another BLAS, numpy's product differs by the
+ * rounding of another summation order, |dy_i| <= n eps sum_j |D_ij v_j| (Higham, Accuracy and
+ * Stability of Numerical Algorithms, Sec. 3.1), and tests/test_plant.py compares a step with the
+ * Python callback at that bound. Bitwise agreement with one BLAS kernel is no longer relied on:
+ * D itself comes from LAPACK (modal damping from eigh), so runs on other kernels differ anyway
+ * (a bar's spring force k (L - L0) is rounded at ulp(L) ~ 2e-16 m against deflections ~1e-8 m,
+ * so one ulp soon flips a tendon length's rounding: impulse data then differ at ~1e-8
+ * relative); tests/test_reference.py states the tolerances this gives (benchmarks/
+ * study_blas_kernels.py measures them). From n = 2048 on OpenBLAS blocks the columns, so the
+ * slot refuses such sizes.
  *
  * The only Python API used is the empty module init that setuptools needs to
  * build and import this as harness.sim._damping; the functions are reached
