@@ -506,3 +506,24 @@ def test_sampled_covariance_matches_seeded_simulation(chain):
         se = means.std(ddof=1) / np.sqrt(n_rep)
         assert abs(means.mean() - analytic) < 3 * se
         assert abs(continuous - analytic) > 5 * se  # the test resolves the sampling effect
+
+
+@pytest.mark.parametrize("q_weight, w_intensity", [(0.3, 1.0), (0.25, 0.7), (1 / 3, 3.1)])
+def test_weights_that_are_not_powers_of_two_design_on_every_kernel(truss_models, q_weight, w_intensity):
+    """q C^T C and B W B^T formed in floating point are symmetric to the bit only when the weight is a
+    power of two and the BLAS kernel's summation order happens to be symmetric (OpenBLAS's Nehalem
+    kernel is not); python-control refuses a weight asymmetric by more than eps, so the design
+    symmetrizes them (``moms.lqg._symmetric``); before, these designs raised "Q must be a symmetric
+    matrix" on every kernel. Continuous and sampled designs, both Riccati equations, checked by their
+    residuals (the bounds of the tests above)."""
+    _, _, rom_of = truss_models
+    base = rom_of(12)
+    # sensors read in mm/s and forces in mN: Q and B W B^T entries of order 1e6, where one ulp is above eps
+    rom = StateSpace(a=base.a, b=1e3 * base.b, c=1e3 * base.c, d=base.d)
+    w = lqg.LqgWeights(q_weight=q_weight, r_weight=0.01, w_intensity=w_intensity, v_intensity=0.01)
+    des = lqg.design_lqg(rom, feedback=TRUSS_FEEDBACK["collocated"], rho=1.0, weights=w)
+    assert des.ok, des.failure
+    assert des.regulator_residual < 1e-7 and des.estimator_residual < 1e-7
+    sd = lqg.design_sampled_lqg(rom, feedback=TRUSS_FEEDBACK["collocated"], rho=1.0, period_s=1e-3, weights=w)
+    assert sd.ok, sd.failure
+    assert sd.regulator_residual < 1e-8 and sd.estimator_residual < 1e-8

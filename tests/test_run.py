@@ -126,6 +126,11 @@ def test_manifest_versions_timings_and_artifacts(short):
     assert m["versions"]["numpy"] == np.__version__
     assert m["versions"]["scipy"] == scipy.__version__
     assert m["versions"]["mujoco"] == mujoco.__version__
+    # the BLAS kernel the numbers were computed with (they differ across kernels within test_reference's
+    # tolerances): threadpoolctl, read independently here
+    import threadpoolctl
+    kernels = {i["architecture"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+    assert kernels and all(k in m["versions"]["blas"] for k in kernels)
     t = m["timings_s"]
     assert set(t) == {"plant", "impulse", "total"}
     assert all(v >= 0 for v in t.values())
