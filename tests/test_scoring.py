@@ -136,7 +136,9 @@ def test_match_frequencies_flags_far_and_duplicate_modes():
     np.testing.assert_array_equal(m.truth_index, [0, 0, 1, 2, 2])
     # 20.2 is 1 % off (> 0.5 %); 10.02 is the second mode on truth mode 1 (the farther); 45 matches nothing
     np.testing.assert_array_equal(m.is_spurious, [False, True, True, False, True])
-    np.testing.assert_allclose(m.freq_err, [1e-4, 2e-3, 1e-2, -1 / 3000, 0.5], rtol=1e-12)
+    # (f - f_t) / f_t cancels: the decimal inputs carry eps |f| of rounding, so the relative error of a
+    # 1e-4 difference is up to 2 eps f / |f - f_t| = 4.4e-12 (IEEE arithmetic, the same on every machine)
+    np.testing.assert_allclose(m.freq_err, [1e-4, 2e-3, 1e-2, -1 / 3000, 0.5], rtol=1e-11)
     np.testing.assert_array_equal(found_truth_modes(np.array([10.001, 29.99]), truth_freq_hz=ft), [True, False, True])
     # a mode between two close truth modes pairs with the free one (nearest is taken)
     close = match_frequencies(np.array([100.0, 100.02]), truth_freq_hz=np.array([99.8, 100.05]))

@@ -3,7 +3,7 @@
 A pytest plugin, off unless ``HARNESS_TOLERANCE_AUDIT=FILE`` is set (``tests/conftest.py``
 loads it then). It wraps ``numpy.testing.assert_allclose`` and ``pytest.approx`` of a scalar
 and appends one JSON line per comparison whose relative or absolute tolerance is below
-``TIGHT`` (1e-9): the test, both tolerances and the *use* of the bound,
+``TIGHT`` (1e-9), or exact: the test, both tolerances and the *use* of the bound,
 max |a - b| / (atol + rtol |b|) (1 fails). Bare ``assert err < tol`` comparisons are not
 seen; they are reviewed by hand (the closing note of issue 16 lists them). Run the suite under
 several OpenBLAS kernels and read the largest use per call site::
@@ -38,7 +38,7 @@ def install(path: Path) -> None:
     kernel = os.environ.get("OPENBLAS_CORETYPE", "native")
 
     def audited(actual, desired, rtol=1e-7, atol=0, *args, **kwargs):
-        if rtol <= TIGHT or (0 < atol <= TIGHT):
+        if (0 < rtol <= TIGHT) or (0 < atol <= TIGHT) or rtol == atol == 0:
             a = np.asarray(actual, dtype=complex if np.iscomplexobj(actual) else float)
             b = np.broadcast_to(np.asarray(desired, dtype=a.dtype), a.shape)
             fin = np.isfinite(a) & np.isfinite(b)
@@ -61,7 +61,7 @@ def install(path: Path) -> None:
 
     def audited_eq(self, actual):
         rel, abs_ = self.rel, self.abs
-        tight = (rel is not None and rel <= TIGHT) or (abs_ is not None and 0 < abs_ <= TIGHT)
+        tight = (rel is not None and 0 < rel <= TIGHT) or (abs_ is not None and 0 < abs_ <= TIGHT)
         if tight and isinstance(actual, (int, float, np.floating)) and np.isfinite(actual) and np.isfinite(self.expected):
             tol = self.tolerance
             err = abs(float(actual) - float(self.expected))
