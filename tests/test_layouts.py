@@ -125,3 +125,52 @@ def test_one_sweep_point_recomputed_independently(controlled):
     assert row.stable
     assert row.sigma_y == pytest.approx(sigma_y, rel=1e-6)
     assert row.sigma_u == pytest.approx(sigma_u, rel=1e-6)
+
+
+#: One actuator: the whole `harness run` (figures, report, closed loop) at a reduced length.
+SINGLE_INPUT_RUN = """\
+seed = 3
+[truss]
+actuators = ["t9_z"]
+extra_sensors = {extra}
+[impulse]
+duration_s = 1.0
+[identification]
+hankel_block_rows = 100
+hankel_block_cols = 400
+[control]
+n_rho = 3
+rom_sizes = [12]
+feedback_sets = {feedback}
+[closed_loop]
+cases = ["MOMS:12:collocated"]
+duration_s = 0.3
+rerun = "none"
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+@pytest.mark.parametrize("extra, feedback", [
+    (["b9_x", "t7_z", "b4_z", "b2_x", "t5_z", "b7_z", "t3_x"], ["collocated", "noncollocated"]),  # 1 in, 8 out
+    ([], ["collocated"]),  # one input, one output (SISO)
+], ids=["1 act + 7 extra sensors", "1 act, 1 sensor"])
+def test_single_input_truss_runs_every_stage(tmp_path, extra, feedback):
+    """A one-actuator truss through `harness run`, closed loop included (~15 s each on 2 cores): every
+    single-input and single-output path (the impulse figure's 1-D axes array stopped the run before),
+    and no Rerun warning from the disabled viewer (rerun = "none") at exit."""
+    import json
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "one.toml"
+    cfg.write_text(SINGLE_INPUT_RUN.format(extra=json.dumps(extra), feedback=json.dumps(feedback)))
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "harness", "run", "--config", str(cfg), "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and "Recording disabled" not in proc.stderr, proc.stderr[-2000:]
+    assert json.loads((out / "manifest.json").read_text())["status"] == "complete"
+    assert (out / "figures").is_dir() and any((out / "figures").glob("impulse*.png"))
+    rows = (out / "closed_loop" / "covariance.csv").read_text().splitlines()
+    assert len(rows) >= 2 and "MOMS" in rows[1]

@@ -496,7 +496,8 @@ class RunView:
 
     Parameters
     ----------
-    rec : the Rerun stream (``open_viewer(...).rec``).
+    rec : the Rerun stream (``open_viewer(...).rec``); ``None`` (viewer mode ``"none"``) sends nothing and
+        only computes the view metadata.
     geometry : the truss; its static parts are logged at once.
     style : scales of the truss drawing; ``None`` picks each scale from the first
         flushed block that needs it (see the module docstring).
@@ -512,7 +513,7 @@ class RunView:
         sends every block at once.
     """
 
-    def __init__(self, rec: rr.RecordingStream, geometry: TrussGeometry, *, style: TrussStyle | None = None,
+    def __init__(self, rec: rr.RecordingStream | None, geometry: TrussGeometry, *, style: TrussStyle | None = None,
                  frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ,
                  covariance_topics: Sequence[str] = (TOPIC_Y, TOPIC_U),
                  analytic_rms: Mapping[str, float] | None = None,
@@ -544,7 +545,7 @@ class RunView:
         self._force_style_logged = False
         # a disabled stream (viewer mode "none") only computes the view metadata: Rerun warns on every
         # call to one, and sending costs ~8 % of the loop for nothing
-        self._sending = rec.is_enabled()
+        self._sending = rec is not None and rec.is_enabled()
         if self._sending:
             log_geometry(rec, geometry)
 
@@ -710,7 +711,7 @@ class Viewer:
 
     Attributes
     ----------
-    rec : the stream to log to.
+    rec : the stream to log to; ``None`` in mode ``"none"``.
     mode : one of ``VIEWER_MODES``.
     url : ``"serve"``: the web-viewer URL to open; ``"spawn"``: the viewer's gRPC URL; else ``None``.
     rrd_path : ``"save"``: the .rrd file (its final name); else ``None``.
@@ -719,7 +720,7 @@ class Viewer:
         to ``rrd_path`` (``harness.io.record.partial_path``); else ``None``.
     """
 
-    rec: rr.RecordingStream
+    rec: rr.RecordingStream | None
     mode: str
     url: str | None
     rrd_path: Path | None
@@ -868,7 +869,9 @@ def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id
         if not path.parent.is_dir():
             raise ViewerError(f"{path}: directory {path.parent} does not exist")
     server = _start_server(grpc_port, web_port, server_memory_limit) if mode == "serve" else None
-    rec = rr.RecordingStream(application_id, recording_id=recording_id, default_enabled=mode != "none")
+    # mode "none": no stream at all. A disabled one warns ("Recording disabled - call to flush ignored")
+    # when Rerun drops it, in every process that ran a case, and logs nothing anyway.
+    rec = rr.RecordingStream(application_id, recording_id=recording_id) if mode != "none" else None
     viewer = Viewer(rec=rec, mode=mode, url=None, rrd_path=path, server=server, partial_path=tmp)
     try:
         if mode == "save":
@@ -955,7 +958,7 @@ def replay_plan(recording: Recording) -> ReplayPlan:
     return plan
 
 
-def view_for_recording(rec: rr.RecordingStream, recording: Recording, plan: ReplayPlan | None = None) -> RunView:
+def view_for_recording(rec: rr.RecordingStream | None, recording: Recording, plan: ReplayPlan | None = None) -> RunView:
     """Log a whole ``Recording`` through a ``RunView`` (what ``replay`` does after opening a viewer)."""
     plan = plan or replay_plan(recording)
     view = RunView(rec, recording.geometry, style=plan.style, signal_topics=plan.signal_topics,

@@ -91,7 +91,7 @@ def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sens
     """Impulse responses (noisy over clean) of every channel over the first ``window_s`` s."""
     n_t, n_y, n_u = Y_clean.shape
     k = t_s <= window_s
-    fig, axes = plt.subplots(n_y, n_u, figsize=(3.4 * n_u, 1.35 * n_y), sharex=True)
+    fig, axes = plt.subplots(n_y, n_u, figsize=(3.4 * n_u, 1.35 * n_y), squeeze=False, sharex=True)
     for i in range(n_y):
         for j in range(n_u):
             ax = axes[i, j]
