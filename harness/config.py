@@ -213,6 +213,11 @@ class ClosedLoopConfig:
     ``rerun``: ``"none"`` (default: the MCAP is the record; ``harness replay X.mcap --save X.rrd``
     writes the Rerun file on demand, the same view), ``"save"`` (an .rrd beside each MCAP, about
     +30 MB per case), ``"spawn"`` or ``"serve"`` (live viewers).
+    ``long_twin_rel_se``: exact standard error, relative to sigma, of the long run of the linear twin
+    alone that checks the sampled analytic covariance (``harness.sim.long_twin``); 0.5 %.
+    ``fail_on_check``: ``harness run`` / ``harness simulate`` exit with status 3 when a validation
+    check failed (after writing everything); ``false`` lets a study run on (the verdicts are
+    still written).
     """
 
     cases: tuple[str, ...] = ("MOMS:24:collocated", "MOMS:12:collocated", "BR:24:collocated")
@@ -225,6 +230,8 @@ class ClosedLoopConfig:
     max_duration_s: float = 600.0
     n_batches: int = 30
     rerun: str = "none"
+    long_twin_rel_se: float = 0.005
+    fail_on_check: bool = True
 
 
 @dataclass(frozen=True)
@@ -534,6 +541,8 @@ def validate(cfg: Config) -> None:
                           "(0: automatic)")
     if cl.max_duration_s > MAX_SIMULATED_S:
         raise ConfigError(f"closed_loop.max_duration_s = {cl.max_duration_s}: must be <= {MAX_SIMULATED_S:g} s")
+    if not 0 < cl.long_twin_rel_se < 1:
+        raise ConfigError(f"closed_loop.long_twin_rel_se = {cl.long_twin_rel_se}: must be in (0, 1), e.g. 0.005")
     if not 0 < cl.target_rel_se < 1:
         raise ConfigError(f"closed_loop.target_rel_se = {cl.target_rel_se}: must be in (0, 1), e.g. 0.025")
     _positive("closed_loop.max_duration_s", cl.max_duration_s)

@@ -126,7 +126,8 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
              on_block: Callable[[LoopBlock], None] | None = None,
              progress: Callable[[int, int], None] | None = None,
              cancel: CancelToken | None = None, q0: np.ndarray | None = None, v0: np.ndarray | None = None,
-             xi0: np.ndarray | None = None) -> int:
+             xi0: np.ndarray | None = None, sensor_gain: np.ndarray | None = None,
+             actuator_cubic_per_n2: float = 0.0) -> int:
     """Run the MuJoCo closed loop for ``burn_in_ticks + n_ticks`` ticks, from rest or from (q0, v0, xi0).
 
     Parameters
@@ -146,6 +147,9 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     q0 : (n_dof,) nodal displacements at t = 0, m (default 0: the as-built rest shape).
     v0 : (n_dof,) nodal velocities at t = 0, m/s (default 0).
     xi0 : (n_c,) controller state at tick 0 (default 0).
+    sensor_gain : (n_y,) factor on each sensor's reading (default none; an injected fault,
+        ``harness.sim.faults``).
+    actuator_cubic_per_n2 : c of an actuator force f -> f + c f^3, 1/N^2 (default 0; an injected fault).
 
     Returns
     -------
@@ -187,6 +191,8 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             q = np.empty((n, m.nq))
             for k in range(n):
                 yk = qvel[sens]
+                if sensor_gain is not None:
+                    yk = yk * sensor_gain
                 y[k] = yk
                 q[k] = qpos
                 zk = yk[rows] + v[k]
@@ -195,7 +201,10 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
                 uk = ck @ x + dk @ zk
                 u[k] = uk
                 x = ak @ x + bk @ zk
-                ctrl[act] = uk + w[k]
+                fk = uk + w[k]
+                if actuator_cubic_per_n2:
+                    fk = fk + actuator_cubic_per_n2 * fk ** 3
+                ctrl[act] = fk
                 mujoco.mj_step(m, d, nstep=n_sub)
             if on_block is not None:
                 on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))

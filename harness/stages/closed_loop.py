@@ -50,11 +50,18 @@ expected batch-means variance to the true variance for the twin's own series of 
 sensor's or actuator's variance, S = e_i e_i^T) are treated alike: their own exact predicted SE
 and their own kappa.
 
-Pass criteria per case: |(c) - (b)| <= 3 (``predicted_std_error`` + ``difference_se``), and
-|(c) - (d)| <= 3 SE((c) - (d)).
-A significant difference is reported as a finding (``CaseResult.finding``), not as
-a failure: it is a property of the MuJoCo truss that the linear analysis omits. The
-gap (a) - (b) is the sampling effect (held disturbance, discrete controller), O(T_c^2).
+Checks and verdicts (``harness.stages.verdicts``): per row, (c) vs (b) with SE
+``predicted_std_error`` + ``difference_se`` ("plain"), (c) vs (d) ("paired"), the long run of the
+twin alone vs (b) at an exact SE <= ``long_twin_rel_se`` ("long_twin", ``harness.sim.long_twin``),
+and the sample-by-sample MuJoCo - twin NRMS ("trajectory"); Holm over the rows at 1 % family-wise
+for the run, each with its detectable error. The legacy ``within_3se`` columns (3 SE, no family
+correction) stay for reference. The combined estimate is reported only where the twin passed its
+long-run check. A significant MuJoCo - twin difference of sigma_y or sigma_u is diagnosed by rerunning
+the pair at other noise intensities (``verdicts.attribute_cause``). The gap (a) - (b) is the sampling
+effect (held disturbance, discrete controller), O(T_c^2).
+
+Faults (``harness.sim.faults.LoopFaults``, keyword-only ``faults``) are injected where they live;
+the analysis does not know of them (tests/test_faults.py).
 
 The stage computes only. What the loop produces block by block goes to a *sink*
 that the caller injects (``harness.io.recording`` writes MCAP and Rerun from it);
@@ -64,6 +71,8 @@ without one nothing is recorded, so the same function runs in a worker process.
 from __future__ import annotations
 
 import contextlib
+import copy
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
@@ -76,6 +85,10 @@ from harness.config import Case, ClosedLoopConfig, ControlConfig, parse_case
 from harness.parallel import JobContext, process_map
 from harness.progress import Reporter
 from harness.sim import closed_loop as sim
+from harness.sim import faults as sim_faults
+from harness.sim import long_twin as sim_long_twin
+from harness.sim.faults import NO_FAULTS, LoopFaults
+from harness.stages import verdicts as checks
 from harness.stages.control import rom
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
@@ -83,6 +96,7 @@ from moms import lqg, reduction, statistics
 from moms.lqg import ClosedLoopCovariance, SampledLoopCovariance, SampledLqgDesign
 from moms.statistics import TraceEstimatorVariance
 from moms.types import StateSpace
+from moms.verdicts import FAILED, NOT_SIGNIFICANT
 
 #: Burn-in of a start from rest: at least this many slowest closed-loop time constants (see ``plan_case``).
 BURN_IN_TIME_CONSTANTS = 3.0
@@ -110,14 +124,14 @@ START_STATIONARY = "stationary"
 START_REST = "rest"
 #: Suffix of the case's named random stream of the stationary initial state.
 INITIAL_STATE_STREAM = "initial-state"
-#: Likely cause of a significant MuJoCo - twin difference, for the finding text.
-#: Measured on MOMS:24:collocated: MuJoCo - twin is 1.1 % rms of y sample by sample at the paper's W
-#: and 0.083 % with both noises scaled by 1e-2 (displacements 100x smaller), so ~0.08 % is the
-#: amplitude-independent integration part (RK4 at h = 1e-4 s vs exact ZOH) and the rest the geometric one.
-DIFFERENCE_CAUSE = ("likely the bars' geometric nonlinearity (MuJoCo's tendon forces act along the deformed bar "
-                    "directions; the truth is their linearization at rest, an O(|q| / L) relative error that grows "
-                    "with the noise level W: ~1 % of y sample by sample at the paper's W) rather than the RK4 "
-                    "integration error (amplitude-independent, ~0.08 % of y sample by sample)")
+#: Suffix of the case's named random stream of the long twin (``harness.sim.long_twin``).
+LONG_TWIN_STREAM = "long-twin"
+#: The long twin observes every this many ticks (20 ms at 1 kHz): |y|^2 is correlated over seconds, so
+#: the information lost is small (on MOMS:24:collocated 4.06e6 ticks for 0.5 % at stride 1, 2.13e5
+#: observations at 20: 1.05x the 2.03e5 of a pure thinning), at 1/20 of the cost.
+LONG_TWIN_STRIDE_TICKS = 20
+#: Independent chains of the long twin, stepped as one matrix (a wider product amortizes Python's per-tick cost).
+LONG_TWIN_CHAINS = 32
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,7 +233,14 @@ class CovarianceRow:
     ``difference_se``) the combined estimate of MuJoCo's value. ``std_error`` is the raw batch-means
     SE of (c), reported only. ``within_3se`` is |(c) - (b)| <= 3 ``criterion_std_error`` (=
     ``predicted_std_error`` + ``difference_se``),
-    ``within_3se_difference`` |difference| <= 3 ``difference_se``.
+    ``within_3se_difference`` |difference| <= 3 ``difference_se`` (legacy, no family correction).
+    ``long_twin`` ± ``long_twin_se`` is the long run of the twin alone (exact SE). ``verdict_<check>``
+    is ``"passed"`` or ``"failed"`` for the checks ``plain``, ``paired``, ``long_twin``,
+    ``trajectory`` (``harness.stages.verdicts``), ``detectable_<check>`` the relative error in the
+    quantity that check detects with 95 % probability (the trajectory check's: its NRMS limit),
+    ``p_<check>`` the p-values, ``verdict`` the row's (failed if any check failed).
+    ``trajectory_nrms`` is the sample-by-sample normalized RMS of MuJoCo - twin. ``estimate_note`` says
+    why ``estimate`` is withheld (NaN), else ``""``.
     """
 
     method: str
@@ -239,6 +260,22 @@ class CovarianceRow:
     estimate: float
     estimate_se: float
     within_3se_difference: bool
+    long_twin: float = np.nan
+    long_twin_se: float = np.nan
+    trajectory_nrms: float = np.nan
+    verdict: str = ""
+    verdict_plain: str = ""
+    detectable_plain: float = np.nan
+    verdict_paired: str = ""
+    detectable_paired: float = np.nan
+    verdict_long_twin: str = ""
+    detectable_long_twin: float = np.nan
+    verdict_trajectory: str = ""
+    detectable_trajectory: float = np.nan
+    p_plain: float = np.nan
+    p_paired: float = np.nan
+    p_long_twin: float = np.nan
+    estimate_note: str = ""
 
     @property
     def criterion_std_error(self) -> float:
@@ -250,7 +287,11 @@ class CovarianceRow:
 
 COVARIANCE_COLUMNS = ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous", "analytic_sampled",
                       "simulated", "std_error", "within_3se", "predicted_std_error", "twin_simulated", "difference",
-                      "difference_se", "estimate", "estimate_se", "within_3se_difference")
+                      "difference_se", "estimate", "estimate_se", "within_3se_difference", "long_twin",
+                      "long_twin_se", "trajectory_nrms", "verdict", "verdict_plain", "detectable_plain",
+                      "verdict_paired", "detectable_paired", "verdict_long_twin", "detectable_long_twin",
+                      "verdict_trajectory", "detectable_trajectory", "p_plain", "p_paired", "p_long_twin",
+                      "estimate_note")
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,13 +315,18 @@ class CaseResult:
     batch_kappa_sigma_y, batch_kappa_sigma_u : exact expected raw batch-means variance over the true
         variance of the twin's sigma_y / sigma_u average for these batches (1: unbiased); the
         ``difference_se`` of sigma_y / sigma_u is the raw one over sqrt(kappa).
-    finding : a significant MuJoCo - twin difference of sigma_y or sigma_u (size, likely
-        cause), else ``""``; a property of the plant, not a failure.
+    finding : a significant MuJoCo - twin difference of sigma_y or sigma_u (size), else ``""``.
     trace_t_s : (n_blocks,) end time of each measured block, s.
     trace_sigma_y, trace_sigma_u : (n_blocks,) running MuJoCo estimates after each block.
     trace_twin_sigma_y, trace_twin_sigma_u : (n_blocks,) running twin estimates.
     trace_estimate_sigma_y, trace_estimate_sigma_u : (n_blocks,) running combined estimates,
         (b) + running MuJoCo - running twin.
+    verdict : ``"passed"`` / ``"failed"`` over the rows (``""`` if not simulated: no check ran).
+    long_twin_chains, long_twin_observed_ticks, long_twin_stride_ticks, long_twin_wall_s : the long
+        twin's chains, observed ticks per chain, ticks between observations and wall time, s.
+    cause : the diagnosed cause of a significant MuJoCo - twin difference (``harness.stages.verdicts``),
+        ``"not significant"`` if there is none; cause_text : its line; cause_exponent, cause_ci_low,
+        cause_ci_high : the fitted exponent in W and its 99 % interval (NaN if not fitted).
     """
 
     name: str
@@ -311,6 +357,16 @@ class CaseResult:
     trace_twin_sigma_u: np.ndarray
     trace_estimate_sigma_y: np.ndarray
     trace_estimate_sigma_u: np.ndarray
+    verdict: str = ""
+    long_twin_chains: int = 0
+    long_twin_observed_ticks: int = 0
+    long_twin_stride_ticks: int = 0
+    long_twin_wall_s: float = 0.0
+    cause: str = NOT_SIGNIFICANT
+    cause_text: str = ""
+    cause_exponent: float = np.nan
+    cause_ci_low: float = np.nan
+    cause_ci_high: float = np.nan
 
     def summary(self) -> dict[str, object]:
         """JSON-able key figures (manifest)."""
@@ -338,7 +394,19 @@ class CaseResult:
                 "batch_lag1_corr_difference": self.batch_lag1_corr_difference,
                 "batch_kappa_sigma_y": self.batch_kappa_sigma_y, "batch_kappa_sigma_u": self.batch_kappa_sigma_u,
                 "std_error_over_predicted_sigma_y": sy.std_error / sy.predicted_std_error,
-                "std_error_over_predicted_sigma_u": su.std_error / su.predicted_std_error}
+                "std_error_over_predicted_sigma_u": su.std_error / su.predicted_std_error,
+                "verdict": self.verdict, "failed_checks": self.failed_checks(),
+                "detectable": {r.quantity: {k: getattr(r, f"detectable_{k}") for k in CHECKS} for r in self.rows[:2]},
+                "long_twin": {"chains": self.long_twin_chains, "observed_ticks": self.long_twin_observed_ticks,
+                              "stride_ticks": self.long_twin_stride_ticks, "wall_s": self.long_twin_wall_s,
+                              "rel_se_sigma_y": sy.long_twin_se / sy.analytic_sampled,
+                              "rel_se_sigma_u": su.long_twin_se / su.analytic_sampled},
+                "cause": self.cause, "cause_text": self.cause_text, "cause_exponent": self.cause_exponent,
+                "cause_ci": [self.cause_ci_low, self.cause_ci_high]}
+
+    def failed_checks(self) -> list[str]:
+        """``"<quantity>:<check>"`` of every failed check, in row order."""
+        return [f"{r.quantity}:{k}" for r in self.rows for k in CHECKS if getattr(r, f"verdict_{k}") == FAILED]
 
 
 @dataclass(frozen=True, eq=False)
@@ -346,6 +414,11 @@ class ClosedLoopResult:
     """All closed-loop cases of a run, in the configured order."""
 
     cases: tuple[CaseResult, ...]
+
+    @property
+    def verdict(self) -> str:
+        """``"failed"`` if a check of a simulated case failed, else ``"passed"``."""
+        return checks.overall([c.verdict for c in self.cases])
 
     @property
     def rows(self) -> tuple[CovarianceRow, ...]:
@@ -357,6 +430,11 @@ class ClosedLoopResult:
         return [c.summary() for c in self.cases]
 
 
+#: Why an estimate is withheld (``CovarianceRow.estimate_note``).
+ESTIMATE_WITHHELD = ("withheld: the twin's long run failed its check against the analytic value, so the control "
+                     "variate (b) + (c) - (d) would carry the twin's error")
+#: The checks of every row (``harness.stages.verdicts``).
+CHECKS = checks.CHECKS
 #: Sources of the paired batch sums (``BatchStats``): MuJoCo, then the linear twin.
 SOURCES = ("mujoco", "twin")
 
@@ -377,6 +455,9 @@ class BatchStats:
         self.count = 0
         self.trace_t: list[float] = []
         self.trace: list[np.ndarray] = []  # per block: (source, {sigma_y, sigma_u}) running means
+        # sample by sample over the batches: sum (MuJoCo - twin)^2 and sum twin^2 per channel
+        self.diff_sq = np.zeros(n_y + n_u)
+        self.twin_sq = np.zeros(n_y + n_u)
 
     def add(self, t: np.ndarray, y: np.ndarray, u: np.ndarray, y_twin: np.ndarray, u_twin: np.ndarray) -> None:
         """Add the ticks of one block, MuJoCo's and the twin's.
@@ -399,6 +480,9 @@ class BatchStats:
         keep = idx < self.n_batches
         for i, (yy, uu) in enumerate(((y, u), (y_twin, u_twin))):
             np.add.at(self.sums[i], idx[keep], np.hstack([yy, uu])[keep] ** 2)
+        twin = np.hstack([y_twin, u_twin])[keep]
+        self.diff_sq += ((np.hstack([y, u])[keep] - twin) ** 2).sum(axis=0)
+        self.twin_sq += (twin ** 2).sum(axis=0)
         self.count += len(t)
         self.trace_t.append(float(t[-1]))
         n = min(self.count, self.n_batches * self.batch_ticks)
@@ -408,6 +492,14 @@ class BatchStats:
     @property
     def complete_batches(self) -> int:
         return min(self.count // self.batch_ticks, self.n_batches)
+
+    def trajectory_nrms(self) -> np.ndarray:
+        """(2 + n_y + n_u,) sample-by-sample sqrt(sum (MuJoCo - twin)^2 / sum twin^2): all sensors, all
+        actuators, then each channel (the order of ``estimates``)."""
+        n = self.n_y
+        d, t = self.diff_sq, self.twin_sq
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.sqrt(np.r_[d[:n].sum() / t[:n].sum(), d[n:].sum() / t[n:].sum(), d / t])
 
     def estimates(self) -> statistics.PairedBatchMeans:
         """Paired batch means of MuJoCo (a) and the twin (b) over the complete batches.
@@ -525,14 +617,16 @@ def _not_simulated(label: dict, status: str, *, failure: str, spectral_radius: f
 
 def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
              initial_rng: np.random.Generator | None = None, sink: Callable[[sim.LoopBlock], None] | None = None,
-             cancel: CancelToken | None = None, progress: Reporter | None = None) -> CaseResult:
-    """Simulate a planned case against the MuJoCo truss and its linear twin; estimate the covariances.
+             cancel: CancelToken | None = None, progress: Reporter | None = None,
+             long_rng: np.random.Generator | None = None, faults: LoopFaults = NO_FAULTS,
+             alpha: float = checks.FAMILY_ALPHA) -> CaseResult:
+    """Simulate a planned case against the MuJoCo truss and its linear twin; estimate and check the covariances.
 
     Parameters
     ----------
     plan : from ``plan_case``.
     plant : the MuJoCo plant.
-    cfg : closed-loop settings (number of batches).
+    cfg : closed-loop settings (number of batches, long-twin SE target).
     rng : Generator of the process and sensor noise (w first, then v, tick by tick);
         the twin gets the same draws.
     initial_rng : Generator of the stationary initial state (needed if ``plan.start`` is
@@ -540,15 +634,83 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     sink : called with every block (burn-in included), e.g. the MCAP/Rerun recorder.
     cancel : checked between blocks.
     progress : counts the burn-in, then the measured simulated seconds (bar or lines with ETA).
+    long_rng : Generator of the long twin (``harness.sim.long_twin``); default a child of ``rng``'s seed.
+    faults : injected faults (``harness.sim.faults``; tests); the analysis does not know of them.
+    alpha : this case's family-wise false-alarm level (``closed_loop`` gives FAMILY_ALPHA / cases).
     """
-    period, truss = plan.period_s, plant.truss
+    reruns = (copy.deepcopy(rng), copy.deepcopy(initial_rng))  # the cause diagnosis reuses the seeds
+    if long_rng is None:
+        long_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+    truth_modal = None
+    if faults.wrong_feedback is not None or faults.late_state_update:
+        truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
+    pair = _simulate_pair(plan, plant, cfg, rng=rng, initial_rng=initial_rng, scale=1.0, faults=faults,
+                          truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress)
+    long = _long_twin(plan, cfg, rng=long_rng, faults=faults, truth_modal=truth_modal, cancel=cancel)
+    res = _case_result(plan, plant.truss, pair.stats, pair.wall_s, pair.twin_wall_s, long=long, alpha=alpha)
+    if res.rows[0].verdict_paired != FAILED and res.rows[1].verdict_paired != FAILED:
+        return res
+    # diagnose the larger significant difference of sigma_y / sigma_u by its scaling with the intensity
+    k = max((0, 1), key=lambda i: abs(res.rows[i].difference / res.rows[i].difference_se)
+            if res.rows[i].verdict_paired == FAILED else -1.0)
+    row = res.rows[k]
+    scales, rel, rel_se = [1.0], [row.difference / row.analytic_sampled], [row.difference_se / row.analytic_sampled]
+    for s in checks.CAUSE_INTENSITY_SCALES:
+        if progress is not None:
+            progress.line(f"{plan.case.name}: cause diagnosis: rerunning MuJoCo and twin at intensity x{s:g}")
+        again = _simulate_pair(plan, plant, cfg, rng=copy.deepcopy(reruns[0]), initial_rng=copy.deepcopy(reruns[1]),
+                               scale=s, faults=faults, truth_modal=truth_modal, sink=None, cancel=cancel, progress=None)
+        d, d_se = _difference(plan, again.stats, k)
+        scales.append(s)
+        rel.append(d / (s * row.analytic_sampled))
+        rel_se.append(d_se / (s * row.analytic_sampled))
+    cause = checks.attribute_cause(row.quantity, np.array(scales), np.array(rel), np.array(rel_se))
+    return dataclasses.replace(res, cause=cause.cause, cause_text=cause.text(), cause_exponent=cause.exponent,
+                               cause_ci_low=cause.ci_low, cause_ci_high=cause.ci_high)
+
+
+@dataclass(frozen=True, eq=False)
+class _PairRun:
+    stats: BatchStats
+    wall_s: float
+    twin_wall_s: float
+
+
+def _noise_cov(plan: CasePlan, *, scale: float, faults: LoopFaults) -> tuple[np.ndarray, np.ndarray]:
+    """(W, V) intensities of the simulated loop, N^2 s and (m/s)^2 s: the design's x ``scale``, V x the fault."""
     w = plan.design.continuous.weights
-    n_u, n_z = truss.B_force.shape[1], len(plan.feedback_rows)
-    n_y = truss.C_vel.shape[0]
-    noise = sim.NoiseSource(W=w.w_intensity * np.eye(n_u), V=w.v_intensity * np.eye(n_z), dt_s=period, rng=rng)
-    s0 = plan.initial_state(initial_rng)
-    q0, v0, xi0 = plan.physical_state(s0)
-    twin = sim.LinearTwin(plan.loop, n_y=n_y, s0=s0)
+    n_u, n_z = plan.design.continuous.G.shape[0], len(plan.feedback_rows)
+    return (scale * w.w_intensity * np.eye(n_u),
+            scale * faults.sensor_noise_scale ** 2 * w.v_intensity * np.eye(n_z))
+
+
+def _simulated_loop(plan: CasePlan, faults: LoopFaults, truth_modal: StateSpace | None) -> tuple[
+        StateSpace, sim.DiscreteController]:
+    """The linear loop the twins run and the controller MuJoCo runs: ``plan``'s, or with the controller faults."""
+    if truth_modal is None:
+        return plan.loop, plan.controller
+    design = sim_faults.faulty_design(plan.design, faults)
+    c = design.controller
+    ctrl = sim.DiscreteController(a=c.a, b=c.b, c=c.c, d=c.d, dt_s=plan.period_s,
+                                  feedback_rows=np.array(design.continuous.feedback_rows))
+    return lqg.assemble_sampled_loop(truth_modal, design), ctrl
+
+
+def _simulate_pair(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
+                   initial_rng: np.random.Generator | None, scale: float, faults: LoopFaults,
+                   truth_modal: StateSpace | None, sink: Callable[[sim.LoopBlock], None] | None,
+                   cancel: CancelToken | None, progress: Reporter | None) -> _PairRun:
+    """MuJoCo and its twin on the same noise (intensities x ``scale``) from the same (scaled) initial state."""
+    period, truss = plan.period_s, plant.truss
+    n_u, n_y = truss.B_force.shape[1], truss.C_vel.shape[0]
+    big_w, big_v = _noise_cov(plan, scale=scale, faults=faults)
+    noise = sim.NoiseSource(W=big_w, V=big_v, dt_s=period, rng=rng)
+    loop, controller = _simulated_loop(plan, faults, truth_modal)
+    s0 = np.sqrt(scale) * plan.initial_state(initial_rng)
+    s0 = np.r_[s0, np.zeros(loop.n_states - s0.size)]  # a late-update controller's extra states start at 0
+    q0, v0, _ = plan.physical_state(s0[:plan.loop.n_states])
+    xi0 = s0[plan.modal_to_physical.shape[0]:]
+    twin = sim.LinearTwin(loop, n_y=n_y, s0=s0)
     stats = BatchStats(cfg.n_batches, plan.n_ticks // cfg.n_batches, n_y, n_u)
     t0 = time.perf_counter()
     twin_wall = [0.0]
@@ -581,16 +743,16 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
         twin_wall[0] += time.perf_counter() - tw
 
     with counters:
-        sim.simulate(plant.plant, plan.controller, noise, n_ticks=plan.n_ticks, burn_in_ticks=plan.burn_ticks,
-                     on_block=on_block, progress=tick_progress, cancel=cancel, q0=q0, v0=v0, xi0=xi0)
-    wall = time.perf_counter() - t0
-    return _case_result(plan, truss, stats, wall, twin_wall[0])
+        sim.simulate(sim_faults.faulty_plant(plant.plant, faults), controller, noise, n_ticks=plan.n_ticks,
+                     burn_in_ticks=plan.burn_ticks, on_block=on_block, progress=tick_progress, cancel=cancel,
+                     q0=q0, v0=v0, xi0=xi0, sensor_gain=sim_faults.sensor_gain(n_y, faults),
+                     actuator_cubic_per_n2=faults.actuator_cubic_per_n2)
+    return _PairRun(stats=stats, wall_s=time.perf_counter() - t0, twin_wall_s=twin_wall[0])
 
 
-def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wall: float) -> CaseResult:
-    est = stats.estimates()
+def _quantities(plan: CasePlan, truss) -> list[tuple[str, float, float, TraceEstimatorVariance]]:
+    """(name, (a), (b), exact prediction) of every row: sigma_y, sigma_u, each sensor, each actuator."""
     cont, samp = plan.continuous, plan.sampled
-    label = dict(method=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback, rho=plan.rho)
     quantities = [("sigma_y", cont.sigma_y, samp.sigma_y, plan.predicted_y),
                   ("sigma_u", cont.sigma_u, samp.sigma_u, plan.predicted_u)]
     n_y = len(truss.sensor_names)
@@ -598,21 +760,116 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
                    for i, ch in enumerate(truss.sensor_names)]
     quantities += [(ch, float(cont.u_var[i]), float(samp.u_var[i]), plan.predicted_channels[n_y + i])
                    for i, ch in enumerate(truss.actuator_names)]
+    return quantities
+
+
+def _difference(plan: CasePlan, stats: BatchStats, i: int) -> tuple[float, float]:
+    """MuJoCo - twin of row ``i`` and its kappa-corrected SE (sigma_y: 0, sigma_u: 1)."""
+    est = stats.estimates()
+    pred = (plan.predicted_y, plan.predicted_u)[i]
+    kappa = batch_kappa(pred, stats.complete_batches, stats.batch_ticks)
+    return float(est.difference[i]), float(est.difference_std_error[i]) / np.sqrt(kappa)
+
+
+@dataclass(frozen=True, eq=False)
+class LongTwinCheck:
+    """The long twin's value and exact SE for every row, and its size.
+
+    Attributes
+    ----------
+    value, se : (n_q,) in row order (sigma_y, sigma_u, channels), units of the rows.
+    chains, observed_ticks, stride_ticks : the run's size; wall_s : its wall time, s.
+    """
+
+    value: np.ndarray
+    se: np.ndarray
+    chains: int
+    observed_ticks: int
+    stride_ticks: int
+    wall_s: float
+
+
+def _long_twin(plan: CasePlan, cfg: ClosedLoopConfig, *, rng: np.random.Generator, faults: LoopFaults,
+               truth_modal: StateSpace | None, cancel: CancelToken | None) -> LongTwinCheck:
+    """The long run of the twin alone, sized for an exact SE <= ``cfg.long_twin_rel_se`` of sigma_y and sigma_u.
+
+    The SE and the length come from the *analysed* loop (``plan.loop``, the design's noise): the
+    check must not know of a fault; the chains run the loop as simulated (``_simulated_loop``).
+    Each chain starts from a draw of N(0, X) of the analysed loop and is burnt in for
+    ``BURN_IN_TIME_CONSTANTS`` tau (a loop with other states starts off its stationary state).
+    """
+    t0 = time.perf_counter()
+    period, stride, m = plan.period_s, LONG_TWIN_STRIDE_TICKS, LONG_TWIN_CHAINS
+    n_y = plan.loop.c.shape[0] - plan.design.continuous.G.shape[0]
+    nominal_w, nominal_v = _noise_cov(plan, scale=1.0, faults=NO_FAULTS)
+    big_w, big_v = _noise_cov(plan, scale=1.0, faults=faults)
+    nominal = sim_long_twin.strided_process(plan.loop, _tick_cov(nominal_w, nominal_v, period), stride=stride)
+    rows = [slice(0, n_y), slice(n_y, None)] + [[i] for i in range(plan.loop.c.shape[0])]
+    pred = [statistics.trace_estimator_variance(nominal.phi, nominal.gamma, nominal.h[r], nominal.j[r], nominal.e)
+            for r in rows]
+    target = cfg.long_twin_rel_se
+    n_obs = int(np.ceil(max(p.samples_for(target) for p in pred[:2]) / m))
+    while any(np.sqrt(p.variance_of_mean(n_obs) / m) > target * p.mean for p in pred[:2]):
+        n_obs = int(np.ceil(1.2 * n_obs))  # the asymptotic size is an upper bound as a rule; make sure
+    loop, _ = _simulated_loop(plan, faults, truth_modal)
+    run_proc = sim_long_twin.strided_process(loop, _tick_cov(big_w, big_v, period), stride=stride)
+    s0 = np.array([statistics.stationary_draw(plan.sampled.X, rng) for _ in range(m)])
+    s0 = np.hstack([s0, np.zeros((m, loop.n_states - s0.shape[1]))])
+    burn = int(np.ceil(BURN_IN_TIME_CONSTANTS * plan.slowest_time_constant_s / (period * stride)))
+    run = sim_long_twin.run_long_twin(run_proc, s0, rng, n_ticks=n_obs, burn_ticks=burn, cancel=cancel)
+    ms = run.mean_square
+    value = np.r_[ms[:n_y].sum(), ms[n_y:].sum(), ms]
+    se = np.array([np.sqrt(p.variance_of_mean(n_obs) / m) for p in pred])
+    return LongTwinCheck(value=value, se=se, chains=m, observed_ticks=n_obs, stride_ticks=stride,
+                         wall_s=time.perf_counter() - t0)
+
+
+def _tick_cov(big_w: np.ndarray, big_v: np.ndarray, period_s: float) -> np.ndarray:
+    """Covariance of [w_k; v_k] per tick: blkdiag(W, V) / T_c (Eq. 35, as ``NoiseSource`` draws them)."""
+    n_u = big_w.shape[0]
+    e = np.zeros((n_u + big_v.shape[0],) * 2)
+    e[:n_u, :n_u], e[n_u:, n_u:] = big_w, big_v
+    return e / period_s  # Eq. (35)
+
+
+def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wall: float, *, long: LongTwinCheck,
+                 alpha: float) -> CaseResult:
+    est = stats.estimates()
+    samp = plan.sampled
+    label = dict(method=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback, rho=plan.rho)
+    quantities = _quantities(plan, truss)
     nb, bt = stats.complete_batches, stats.batch_ticks
     # every quantity (sigma_y, sigma_u and each channel) has its exact prediction and batch-means bias kappa
     kappa = [batch_kappa(p, nb, bt) for *_, p in quantities]
+    pred = np.array([p.finite_standard_error(nb * bt) for *_, p in quantities])
+    diff_se = est.difference_std_error / np.sqrt(kappa)  # batch-means bias removed (module docstring)
+    analytic = np.array([b for _, _, b, _ in quantities])
+    nrms = stats.trajectory_nrms()
+    chk = checks.check_case(analytic=analytic, simulated=est.mean_a, plain_se=pred + diff_se,
+                            difference=est.difference, difference_se=diff_se, long_twin=long.value,
+                            long_twin_se=long.se, nrms=nrms, n_batches=nb, alpha=alpha)
     rows = []
     for i, (q, a_val, b_val, p) in enumerate(quantities):
         sim_v, se = float(est.mean_a[i]), float(est.std_error_a[i])
-        diff = float(est.difference[i])
-        diff_se = float(est.difference_std_error[i]) / np.sqrt(kappa[i])  # batch-means bias removed (module docstring)
-        pred = p.finite_standard_error(nb * bt)
+        diff, dse = float(est.difference[i]), float(diff_se[i])
+        per_check = {}
+        for k in CHECKS:
+            per_check[f"verdict_{k}"] = str(chk.verdict[k][i])
+            per_check[f"detectable_{k}"] = float(chk.detectable[k][i])
+        for k in checks.STATISTICAL_CHECKS:
+            per_check[f"p_{k}"] = float(chk.p[k][i])
+        twin_ok = per_check["verdict_long_twin"] != FAILED
         rows.append(CovarianceRow(**label, quantity=q, analytic_continuous=a_val, analytic_sampled=b_val,
                                   simulated=sim_v, std_error=se,
-                                  within_3se=bool(abs(sim_v - b_val) <= N_SE * (pred + diff_se)),
-                                  predicted_std_error=pred, twin_simulated=float(est.mean_b[i]), difference=diff,
-                                  difference_se=diff_se, estimate=b_val + diff, estimate_se=diff_se,
-                                  within_3se_difference=bool(abs(diff) <= N_SE * diff_se)))
+                                  within_3se=bool(abs(sim_v - b_val) <= N_SE * (pred[i] + dse)),
+                                  predicted_std_error=float(pred[i]), twin_simulated=float(est.mean_b[i]),
+                                  difference=diff, difference_se=dse,
+                                  estimate=b_val + diff if twin_ok else np.nan, estimate_se=dse,
+                                  within_3se_difference=bool(abs(diff) <= N_SE * dse),
+                                  long_twin=float(long.value[i]), long_twin_se=float(long.se[i]),
+                                  trajectory_nrms=float(nrms[i]),
+                                  verdict=checks.overall([per_check[f"verdict_{k}"] for k in CHECKS]),
+                                  estimate_note="" if twin_ok else ESTIMATE_WITHHELD, **per_check))
     trace = np.array(stats.trace)  # (n_blocks, source, quantity)
     period = plan.period_s
     return CaseResult(name=plan.case.name, method_label=plan.method_label, n_c=plan.n_c, feedback=plan.case.feedback,
@@ -627,7 +884,10 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
                       trace_t_s=np.array(stats.trace_t), trace_sigma_y=trace[:, 0, 0], trace_sigma_u=trace[:, 0, 1],
                       trace_twin_sigma_y=trace[:, 1, 0], trace_twin_sigma_u=trace[:, 1, 1],
                       trace_estimate_sigma_y=samp.sigma_y + trace[:, 0, 0] - trace[:, 1, 0],
-                      trace_estimate_sigma_u=samp.sigma_u + trace[:, 0, 1] - trace[:, 1, 1])
+                      trace_estimate_sigma_u=samp.sigma_u + trace[:, 0, 1] - trace[:, 1, 1],
+                      verdict=checks.overall([r.verdict for r in rows]), long_twin_chains=long.chains,
+                      long_twin_observed_ticks=long.observed_ticks, long_twin_stride_ticks=long.stride_ticks,
+                      long_twin_wall_s=long.wall_s)
 
 
 def batch_kappa(pred: TraceEstimatorVariance, n_batches: int, batch_ticks: int) -> float:
@@ -657,10 +917,10 @@ def _finding(rows: list[CovarianceRow], *, kappa: list[float], batch_s: float) -
     """
     parts = [f"{r.quantity} MuJoCo - twin = {100 * r.difference / r.analytic_sampled:+.3g} % of (b) "
              f"(± {100 * r.difference_se / r.analytic_sampled:.2g} %, {abs(r.difference) / r.difference_se:.1f} SE)"
-             for r in rows if not r.within_3se_difference]
+             for r in rows if r.verdict_paired == FAILED]
     if not parts:
         return ""
-    text = ("MuJoCo differs significantly from its linear twin: " + "; ".join(parts) + f"; {DIFFERENCE_CAUSE}. "
+    text = ("MuJoCo differs significantly from its linear twin: " + "; ".join(parts) + ". "
             "The combined estimate includes it; (b) does not.")
     if min(kappa) < MIN_BATCH_KAPPA:
         text += (f" Caution: batches of {batch_s:.3g} s are so short against the loop's correlation time that raw "
@@ -682,8 +942,9 @@ class CaseJob:
     Attributes
     ----------
     plan : the planned case; plant : the MuJoCo plant; cfg : closed-loop settings.
-    rng, initial_rng : the case's noise and initial-state Generators (``closed_loop``).
+    rng, initial_rng, long_rng : the case's noise, initial-state and long-twin Generators (``closed_loop``).
     sinks : the sink factory (picklable, e.g. ``harness.io.recording.CaseSinks``), or None.
+    faults : injected faults (tests); alpha : the case's family-wise false-alarm level.
     """
 
     plan: CasePlan
@@ -692,6 +953,9 @@ class CaseJob:
     rng: np.random.Generator
     initial_rng: np.random.Generator
     sinks: SinkFactory | None
+    long_rng: np.random.Generator | None = None
+    faults: LoopFaults = NO_FAULTS
+    alpha: float = checks.FAMILY_ALPHA
 
 
 def run_case_job(job: CaseJob, context: JobContext) -> CaseResult:
@@ -705,7 +969,8 @@ def run_case_job(job: CaseJob, context: JobContext) -> CaseResult:
     progress = Reporter(write=context.send)
     with (job.sinks or _no_sink)(job.plan) as sink:
         return run_case(job.plan, job.plant, job.cfg, rng=job.rng, initial_rng=job.initial_rng, sink=sink,
-                        cancel=context.cancel, progress=progress)
+                        cancel=context.cancel, progress=progress, long_rng=job.long_rng, faults=job.faults,
+                        alpha=job.alpha)
 
 
 def _report_case(progress: Reporter, name: str, res: CaseResult) -> None:
@@ -719,12 +984,33 @@ def _report_case(progress: Reporter, name: str, res: CaseResult) -> None:
                   f"start) in {res.wall_s:.1f} s wall (twin {res.twin_wall_s:.2f} s)")
     if res.finding:
         progress.line(f"{name}: finding: {res.finding}")
+    if res.cause_text:
+        progress.line(f"{name}: {res.cause_text}")
+    for r in res.rows[:2]:
+        progress.line(f"{name}: {r.quantity} checks: " + "; ".join(check_text(r, k) for k in CHECKS))
+    progress.line(f"{name}: verdict {res.verdict}" + (f" ({', '.join(res.failed_checks())})"
+                                                     if res.verdict == FAILED else ""))
+
+
+def check_text(row: CovarianceRow, check: str) -> str:
+    """``"<check> passed (detects >= x %)"`` / ``"<check> FAILED (...)"`` for one row.
+
+    Parameters
+    ----------
+    row : a covariance row with verdicts.
+    check : one of ``CHECKS``.
+    """
+    v = getattr(row, f"verdict_{check}")
+    size = getattr(row, f"detectable_{check}")
+    power = (f"NRMS {row.trajectory_nrms:.2g} vs limit {size:.2g}" if check == "trajectory"
+             else f"detects >= {100 * size:.2g} %")
+    return f"{check} {'FAILED' if v == FAILED else v} ({power})"
 
 
 def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfig, control_cfg: ControlConfig,
                 *, rngs: Callable[[str], np.random.Generator], sinks: SinkFactory | None = None,
                 on_case: Callable[[CaseResult], None] | None = None, cancel: CancelToken | None = None,
-                progress: Reporter | None = None, workers: int = 1) -> ClosedLoopResult:
+                progress: Reporter | None = None, workers: int = 1, faults: LoopFaults = NO_FAULTS) -> ClosedLoopResult:
     """Every configured case: plan, simulate (with a sink per simulated case), estimate.
 
     Parameters
@@ -745,6 +1031,10 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
     workers : processes for the simulated cases (``harness.parallel.process_map``; the
         cases are independent). ``<= 1`` runs them here, one after the other. The
         results do not depend on it (each case's noise and start come from its own streams).
+    faults : faults injected into every simulated case (``harness.sim.faults``; the fault tests).
+
+    Each simulated case's checks are one family at level ``FAMILY_ALPHA`` / (simulated cases)
+    (``harness.stages.verdicts``), and its long twin draws from ``rngs(f"closed-loop/{c.name}/long-twin")``.
     """
     truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     results: list[CaseResult | None] = []
@@ -763,7 +1053,10 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
         where.append(len(results))
         results.append(None)
         jobs.append(CaseJob(plan=plan, plant=plant, cfg=cfg, rng=rngs(stream),
-                            initial_rng=rngs(f"{stream}/{INITIAL_STATE_STREAM}"), sinks=sinks))
+                            initial_rng=rngs(f"{stream}/{INITIAL_STATE_STREAM}"), sinks=sinks,
+                            long_rng=rngs(f"{stream}/{LONG_TWIN_STREAM}"), faults=faults))
+    # Bonferroni over the cases, Holm within each: the run's family-wise false-alarm rate <= FAMILY_ALPHA
+    jobs = [dataclasses.replace(j, alpha=checks.FAMILY_ALPHA / len(jobs)) for j in jobs]
     reported = [0]
 
     def flush_done() -> None:  # on_case in the configured order, as far as every case is done
@@ -789,7 +1082,8 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
             for k, job in enumerate(jobs):
                 with (job.sinks or _no_sink)(job.plan) as sink:
                     res = run_case(job.plan, job.plant, job.cfg, rng=job.rng, initial_rng=job.initial_rng,
-                                   sink=sink, cancel=cancel, progress=progress)
+                                   sink=sink, cancel=cancel, progress=progress, long_rng=job.long_rng,
+                                   faults=job.faults, alpha=job.alpha)
                 on_result(k, res)
                 if cancel is not None:
                     cancel.check()
