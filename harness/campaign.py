@@ -788,7 +788,9 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
     norm) and ``static_completeness_percent_norm_difference``; Table 2 as
     ``t2_<model>_<n_c>_pct`` (error norm, %); LQG as ``lqg_<feedback>_nc<n_c>_sigma_u_<level>`` (N^2)
     and ``lqg_<feedback>_nc<n_c>_<method>_sigma_y_<level>`` ((m/s)^2), see ``lqg_at_effort``;
-    closed loop as ``cl_<case>_z_sigma_y`` / ``_z_sigma_u``: (simulated - analytic sampled) / standard error.
+    closed loop as ``cl_<case>_z_sigma_y`` / ``_z_sigma_u``: (simulated - analytic sampled) / standard error,
+    ``cl_<case>_verdict`` and the cell's closed-loop ``verdict`` ("passed" / "failed", ``harness.stages.verdicts``)
+    with its ``failed_checks`` (``<case>:<row>:<check>`` joined by "+").
     """
     c = data.cell
     values = dict(c.values)
@@ -830,6 +832,11 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
         for key in ("sigma_y", "sigma_u"):
             s = case[key]
             row[f"{name}_z_{key}"] = (s["simulated"] - s["analytic_sampled"]) / s["std_error"]
+        if "verdict" in case:
+            row[f"{name}_verdict"] = case["verdict"]
+    checks = data.summary.get("checks")
+    if checks is not None:
+        row.update(verdict=checks["verdict"], failed_checks="+".join(checks["failed"]))
     return row
 
 
@@ -1098,6 +1105,17 @@ def _noise(row: Mapping, cell: Cell) -> float:
     return float(cell.config.impulse.noise_rms_fraction)
 
 
+def _verdict_counts(rows: Sequence[Mapping]) -> str:
+    """The closed-loop validation verdicts of the cells, counted (a sentence for summary.md)."""
+    v = [str(r["verdict"]) for r in rows if r.get("verdict") not in (None, "")]
+    if not v:
+        return "Closed-loop validation: no cell has a verdict (no closed loop ran).\n"
+    failed = [str(r["cell_id"]) for r in rows if r.get("verdict") == "failed"]
+    return (f"Closed-loop validation: {v.count('passed')} cells passed every check, {len(failed)} failed"
+            + (f" ({', '.join(failed)}; see `failed_checks` in cells.csv)" if failed else "")
+            + f", {len(rows) - len(v)} without a verdict.\n")
+
+
 def summary_markdown(root: Path, camp: Campaign, datas: Sequence[CellData], rows: Sequence[Mapping]) -> str:
     """``summary.md``: cell counts, Table 2 and identification errors per noise level, LQG bands, claims.
 
@@ -1114,6 +1132,7 @@ def summary_markdown(root: Path, camp: Campaign, datas: Sequence[CellData], rows
     out = [f"# Campaign summary\n",
            f"Campaign: {camp.source}; {len(rows)} cells: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
            + (f"; median cell wall time {np.median(walls):.0f} s" if walls else "") + ".\n",
+           _verdict_counts(rows),
            "Intervals are 95 % Student-t intervals of the mean over seeds (ratios: of the mean log10 ratio, "
            "shown as ratios). Verdict: the CI entirely on the claim's side -> **reproduced**; entirely on the "
            "other side -> **not reproduced**; otherwise **inconclusive** at this N. "

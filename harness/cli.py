@@ -1,7 +1,9 @@
 """The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover, run campaigns.
 
 Expected errors (bad config, existing output, bad MCAP file) print one line
-``harness: error: ...`` and exit with code 2; an interrupted run exits 130.
+``harness: error: ...`` and exit with code 2; an interrupted run exits 130; a run whose
+closed-loop validation check failed exits 3 after writing everything (unless
+``closed_loop.fail_on_check = false`` or ``--no-fail-on-check``).
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ from harness.io.codec import CodecError
 from harness.io.rundir import CONFIG, RunDirError
 from harness.io.record import recover_main
 from harness.io.view import replay_main
-from harness.run import run_experiment, simulate_from_run
+from harness.run import failed_checks, run_experiment, simulate_from_run
 from harness.sim import truss
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+#: A closed-loop validation check failed (``harness.stages.verdicts``); everything was written.
+EXIT_CHECK_FAILED = 3
 #: Expected errors: one line and exit 2, no traceback.
 EXPECTED_ERRORS = (ConfigError, RunDirError, CodecError)
 #: What ``harness simulate`` needs in the run it starts from.
@@ -33,9 +37,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``harness run``: the configured stages into a new run directory."""
     # "" is an error (no stage), not "all stages"
     cfg = load_config(args.config, stages=None if args.stages is None else tuple(args.stages.split(",")))
+    if args.no_fail_on_check:
+        cfg = dataclasses.replace(cfg, closed_loop=dataclasses.replace(cfg.closed_loop, fail_on_check=False))
     run_dir = run_experiment(cfg, out=Path(args.out) if args.out else None, force=args.force, cancel=args.cancel)
     print(f"run complete: {run_dir}")
-    return 0
+    return _check_status(run_dir, fail=cfg.closed_loop.fail_on_check)
+
+
+def _check_status(run_dir: Path, *, fail: bool) -> int:
+    """EXIT_CHECK_FAILED (with one line naming the failed checks) if the run's manifest records one, else 0."""
+    failed = failed_checks(run_dir)
+    if not failed:
+        if failed is not None:
+            print("closed-loop validation: every check passed")
+        return 0
+    shown = ", ".join(failed[:6]) + (f" and {len(failed) - 6} more" if len(failed) > 6 else "")
+    print(f"harness: validation failed: {len(failed)} check(s): {shown} (see {run_dir / 'report.md'} or "
+          f"closed_loop/covariance.csv)", file=sys.stderr)
+    return EXIT_CHECK_FAILED if fail else 0
 
 
 def cmd_generate_models(args: argparse.Namespace) -> int:
@@ -74,12 +93,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     for key in ("rho", "duration_s", "rerun"):
         if getattr(args, key) is not None:
             over[key] = getattr(args, key)
+    if args.no_fail_on_check:
+        over["fail_on_check"] = False
     # validated as a config that runs the closed loop (the source run may have stopped after identify)
     cfg = dataclasses.replace(cfg, stages=STAGES, closed_loop=dataclasses.replace(cfg.closed_loop, **over))
     validate(cfg)
     out = simulate_from_run(run, cfg, cancel=args.cancel)
     print(f"simulations written to {out}")
-    return 0
+    return _check_status(out, fail=cfg.closed_loop.fail_on_check)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -101,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="run directory (default: recordings/run-<time>-seed<seed>)")
     r.add_argument("--force", action="store_true", help="replace an existing run directory")
     r.add_argument("--stages", help="comma-separated prefix of: plant,impulse,identify,control,closed_loop")
+    r.add_argument("--no-fail-on-check", action="store_true",
+                   help=f"exit 0 even if a validation check failed (default: exit {EXIT_CHECK_FAILED})")
     r.set_defaults(func=cmd_run)
     g = sub.add_parser("generate-models", help="write the committed MJCF files from the truss generator")
     g.add_argument("--dir", default="models")
@@ -112,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rho", type=float)
     s.add_argument("--duration-s", dest="duration_s", type=float, help="simulated time after burn-in (0: auto)")
     s.add_argument("--rerun", choices=RERUN_MODES)
+    s.add_argument("--no-fail-on-check", action="store_true",
+                   help=f"exit 0 even if a validation check failed (default: exit {EXIT_CHECK_FAILED})")
     s.set_defaults(func=cmd_simulate)
     rp = sub.add_parser("replay", help="rebuild the Rerun view of a recorded MCAP file")
     rp.add_argument("file")

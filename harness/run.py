@@ -31,8 +31,11 @@ from harness.stages.control import control
 from harness.stages.identify import IdentifyResult, identify, required_modes
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
+from harness.stages.verdicts import FAMILY_ALPHA
 
 REPORT = "report.md"
+#: The manifest summary's key of the validation verdict (``checks_summary``; the CLI's exit status reads it).
+CHECKS = "checks"
 SIMULATIONS = "simulations"
 #: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
 LIVE_VIEWERS = ("spawn", "serve")
@@ -163,6 +166,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 cl = run_closed_loop(run, cfg, ident, p, progress=inner, cancel=cancel)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl, cl))
                 prog.summary["closed_loop"] = cl.summary()
+                prog.summary[CHECKS] = checks_summary(cl)
 
 
 def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantResult, *,
@@ -196,6 +200,29 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
     artifacts.write_closed_loop(run, cl)
     plots.plot_closed_loop(run, cl)
     return cl
+
+
+def checks_summary(cl: ClosedLoopResult) -> dict[str, object]:
+    """The run's validation verdict for the manifest: ``verdict`` and the failed ``"<case>:<row>:<check>"``.
+
+    Parameters
+    ----------
+    cl : the closed-loop stage's result.
+    """
+    return {"verdict": cl.verdict, "family_alpha": FAMILY_ALPHA,
+            "failed": [f"{c.name}:{x}" for c in cl.cases for x in c.failed_checks()]}
+
+
+def failed_checks(run_dir: Path) -> list[str] | None:
+    """The failed checks recorded in a finished run's manifest (None: no closed-loop verdict there).
+
+    Parameters
+    ----------
+    run_dir : a run (or simulations) directory.
+    """
+    m = read_manifest(run_dir)
+    checks = (m or {}).get("summary", {}).get(CHECKS)
+    return None if checks is None else list(checks["failed"])
 
 
 def check_cases(cfg: Config, ident: IdentifyResult) -> None:
@@ -265,3 +292,4 @@ def _simulate(run: RunDir, cfg: Config, p: PlantResult, ident: IdentifyResult, *
     with prog.finalizing(), prog.stage("closed_loop"):
         cl = run_closed_loop(run, cfg, ident, p, progress=progress.indented(), cancel=cancel)
         prog.summary["closed_loop"] = cl.summary()
+        prog.summary[CHECKS] = checks_summary(cl)

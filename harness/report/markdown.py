@@ -7,7 +7,9 @@ import numpy as np
 from harness.config import Config
 from harness.report.claims import claims_markdown, table2_comparison_markdown
 from harness.report.tables import table_to_markdown
-from harness.stages.closed_loop import BURN_IN_TIME_CONSTANTS, MIN_RUN_TIME_CONSTANTS, ClosedLoopResult
+from harness.stages.closed_loop import (BURN_IN_TIME_CONSTANTS, CHECKS, MIN_RUN_TIME_CONSTANTS, ClosedLoopResult,
+                                       check_text)
+from harness.stages.verdicts import FAMILY_ALPHA
 from harness.stages.control import ControlResult
 from harness.stages.identify import IdentifyResult
 
@@ -90,11 +92,13 @@ def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
                       f"{r.simulated:.5g} ± {r.std_error:.2g} | {r.predicted_std_error:.2g} | "
                       f"{'yes' if r.within_3se else 'NO'} | {r.twin_simulated:.5g} | "
                       f"{r.difference:+.2g} ± {r.difference_se:.2g} | {'yes' if r.within_3se_difference else 'NO'} | "
-                      f"{r.estimate:.6g} ± {r.estimate_se:.2g} | {100 * r.estimate_se / r.estimate:.3f} % |")
+                      + (f"{r.estimate:.6g} ± {r.estimate_se:.2g} | {100 * r.estimate_se / r.estimate:.3f} % |"
+                         if not r.estimate_note else f"{r.estimate_note} | |"))
         timing.append(f"{case}: {c.simulated_s:g} s simulated ({c.start} start, burn-in {c.burn_in_s:g} s) in "
                       f"{c.wall_s:.1f} s wall, of which the twin {c.twin_wall_s:.2f} s")
         if c.finding:
             findings.append(f"- {case}: {c.finding}")
+        findings.append(f"- {case}: {c.cause_text or 'MuJoCo vs twin: cause: not significant'}")
     if cl.start == "stationary":
         start = f"from a draw of the loop's stationary distribution (burn-in {cl.burn_in_s:g} s)"
     else:
@@ -114,13 +118,51 @@ def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
             "noise from the same initial state. (c) - (d) is batch-paired, so the noise the two share cancels; the "
             "estimate (b) + (c) - (d) is MuJoCo's value with the standard error of the difference only. Pass: "
             "(c) within 3 SE of (b), SE = predicted SE + SE of (c) - (d) (a bound on SE(c) by Minkowski's "
-            "inequality), and (c) - (d) within 3 of its SE; a significant difference is a finding about "
-            "the MuJoCo truss, listed below, not a failure.\n\n" + "\n".join(md) + "\n")
+            "inequality), and (c) - (d) within 3 of its SE (legacy columns, no family correction: the verdicts "
+            "are in the table above).\n\n" + "\n".join(md) + "\n")
     if timing:
         text += "\n" + "; ".join(timing) + ".\n"
-        text += "\nFindings: " + ("none (MuJoCo and its linear twin agree within 3 SE in every simulated case).\n"
-                                  if not findings else "\n\n" + "\n".join(findings) + "\n")
-    return text
+        text += "\nMuJoCo vs its twin, and the cause of a significant difference (rerun at other noise " \
+                "intensities):\n\n" + "\n".join(findings) + "\n"
+    return verdicts_markdown(res) + "\n" + text
+
+
+def verdicts_markdown(res: ClosedLoopResult) -> str:
+    """The verdict of every check of sigma_y and sigma_u per case, with its power (``harness.stages.verdicts``).
+
+    Parameters
+    ----------
+    res : the closed-loop stage's result.
+    """
+    md = [f"**Closed-loop verdict: {res.verdict.upper()}** (family-wise false-alarm rate "
+          f"{100 * FAMILY_ALPHA:g} % over all rows and checks of the run: Holm within each case at "
+          f"{100 * FAMILY_ALPHA:g} % / cases). Each check's \"detects\" is the relative error in the quantity it "
+          "detects with 95 % probability: \"passed\" means no error above it, nothing finer. plain: MuJoCo vs "
+          "the sampled analysis; paired: MuJoCo vs its linear twin on the same noise (blind to what they "
+          "share); long twin: the twin alone, long, vs the analysis (blind to MuJoCo's plant); trajectory: "
+          "sample-by-sample MuJoCo - twin NRMS vs its limit. Every row's verdicts are in "
+          "closed_loop/covariance.csv.", "",
+          "| case | quantity | verdict | " + " | ".join(CHECKS) + " |", "|---|---|---|" + "---|" * len(CHECKS)]
+    for c in res.cases:
+        if not c.rows:
+            md.append(f"| {c.name} | {c.status} | not simulated |" + " |" * len(CHECKS))
+            continue
+        for r in c.rows[:2]:
+            md.append(f"| {c.name} | {r.quantity} | {r.verdict} | " + " | ".join(check_text(r, k) for k in CHECKS)
+                      + " |")
+        failed = [x for x in c.failed_checks() if x.split(":")[0] not in ("sigma_y", "sigma_u")]
+        if failed:
+            md.append(f"| {c.name} | channels | failed | {', '.join(failed)} |" + " |" * (len(CHECKS) - 1))
+    return "\n".join(md) + "\n"
+
+
+def _verdict_line(res: ClosedLoopResult | None) -> str:
+    """The closed-loop verdict for the top of report.md (empty before the closed loop ran)."""
+    if res is None:
+        return ""
+    failed = "; ".join(f"{c.name}: {', '.join(c.failed_checks())}" for c in res.cases if c.failed_checks())
+    return (f"\n**Closed-loop verdict: {res.verdict}**" + (f" ({failed})" if failed else "")
+            + " (details: Closed loop in MuJoCo).\n")
 
 
 def report_markdown(cfg: Config, identified: IdentifyResult, control: ControlResult,
@@ -138,7 +180,7 @@ def report_markdown(cfg: Config, identified: IdentifyResult, control: ControlRes
     figs = "\n".join(f"![{fb} N_C={n_c}](figures/lqg_{fb}_nc{n_c}.png)" for fb in ctl.feedback_sets
                      for n_c in ctl.rom_sizes)
     text = f"""# Run report
-
+{_verdict_line(closed_loop)}
 Seed {cfg.seed}. Every number below was computed in this run; the paper's values are quoted for comparison.
 
 ## Identification

@@ -431,8 +431,8 @@ class ClosedLoopResult:
 
 
 #: Why an estimate is withheld (``CovarianceRow.estimate_note``).
-ESTIMATE_WITHHELD = ("withheld: the twin's long run failed its check against the analytic value, so the control "
-                     "variate (b) + (c) - (d) would carry the twin's error")
+ESTIMATE_WITHHELD = ("withheld: the twin's long run failed its check against the analytic value (the control "
+                     "variate (b) + (c) - (d) would carry the twin's error)")
 #: The checks of every row (``harness.stages.verdicts``).
 CHECKS = checks.CHECKS
 #: Sources of the paired batch sums (``BatchStats``): MuJoCo, then the linear twin.
