@@ -6,9 +6,11 @@ fault lives, while the analysis (the analytic covariances, the predicted standar
 does not know of them:
 
 * shared by MuJoCo and both twins (the simulation's own parts): ``sensor_noise_scale`` (the
-  amplitude of v_k in ``NoiseSource``), ``wrong_feedback`` (the controller fed another sensor's
-  row in one input), ``late_state_update`` (the controller state updated with the previous
-  tick's measurement);
+  amplitude of v_k in ``NoiseSource``); the controller faults ``wrong_feedback`` (the controller
+  fed another sensor's row in one input) and ``late_state_update`` (the controller state updated
+  with the previous tick's measurement) when ``controller_scope = "shared"`` (a wrong controller
+  realization, which the twins run too), in MuJoCo's loop alone with ``"mujoco"`` (the running
+  implementation's timing or wiring, unlike the analysed loop the twins are);
 * MuJoCo only (a plant unlike its model): ``sensor_sign_flip`` (one sensor's reading negated),
   ``stiffness_scale`` (every bar's EA), ``actuator_gain`` (the motors' gear), ``damping_scale``
   (the modal damping matrix, i.e. every zeta), ``actuator_cubic_per_n2`` (an artificial
@@ -27,8 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness.sim.plant import Plant
+from moms import lqg, statistics
 from moms.lqg import SampledLqgDesign
 from moms.types import SecondOrderModel, StateSpace
+
+
+#: Where the controller faults act (``LoopFaults.controller_scope``).
+CONTROLLER_SCOPES = ("shared", "mujoco")
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,7 @@ class LoopFaults:
     actuator_gain : factor on the actuators' gear in MuJoCo (control and disturbance force alike).
     damping_scale : factor on MuJoCo's modal damping matrix.
     actuator_cubic_per_n2 : c of the actuator force f -> f + c f^3 in MuJoCo, 1/N^2.
+    controller_scope : where the controller faults act: ``"shared"`` (MuJoCo and the twins) or ``"mujoco"``.
     """
 
     sensor_noise_scale: float = 1.0
@@ -55,17 +63,21 @@ class LoopFaults:
     actuator_gain: float = 1.0
     damping_scale: float = 1.0
     actuator_cubic_per_n2: float = 0.0
+    controller_scope: str = "shared"
+
+    def __post_init__(self) -> None:
+        if self.controller_scope not in CONTROLLER_SCOPES:
+            raise ValueError(f"controller_scope = {self.controller_scope!r}: must be one of {CONTROLLER_SCOPES}")
 
     @property
-    def shared(self) -> bool:
-        """Whether a fault is in a part MuJoCo and the twins share (noise source, controller)."""
-        return self.sensor_noise_scale != 1.0 or self.wrong_feedback is not None or self.late_state_update
+    def controller(self) -> bool:
+        """Whether a controller fault is set."""
+        return self.wrong_feedback is not None or self.late_state_update
 
     @property
-    def mujoco_only(self) -> bool:
-        """Whether a fault is in the MuJoCo plant alone."""
-        return (self.sensor_sign_flip is not None or self.stiffness_scale != 1.0 or self.actuator_gain != 1.0
-                or self.damping_scale != 1.0 or self.actuator_cubic_per_n2 != 0.0)
+    def twin_controller(self) -> bool:
+        """Whether the twins run the faulted controller."""
+        return self.controller and self.controller_scope == "shared"
 
 
 NO_FAULTS = LoopFaults()
@@ -167,3 +179,53 @@ def faulty_design(design: SampledLqgDesign, faults: LoopFaults) -> SampledLqgDes
     ctrl, rows = faulty_controller(design.controller, tuple(design.continuous.feedback_rows), faults)
     return dataclasses.replace(design, controller=ctrl,
                                continuous=dataclasses.replace(design.continuous, feedback_rows=rows))
+
+
+@dataclass(frozen=True, eq=False)
+class LinearEffect:
+    """Stationary sigma_y ((m/s)^2) and sigma_u (N^2) of a loop, and the fault's relative effect on them.
+
+    Attributes
+    ----------
+    sigma_y, sigma_u : of the faulted linear loop; rel_y, rel_u : sigma / sigma_nominal - 1
+        (inf if the faulted loop is unstable).
+    """
+
+    sigma_y: float
+    sigma_u: float
+    rel_y: float
+    rel_u: float
+
+
+def linear_effect(truth: SecondOrderModel, design: SampledLqgDesign, faults: LoopFaults, *,
+                  mujoco_faults: bool, shared_faults: bool) -> LinearEffect:
+    """The fault's effect on sigma from the faulted *linear* loop (the cubic term has none at this order).
+
+    Parameters
+    ----------
+    truth : the unfaulted linear truth.
+    design : the sampled design the analysis knows.
+    faults : the faults.
+    mujoco_faults : apply the faults MuJoCo runs and the twins do not (the plant's; the controller's
+        with ``controller_scope = "mujoco"``);
+    shared_faults : apply the ones the twins run too (noise; the controller's if ``"shared"``).
+        MuJoCo runs both.
+    """
+    w = design.continuous.weights
+    n_u, n_z = truth.B.shape[1], len(design.continuous.feedback_rows)
+
+    def sigmas(tr: SecondOrderModel, des: SampledLqgDesign, v_scale: float) -> tuple[float, float]:
+        loop = lqg.assemble_sampled_loop(lqg.to_modal_coordinates(tr.state_space()), des)
+        if not np.max(np.abs(np.linalg.eigvals(loop.a))) < 1:
+            return np.inf, np.inf
+        e = np.diag(np.r_[np.full(n_u, w.w_intensity), np.full(n_z, v_scale ** 2 * w.v_intensity)]) / design.period_s
+        n_y = tr.C_vel.shape[0]
+        return tuple(statistics.trace_estimator_variance(loop.a, loop.b, loop.c[sl], loop.d[sl], e).mean
+                     for sl in (slice(0, n_y), slice(n_y, None)))
+
+    y0, u0 = sigmas(truth, design, 1.0)
+    tr = faulty_truth(truth, faults) if mujoco_faults else truth
+    shared_ctrl = faults.controller_scope == "shared"
+    des = faulty_design(design, faults) if (shared_faults if shared_ctrl else mujoco_faults) else design
+    y1, u1 = sigmas(tr, des, faults.sensor_noise_scale if shared_faults else 1.0)
+    return LinearEffect(sigma_y=y1, sigma_u=u1, rel_y=y1 / y0 - 1.0, rel_u=u1 / u0 - 1.0)

@@ -642,7 +642,7 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     if long_rng is None:
         long_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
     truth_modal = None
-    if faults.wrong_feedback is not None or faults.late_state_update:
+    if faults.twin_controller:
         truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     pair = _simulate_pair(plan, plant, cfg, rng=rng, initial_rng=initial_rng, scale=1.0, faults=faults,
                           truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress)
@@ -686,13 +686,18 @@ def _noise_cov(plan: CasePlan, *, scale: float, faults: LoopFaults) -> tuple[np.
 
 def _simulated_loop(plan: CasePlan, faults: LoopFaults, truth_modal: StateSpace | None) -> tuple[
         StateSpace, sim.DiscreteController]:
-    """The linear loop the twins run and the controller MuJoCo runs: ``plan``'s, or with the controller faults."""
-    if truth_modal is None:
+    """The linear loop the twins run and the controller MuJoCo runs: ``plan``'s, or with the controller faults.
+
+    ``truth_modal`` (the continuous truth in modal coordinates) is needed when the twins run a faulted controller.
+    """
+    if not faults.controller:
         return plan.loop, plan.controller
     design = sim_faults.faulty_design(plan.design, faults)
     c = design.controller
     ctrl = sim.DiscreteController(a=c.a, b=c.b, c=c.c, d=c.d, dt_s=plan.period_s,
                                   feedback_rows=np.array(design.continuous.feedback_rows))
+    if not faults.twin_controller:
+        return plan.loop, ctrl
     return lqg.assemble_sampled_loop(truth_modal, design), ctrl
 
 
@@ -707,10 +712,10 @@ def _simulate_pair(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *,
     noise = sim.NoiseSource(W=big_w, V=big_v, dt_s=period, rng=rng)
     loop, controller = _simulated_loop(plan, faults, truth_modal)
     s0 = np.sqrt(scale) * plan.initial_state(initial_rng)
-    s0 = np.r_[s0, np.zeros(loop.n_states - s0.size)]  # a late-update controller's extra states start at 0
-    q0, v0, _ = plan.physical_state(s0[:plan.loop.n_states])
-    xi0 = s0[plan.modal_to_physical.shape[0]:]
-    twin = sim.LinearTwin(loop, n_y=n_y, s0=s0)
+    q0, v0, xi0 = plan.physical_state(s0)
+    # a late-update controller's extra states start at 0
+    xi0 = np.r_[xi0, np.zeros(controller.a.shape[0] - xi0.size)]
+    twin = sim.LinearTwin(loop, n_y=n_y, s0=np.r_[s0, np.zeros(loop.n_states - s0.size)])
     stats = BatchStats(cfg.n_batches, plan.n_ticks // cfg.n_batches, n_y, n_u)
     t0 = time.perf_counter()
     twin_wall = [0.0]
@@ -845,7 +850,7 @@ def _case_result(plan: CasePlan, truss, stats: BatchStats, wall: float, twin_wal
     diff_se = est.difference_std_error / np.sqrt(kappa)  # batch-means bias removed (module docstring)
     analytic = np.array([b for _, _, b, _ in quantities])
     nrms = stats.trajectory_nrms()
-    chk = checks.check_case(analytic=analytic, simulated=est.mean_a, plain_se=pred + diff_se,
+    chk = checks.check_case(analytic=analytic, simulated=est.mean_a, predicted_se=pred,
                             difference=est.difference, difference_se=diff_se, long_twin=long.value,
                             long_twin_se=long.se, nrms=nrms, n_batches=nb, alpha=alpha)
     rows = []
@@ -1011,7 +1016,10 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
                 *, rngs: Callable[[str], np.random.Generator], sinks: SinkFactory | None = None,
                 on_case: Callable[[CaseResult], None] | None = None, cancel: CancelToken | None = None,
                 progress: Reporter | None = None, workers: int = 1, faults: LoopFaults = NO_FAULTS) -> ClosedLoopResult:
-    """Every configured case: plan, simulate (with a sink per simulated case), estimate.
+    """Every configured case: plan, simulate (with a sink per simulated case), estimate, check.
+
+    Each simulated case's checks are one family at level ``FAMILY_ALPHA`` / (simulated cases)
+    (``harness.stages.verdicts``); its long twin draws from ``rngs(f"closed-loop/{c.name}/long-twin")``.
 
     Parameters
     ----------
@@ -1032,9 +1040,6 @@ def closed_loop(model: IdentifiedModel, plant: PlantResult, cfg: ClosedLoopConfi
         cases are independent). ``<= 1`` runs them here, one after the other. The
         results do not depend on it (each case's noise and start come from its own streams).
     faults : faults injected into every simulated case (``harness.sim.faults``; the fault tests).
-
-    Each simulated case's checks are one family at level ``FAMILY_ALPHA`` / (simulated cases)
-    (``harness.stages.verdicts``), and its long twin draws from ``rngs(f"closed-loop/{c.name}/long-twin")``.
     """
     truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     results: list[CaseResult | None] = []

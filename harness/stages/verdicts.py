@@ -2,11 +2,16 @@
 
 Four checks per covariance row (sigma_y, sigma_u, each sensor's and actuator's variance):
 
-plain       MuJoCo (c) vs the sampled analytic value (b), SE = predicted SE + difference SE
-            (Minkowski, ``harness.stages.closed_loop``); normal reference.
+plain       MuJoCo (c) vs the sampled analytic value (b), SE = predicted SE + min(difference SE,
+            predicted SE) (Minkowski, ``harness.stages.closed_loop``); normal reference. The cap: under
+            "no error" the difference SE is ~1/200 of the predicted one; a difference SE above it means
+            MuJoCo and its twin are not paired (below), and must not widen this check's SE.
 paired      MuJoCo (c) vs its twin (d) on the same noise, SE of the batch-means difference
             (corrected by the exact kappa); Student t with n_batches - 1 degrees of freedom.
             Sees what MuJoCo adds to the linear loop (plant, integration), not what they share.
+            Also failed (p = 0) when the difference SE exceeds the twin's own predicted SE: for two
+            series of equal spread that means a correlation below 1/2, i.e. the twin does not describe
+            MuJoCo (a diverging or different plant), whatever the means say.
 long_twin   the long run of the twin alone (``harness.sim.long_twin``) vs (b), exact SE:
             sees what the twin and MuJoCo share (noise scaling, the controller as run) and
             the covariance formula itself. Together with ``paired`` it makes (c) vs (b) precise.
@@ -85,7 +90,7 @@ class CaseChecks:
     detectable: dict[str, np.ndarray]
 
 
-def check_case(*, analytic: np.ndarray, simulated: np.ndarray, plain_se: np.ndarray, difference: np.ndarray,
+def check_case(*, analytic: np.ndarray, simulated: np.ndarray, predicted_se: np.ndarray, difference: np.ndarray,
                difference_se: np.ndarray, long_twin: np.ndarray, long_twin_se: np.ndarray, nrms: np.ndarray,
                n_batches: int, alpha: float) -> CaseChecks:
     """The four checks of a case's rows and their power.
@@ -94,7 +99,7 @@ def check_case(*, analytic: np.ndarray, simulated: np.ndarray, plain_se: np.ndar
     ----------
     analytic : (n_q,) sampled analytic values (b).
     simulated : (n_q,) MuJoCo's time averages (c).
-    plain_se : (n_q,) SE of the plain check.
+    predicted_se : (n_q,) exact SE of the twin's average over the measured ticks.
     difference, difference_se : (n_q,) MuJoCo - twin and its SE.
     long_twin, long_twin_se : (n_q,) the long twin's averages and their exact SE.
     nrms : (n_q,) sample-by-sample normalized RMS of MuJoCo - twin.
@@ -106,10 +111,12 @@ def check_case(*, analytic: np.ndarray, simulated: np.ndarray, plain_se: np.ndar
     CaseChecks
     """
     dof = {"plain": None, "paired": float(n_batches - 1), "long_twin": None}
+    plain_se = predicted_se + np.minimum(difference_se, predicted_se)
     with np.errstate(invalid="ignore", divide="ignore"):
         z = {"plain": (simulated - analytic) / plain_se, "paired": difference / difference_se,
              "long_twin": (long_twin - analytic) / long_twin_se}
     p = {k: verdicts.two_sided_p(z[k], dof=dof[k]) for k in STATISTICAL_CHECKS}
+    p["paired"] = np.where(difference_se <= predicted_se, p["paired"], 0.0)  # not paired (docstring)
     m = analytic.size * len(STATISTICAL_CHECKS)
     reject = verdicts.holm_reject(np.concatenate([p[k] for k in STATISTICAL_CHECKS]), alpha=alpha)
     reject = reject.reshape(len(STATISTICAL_CHECKS), analytic.size)
