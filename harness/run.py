@@ -28,7 +28,8 @@ from harness.report import plots
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
-from harness.stages.identify import IdentifyResult, identify, required_modes
+from harness.sim.faults import NO_FAULTS, LoopFaults
+from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, required_modes
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
 from harness.stages.verdicts import FAMILY_ALPHA
@@ -163,14 +164,14 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
             with prog.stage("closed_loop"):
-                cl = run_closed_loop(run, cfg, ident, p, progress=inner, cancel=cancel)
+                cl = run_closed_loop(run, cfg, ident.model, p, progress=inner, cancel=cancel)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl, cl))
                 prog.summary["closed_loop"] = cl.summary()
                 prog.summary[CHECKS] = checks_summary(cl)
 
 
-def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantResult, *,
-                    progress: Reporter, cancel: CancelToken | None) -> ClosedLoopResult:
+def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantResult, *,
+                    progress: Reporter, cancel: CancelToken | None, faults: LoopFaults = NO_FAULTS) -> ClosedLoopResult:
     """The closed-loop stage with its recordings, covariance.csv after every case, then figures.
 
     The cases run on ``cfg.workers`` processes (0: one per core; each writes its own MCAP),
@@ -180,10 +181,11 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
     ----------
     run : where the recordings and tables go.
     cfg : the configuration (``closed_loop`` and ``control`` sections, seed).
-    ident : the identified model.
+    model : the identified model.
     p : the plant.
     progress : progress counters and lines.
     cancel : cancellation token.
+    faults : injected faults (``harness.sim.faults``; the fault tests), none by default.
     """
     done = []
 
@@ -193,7 +195,7 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
 
     # a live viewer is one stream for the run: its cases then run here, one after the other
     live = cfg.closed_loop.rerun in LIVE_VIEWERS
-    cl = closed_loop(ident.model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s),
+    cl = closed_loop(model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s), faults=faults,
                      sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
                      on_case=on_case, cancel=cancel, progress=progress,
                      workers=1 if live else cfg.workers or default_workers())
@@ -279,17 +281,29 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     lock = RunLock(out)
     lock.acquire()
     try:
-        _simulate(run, cfg, p, ident, progress=progress or Reporter(), cancel=cancel)
+        simulate_cases(run, cfg, p, ident.model, progress=progress or Reporter(), cancel=cancel)
     finally:
         lock.release()
     return out
 
 
-def _simulate(run: RunDir, cfg: Config, p: PlantResult, ident: IdentifyResult, *, progress: Reporter,
-              cancel: CancelToken | None) -> None:
+def simulate_cases(run: RunDir, cfg: Config, p: PlantResult, model: IdentifiedModel, *, progress: Reporter,
+                   cancel: CancelToken | None, faults: LoopFaults = NO_FAULTS) -> None:
+    """The closed-loop stage alone into ``run`` (locked by the caller): config, recordings, tables, manifest.
+
+    Parameters
+    ----------
+    run : the (new) directory written into.
+    cfg : the configuration with its closed-loop cases.
+    p : the plant.
+    model : the identified model.
+    progress : progress counters and lines.
+    cancel : cancellation token.
+    faults : injected faults (``harness.sim.faults``; the fault tests), none by default.
+    """
     write_text(run.root / CONFIG, to_toml(cfg))
     prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), progress=progress, cancel=cancel)
     with prog.finalizing(), prog.stage("closed_loop"):
-        cl = run_closed_loop(run, cfg, ident, p, progress=progress.indented(), cancel=cancel)
+        cl = run_closed_loop(run, cfg, model, p, progress=progress.indented(), cancel=cancel, faults=faults)
         prog.summary["closed_loop"] = cl.summary()
         prog.summary[CHECKS] = checks_summary(cl)

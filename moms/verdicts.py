@@ -12,10 +12,10 @@ least probability ``power`` (one-sided tail beyond c; the other tail only adds).
 reference, is the check's *detectable relative error* (``detectable_error``): a "passed" means
 "no error above it", nothing finer.
 
-Amplitude scaling. A difference that a perturbation argument predicts to scale as W^p with the
-noise intensity W is fitted by ``fit_scaling_exponent``: weighted least squares of d(s) = A s^p over
-the intensity factors s (A linear for fixed p, p profiled on a grid), with the profile-likelihood
-confidence interval {p : chi^2(p) - chi^2_min <= chi2_1(level)}.
+Amplitude scaling. A relative difference measured at noise-intensity factors s (same seeds) is
+fitted by ``fit_amplitude_scaling`` as r(s) = a + b s, batch by batch (the runs share their noise),
+and summarized by its local exponent p = b / (a + b) at s = 1 with a t interval: 0 for a difference
+constant in W, 1 for one that grows as W.
 
 References
 ----------
@@ -35,8 +35,6 @@ FAILED = "failed"
 NOT_SIGNIFICANT = "not significant"
 #: Probability with which an error of the detectable size is detected (``detectable_error``).
 DETECTION_POWER = 0.95
-#: Grid of the profiled exponent p in ``fit_scaling_exponent`` (step 0.005 over [-3, 3]).
-EXPONENT_GRID = np.linspace(-3.0, 3.0, 1201)
 
 
 def two_sided_p(z: np.ndarray, *, dof: float | None = None) -> np.ndarray:
@@ -139,23 +137,27 @@ def detectable_error(se: np.ndarray, reference: np.ndarray, *, crit: float, dof:
 
 @dataclass(frozen=True, eq=False)
 class ScalingFit:
-    """Fit of d(s) = A s^p to differences measured at intensity factors s.
+    """Fit of r(s) = a + b s to relative differences measured at intensity factors s, batch-paired.
+
+    The local exponent of |r| in s at s = 1 is p = d ln r / d ln s = b / (a + b): 0 for a difference
+    constant in s, 1 for one proportional to it (the two parts a perturbation argument separates).
 
     Attributes
     ----------
-    exponent : p at the chi-square minimum.
-    ci_low, ci_high : the profile-likelihood interval of p at ``level`` (clipped to the grid:
-        an end on the grid's edge means "unbounded that way").
-    amplitude : A at the minimum (units of d).
-    chi2_min : the minimum weighted residual sum of squares (1 degree of freedom with 3 points).
+    intercept, slope : a and b (units of r) and their standard errors ``intercept_se``, ``slope_se``.
+    exponent : p = b / (a + b); exponent_se : its delta-method SE.
+    ci_low, ci_high : p -/+ t_{(1 + level) / 2, n - 1} exponent_se.
     level : confidence level of the interval.
     """
 
+    intercept: float
+    intercept_se: float
+    slope: float
+    slope_se: float
     exponent: float
+    exponent_se: float
     ci_low: float
     ci_high: float
-    amplitude: float
-    chi2_min: float
     level: float
 
     def contains(self, p: float) -> bool:
@@ -169,20 +171,23 @@ class ScalingFit:
         return bool(self.ci_low <= p <= self.ci_high)
 
 
-def fit_scaling_exponent(scales: np.ndarray, d: np.ndarray, se: np.ndarray, *, level: float = 0.99) -> ScalingFit:
-    """Weighted least-squares fit of d(s) = A s^p, p profiled, with its profile-likelihood interval.
+def fit_amplitude_scaling(scales: np.ndarray, batches: np.ndarray, *, se_scale: float = 1.0,
+                          level: float = 0.99) -> ScalingFit:
+    """Batch-paired least squares of r(s) = a + b s and the local exponent b / (a + b) with its interval.
 
-    For fixed p the model is linear in A: A(p) = sum(w f d) / sum(w f^2), f = s^p, w = 1 / se^2,
-    chi^2(p) = sum w (d - A f)^2. The interval is {p : chi^2(p) <= chi^2_min + chi2_1^-1(level)}.
+    The runs at the different s share their noise (same seeds), so their errors are strongly
+    correlated: each batch i gets its own least-squares (a_i, b_i) over the scales, and the means
+    over the n batches have the batch-means covariance (Law 2015, Sec. 11.2: common random numbers).
 
     Parameters
     ----------
     scales : (k,) array
-        Intensity factors s > 0 (k >= 2).
-    d : (k,) array
-        Measured differences at each s (e.g. relative MuJoCo - twin differences).
-    se : (k,) array
-        Their standard errors, > 0.
+        Intensity factors s > 0, k >= 2, not all equal.
+    batches : (n, k) array
+        Relative difference of each batch at each s, n >= 3.
+    se_scale : float
+        Factor on the batch-means standard errors (1 / sqrt(kappa) for batches shorter than the
+        correlation time).
     level : float
         Confidence level of the interval.
 
@@ -190,14 +195,20 @@ def fit_scaling_exponent(scales: np.ndarray, d: np.ndarray, se: np.ndarray, *, l
     -------
     ScalingFit
     """
-    s, d, se = (np.asarray(x, dtype=float) for x in (scales, d, se))
-    if s.shape != d.shape or s.shape != se.shape or s.size < 2 or np.any(s <= 0) or np.any(~(se > 0)):
-        raise ValueError(f"scales {s.shape}, d {d.shape}, se {se.shape}: need equal shapes, >= 2 points, s > 0, se > 0")
-    w = 1.0 / se ** 2
-    f = s[None, :] ** EXPONENT_GRID[:, None]  # (n_grid, k)
-    amp = (f * w * d).sum(axis=1) / (f * f * w).sum(axis=1)
-    chi2 = ((d - amp[:, None] * f) ** 2 * w).sum(axis=1)
-    i = int(np.argmin(chi2))
-    inside = EXPONENT_GRID[chi2 <= chi2[i] + float(scipy.stats.chi2(1).ppf(level))]
-    return ScalingFit(exponent=float(EXPONENT_GRID[i]), ci_low=float(inside.min()), ci_high=float(inside.max()),
-                      amplitude=float(amp[i]), chi2_min=float(chi2[i]), level=level)
+    s = np.asarray(scales, dtype=float)
+    r = np.asarray(batches, dtype=float)
+    if r.ndim != 2 or r.shape[1] != s.size or r.shape[0] < 3 or s.size < 2 or np.ptp(s) == 0 or np.any(s <= 0):
+        raise ValueError(f"scales {s.shape}, batches {r.shape}: need (n >= 3, k >= 2) batches, distinct s > 0")
+    design = np.column_stack([np.ones_like(s), s])
+    coef = np.linalg.lstsq(design, r.T, rcond=None)[0].T  # (n, 2): a_i, b_i
+    n = coef.shape[0]
+    mean = coef.mean(axis=0)
+    cov = np.cov(coef.T, ddof=1) / n * se_scale ** 2
+    a, b = mean
+    grad = np.array([-b, a]) / (a + b) ** 2  # d(b / (a + b)) / d(a, b)
+    p_se = float(np.sqrt(max(grad @ cov @ grad, 0.0)))
+    p = float(b / (a + b))
+    half = float(scipy.stats.t(n - 1).ppf(0.5 + level / 2)) * p_se
+    return ScalingFit(intercept=float(a), intercept_se=float(np.sqrt(cov[0, 0])), slope=float(b),
+                      slope_se=float(np.sqrt(cov[1, 1])), exponent=p, exponent_se=p_se, ci_low=p - half,
+                      ci_high=p + half, level=level)

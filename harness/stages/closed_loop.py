@@ -654,17 +654,17 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     k = max((0, 1), key=lambda i: abs(res.rows[i].difference / res.rows[i].difference_se)
             if res.rows[i].verdict_paired == FAILED else -1.0)
     row = res.rows[k]
-    scales, rel, rel_se = [1.0], [row.difference / row.analytic_sampled], [row.difference_se / row.analytic_sampled]
+    scales, batches = [1.0], [_batch_differences(pair.stats, k) / row.analytic_sampled]
     for s in checks.CAUSE_INTENSITY_SCALES:
         if progress is not None:
             progress.line(f"{plan.case.name}: cause diagnosis: rerunning MuJoCo and twin at intensity x{s:g}")
         again = _simulate_pair(plan, plant, cfg, rng=copy.deepcopy(reruns[0]), initial_rng=copy.deepcopy(reruns[1]),
                                scale=s, faults=faults, truth_modal=truth_modal, sink=None, cancel=cancel, progress=None)
-        d, d_se = _difference(plan, again.stats, k)
         scales.append(s)
-        rel.append(d / (s * row.analytic_sampled))
-        rel_se.append(d_se / (s * row.analytic_sampled))
-    cause = checks.attribute_cause(row.quantity, np.array(scales), np.array(rel), np.array(rel_se))
+        batches.append(_batch_differences(again.stats, k) / (s * row.analytic_sampled))
+    kappa = (res.batch_kappa_sigma_y, res.batch_kappa_sigma_u)[k]
+    cause = checks.attribute_cause(row.quantity, np.array(scales), np.column_stack(batches),
+                                   se_scale=1.0 / np.sqrt(kappa))
     return dataclasses.replace(res, cause=cause.cause, cause_text=cause.text(), cause_exponent=cause.exponent,
                                cause_ci_low=cause.ci_low, cause_ci_high=cause.ci_high)
 
@@ -768,12 +768,12 @@ def _quantities(plan: CasePlan, truss) -> list[tuple[str, float, float, TraceEst
     return quantities
 
 
-def _difference(plan: CasePlan, stats: BatchStats, i: int) -> tuple[float, float]:
-    """MuJoCo - twin of row ``i`` and its kappa-corrected SE (sigma_y: 0, sigma_u: 1)."""
-    est = stats.estimates()
-    pred = (plan.predicted_y, plan.predicted_u)[i]
-    kappa = batch_kappa(pred, stats.complete_batches, stats.batch_ticks)
-    return float(est.difference[i]), float(est.difference_std_error[i]) / np.sqrt(kappa)
+def _batch_differences(stats: BatchStats, i: int) -> np.ndarray:
+    """(n_batches,) per-batch MuJoCo - twin of row ``i`` (sigma_y: 0, sigma_u: 1)."""
+    nb = stats.complete_batches
+    means = stats.sums[:, :nb] / stats.batch_ticks
+    part = slice(0, stats.n_y) if i == 0 else slice(stats.n_y, None)
+    return means[0, :, part].sum(axis=1) - means[1, :, part].sum(axis=1)
 
 
 @dataclass(frozen=True, eq=False)

@@ -40,7 +40,9 @@ W^(i/2) in the noise intensity W; E[y_1 y_2] is a third moment of a Gaussian, ze
 E|y|^2 - E|y_1|^2 = E|y_2|^2 + 2 E[y_1 y_3] + ... = O(W^2): the *relative* difference of a variance
 grows as W^1 (``PREDICTED_EXPONENT_NONLINEAR``). An integration or linear model error scales the
 response with it: relative difference W^0. The pair is rerun at ``CAUSE_INTENSITY_SCALES`` x (W, V),
-same seeds, and the exponent of |d(s)| ~ s^p is fitted with its 99 % interval.
+same seeds, r(s) = a + b s is fitted batch by batch (the runs share their noise, so their difference
+across s is measured far more precisely than each), and the local exponent b / (a + b) at s = 1
+is reported with its 99 % interval.
 """
 
 from __future__ import annotations
@@ -48,7 +50,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.stats
 
 from moms import verdicts
 from moms.verdicts import FAILED, NOT_SIGNIFICANT, PASSED
@@ -149,58 +150,53 @@ class CauseDiagnosis:
     cause : ``NOT_SIGNIFICANT`` (no significant difference, nothing rerun), ``CAUSE_AMPLITUDE``,
         ``CAUSE_NOT_AMPLITUDE`` or ``CAUSE_UNEXPLAINED``.
     quantity : the row diagnosed (sigma_y or sigma_u, the more significant), or "".
-    scales : (k,) intensity factors s (1 included); rel_difference, rel_se : (k,) (c - d) / (b) at each
-        s and its SE (empty if not significant).
-    exponent, ci_low, ci_high : fitted p of |d| ~ s^p and its ``CAUSE_LEVEL`` interval (NaN if not fitted).
-    chi2_min : the fit's minimum chi^2 (1 degree of freedom with three points).
+    scales : (k,) intensity factors s (1 first); rel_difference : (k,) (c - d) / (b) at each s.
+    exponent, ci_low, ci_high : the local exponent of the difference in W and its ``CAUSE_LEVEL``
+        interval (``moms.verdicts.fit_amplitude_scaling``; NaN if not fitted).
     """
 
     cause: str
     quantity: str
     scales: np.ndarray
     rel_difference: np.ndarray
-    rel_se: np.ndarray
     exponent: float
     ci_low: float
     ci_high: float
-    chi2_min: float
 
     def text(self) -> str:
         """One line for the report."""
         if self.cause == NOT_SIGNIFICANT:
             return "MuJoCo vs twin: no significant difference; cause: not significant"
-        pts = ", ".join(f"x{s:g}: {100 * d:+.3g} ± {100 * e:.2g} %"
-                        for s, d, e in zip(self.scales, self.rel_difference, self.rel_se))
-        return (f"{self.quantity} MuJoCo - twin at intensity {pts}; exponent {self.exponent:.2f} "
-                f"[{self.ci_low:.2f}, {self.ci_high:.2f}] ({100 * CAUSE_LEVEL:g} %), chi2 {self.chi2_min:.2g}; "
-                f"cause: {self.cause}")
+        pts = ", ".join(f"x{s:g}: {100 * d:+.3g} %" for s, d in zip(self.scales, self.rel_difference))
+        return (f"{self.quantity} MuJoCo - twin relative to (b) at intensity {pts}; exponent in W "
+                f"{self.exponent:.3f} [{self.ci_low:.3f}, {self.ci_high:.3f}] ({100 * CAUSE_LEVEL:g} %, predicted: "
+                f"{PREDICTED_EXPONENT_NONLINEAR:g} for a nonlinearity, {PREDICTED_EXPONENT_LINEAR:g} for a linear "
+                f"or integration error); cause: {self.cause}")
 
 
 NO_DIAGNOSIS = CauseDiagnosis(cause=NOT_SIGNIFICANT, quantity="", scales=np.zeros(0), rel_difference=np.zeros(0),
-                              rel_se=np.zeros(0), exponent=np.nan, ci_low=np.nan, ci_high=np.nan, chi2_min=np.nan)
+                              exponent=np.nan, ci_low=np.nan, ci_high=np.nan)
 
 
-def attribute_cause(quantity: str, scales: np.ndarray, rel_difference: np.ndarray, rel_se: np.ndarray) -> CauseDiagnosis:
+def attribute_cause(quantity: str, scales: np.ndarray, batches: np.ndarray, *, se_scale: float = 1.0) -> CauseDiagnosis:
     """Name the cause the scaling supports: amplitude (exponent 1), not amplitude (0), else unexplained.
 
-    A cause is named only when its predicted exponent is inside the 99 % interval, the other's is
-    not, and one power law fits (chi^2_min within the chi^2_1 99 % quantile).
+    A cause is named only when its predicted exponent is inside the 99 % interval and the other's is not.
 
     Parameters
     ----------
     quantity : the diagnosed row.
-    scales : (k,) intensity factors (1 included).
-    rel_difference : (k,) relative MuJoCo - twin difference at each.
-    rel_se : (k,) its SE.
+    scales : (k,) intensity factors (1 first).
+    batches : (n, k) relative MuJoCo - twin difference of each batch at each s (the runs share seeds).
+    se_scale : factor on the batch-means SEs (1 / sqrt(kappa)).
     """
-    fit = verdicts.fit_scaling_exponent(scales, rel_difference, rel_se, level=CAUSE_LEVEL)
-    good = fit.chi2_min <= float(scipy.stats.chi2(1).ppf(CAUSE_LEVEL))
+    fit = verdicts.fit_amplitude_scaling(scales, batches, se_scale=se_scale, level=CAUSE_LEVEL)
     nl, lin = fit.contains(PREDICTED_EXPONENT_NONLINEAR), fit.contains(PREDICTED_EXPONENT_LINEAR)
     cause = CAUSE_UNEXPLAINED
-    if good and nl and not lin:
+    if nl and not lin:
         cause = CAUSE_AMPLITUDE
-    elif good and lin and not nl:
+    elif lin and not nl:
         cause = CAUSE_NOT_AMPLITUDE
     return CauseDiagnosis(cause=cause, quantity=quantity, scales=np.asarray(scales, dtype=float),
-                          rel_difference=np.asarray(rel_difference, dtype=float), rel_se=np.asarray(rel_se, dtype=float),
-                          exponent=fit.exponent, ci_low=fit.ci_low, ci_high=fit.ci_high, chi2_min=fit.chi2_min)
+                          rel_difference=np.asarray(batches, dtype=float).mean(axis=0), exponent=fit.exponent,
+                          ci_low=fit.ci_low, ci_high=fit.ci_high)
