@@ -33,7 +33,7 @@ EXTRA_MODULES: tuple[str, ...] = (
     "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
     "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
     "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.stages.verdicts",
-    "harness.sim.faults", "harness.sim.long_twin")
+    "harness.sim.faults", "harness.sim.long_twin", "harness.report.readme")
 
 MOMS_MODULES = tuple(sorted(f"moms.{m.name}" for m in pkgutil.iter_modules(moms.__path__)))
 PARAMETER_SECTIONS = ("Parameters", "Other Parameters")

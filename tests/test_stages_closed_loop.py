@@ -177,7 +177,12 @@ def test_covariance_csv_columns_and_rows(stage_run):
     assert tuple(stage_run["header"]) == ("method", "n_c", "feedback", "rho", "quantity", "analytic_continuous",
                                           "analytic_sampled", "simulated", "std_error", "within_3se",
                                           "predicted_std_error", "twin_simulated", "difference", "difference_se",
-                                          "estimate", "estimate_se", "within_3se_difference")
+                                          "estimate", "estimate_se", "within_3se_difference", "long_twin",
+                                          "long_twin_se", "trajectory_nrms", "verdict", "verdict_plain",
+                                          "detectable_plain", "verdict_paired", "detectable_paired",
+                                          "verdict_long_twin", "detectable_long_twin", "verdict_trajectory",
+                                          "detectable_trajectory", "p_plain", "p_paired", "p_long_twin",
+                                          "estimate_note")
     truss = stage_run["truss"]
     rows = stage_run["rows"]
     assert [r["quantity"] for r in rows] == ["sigma_y", "sigma_u", *truss.sensor_names, *truss.actuator_names]

@@ -377,7 +377,7 @@ class CaseResult:
             return {**label, "status": self.status, "spectral_radius": self.spectral_radius}
         sy, su = self.rows[0], self.rows[1]
         keys = ("analytic_continuous", "analytic_sampled", "simulated", "std_error", "twin_simulated", "difference",
-                "difference_se", "estimate", "estimate_se")
+                "difference_se", "estimate", "estimate_se", "long_twin", "long_twin_se", "trajectory_nrms", "verdict")
         return {**label, "status": self.status, "start": self.start, "wall_s": self.wall_s,
                 "twin_wall_s": self.twin_wall_s, "ticks_per_s": self.ticks_per_s,
                 "sigma_y": {k: getattr(sy, k) for k in keys}, "sigma_u": {k: getattr(su, k) for k in keys},

@@ -42,7 +42,7 @@ grows as W^1 (``PREDICTED_EXPONENT_NONLINEAR``). An integration or linear model 
 response with it: relative difference W^0. The pair is rerun at ``CAUSE_INTENSITY_SCALES`` x (W, V),
 same seeds, r(s) = a + b s is fitted batch by batch (the runs share their noise, so their difference
 across s is measured far more precisely than each), and the local exponent b / (a + b) at s = 1
-is reported with its 99 % interval.
+is reported with its 99 % interval; the cause is named when the interval lies on one side of 1/2.
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ CAUSE_INTENSITY_SCALES = (0.25, 4.0)
 #: Exponent of the relative variance difference in W: a nonlinearity (1), a linear or integration error (0).
 PREDICTED_EXPONENT_NONLINEAR = 1.0
 PREDICTED_EXPONENT_LINEAR = 0.0
+#: The exponent that separates the two causes (``attribute_cause``).
+CAUSE_BOUNDARY = 0.5 * (PREDICTED_EXPONENT_NONLINEAR + PREDICTED_EXPONENT_LINEAR)
 #: Confidence level of the exponent's interval.
 CAUSE_LEVEL = 0.99
 CAUSE_AMPLITUDE = "amplitude (grows with W as a nonlinearity does: the bars' geometric one or another)"
@@ -181,7 +183,11 @@ NO_DIAGNOSIS = CauseDiagnosis(cause=NOT_SIGNIFICANT, quantity="", scales=np.zero
 def attribute_cause(quantity: str, scales: np.ndarray, batches: np.ndarray, *, se_scale: float = 1.0) -> CauseDiagnosis:
     """Name the cause the scaling supports: amplitude (exponent 1), not amplitude (0), else unexplained.
 
-    A cause is named only when its predicted exponent is inside the 99 % interval and the other's is not.
+    A cause is named only when the whole 99 % interval is on its side of ``CAUSE_BOUNDARY``
+    (halfway between the two predictions): the predictions hold at leading order, and higher
+    orders (W^2 in a variance, measured: an exponent of 1.04 for an artificial cubic force at a 5 %
+    effect) move the exponent by a few hundredths, so "contains exactly 1" would be too strict; an
+    interval across the boundary (both parts present, or too uncertain) is "unexplained".
 
     Parameters
     ----------
@@ -191,11 +197,10 @@ def attribute_cause(quantity: str, scales: np.ndarray, batches: np.ndarray, *, s
     se_scale : factor on the batch-means SEs (1 / sqrt(kappa)).
     """
     fit = verdicts.fit_amplitude_scaling(scales, batches, se_scale=se_scale, level=CAUSE_LEVEL)
-    nl, lin = fit.contains(PREDICTED_EXPONENT_NONLINEAR), fit.contains(PREDICTED_EXPONENT_LINEAR)
     cause = CAUSE_UNEXPLAINED
-    if nl and not lin:
+    if fit.ci_low > CAUSE_BOUNDARY:
         cause = CAUSE_AMPLITUDE
-    elif lin and not nl:
+    elif fit.ci_high < CAUSE_BOUNDARY:
         cause = CAUSE_NOT_AMPLITUDE
     return CauseDiagnosis(cause=cause, quantity=quantity, scales=np.asarray(scales, dtype=float),
                           rel_difference=np.asarray(batches, dtype=float).mean(axis=0), exponent=fit.exponent,

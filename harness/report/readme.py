@@ -1,0 +1,177 @@
+"""The README's numbers of the default run, rendered from a stored extract of that run's manifest.
+
+``docs/default_run.json`` is written from a finished default run (``write_extract``; the command is
+``python -m harness.report.readme RUN_DIR``, which also rewrites the README's marked blocks). The
+README's blocks between ``<!-- default-run:NAME -->`` and ``<!-- /default-run:NAME -->`` are exactly
+``render_blocks`` of that file (tests/test_readme.py), and the file records the hash of the default
+configuration it was made with, so a changed default, a hand-edited README number or a stale
+extract fails the test until the run is redone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import sys
+from pathlib import Path
+
+from harness.config import Config, to_toml
+from harness.io.rundir import read_manifest, write_text
+
+#: Where the extract lives, relative to the repository root.
+EXTRACT = Path("docs") / "default_run.json"
+README = Path("README.md")
+#: The README's generated blocks, in order.
+BLOCKS = ("identification", "table2", "closed-loop")
+#: Table 2's rows as the README shows them: (manifest model name, README label).
+TABLE2_ROWS = (("Full order", "full order"), ("MOMS", "MOMS"), ("MT-MSV", "MT-MSV"),
+               ("Balanced reduction", "balanced reduction"), ("MT-MSM (Eq. 28)", "MT-MSM (Eq. 28)"))
+
+
+def default_config_hash() -> str:
+    """SHA-256 of the default configuration's TOML (what a default run writes as its config.toml)."""
+    return hashlib.sha256(to_toml(Config()).encode()).hexdigest()
+
+
+def extract(run_dir: Path) -> dict[str, object]:
+    """The README's numbers from a finished default run's manifest.
+
+    Parameters
+    ----------
+    run_dir : a complete run of the default configuration.
+    """
+    m = read_manifest(run_dir)
+    if m is None or m.get("status") != "complete":
+        raise ValueError(f"{run_dir}: not a complete run (manifest status {None if m is None else m.get('status')})")
+    if hashlib.sha256((run_dir / "config.toml").read_bytes()).hexdigest() != default_config_hash():
+        raise ValueError(f"{run_dir}: its config.toml is not the default configuration")
+    s = m["summary"]
+    return {"config_sha256": default_config_hash(), "seed": m["seed"], "versions": m["versions"],
+            "identify": s["identify"], "table2": s["control"]["table2"], "closed_loop": s["closed_loop"],
+            "checks": s["checks"]}
+
+
+def _identification(x: dict) -> str:
+    i = x["identify"]
+    return (f"ERA order {i['order']}: {i['n_modes_identified']} modes identified, max frequency error "
+            f"{i['max_abs_freq_err_percent']:.3f} %, K̄ error {i['Kbar_rel_err_percent']:.3f} %, static completeness "
+            f"error {i['static_completeness_percent_norm_difference']:.4f} % (difference of norms) / "
+            f"{i['static_completeness_percent_error_norm']:.4f} % (norm of the difference).")
+
+
+def _table2(x: dict) -> str:
+    rows = {(r["model"], r["n_c"]): r for r in x["table2"]}
+    sizes = sorted({r["n_c"] for r in x["table2"] if r["model"] != "Full order"}, reverse=True)
+
+    def cell(r: dict | None) -> str:
+        return f"{r['percent_norm_difference']:.4f} / {r['percent_error_norm']:.4f}" if r else ""
+
+    lines = ["| model | " + " | ".join(f"N_C = {n}" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
+    for name, label in TABLE2_ROWS:
+        if name == "Full order":  # one row at its own order, shown in the first column
+            full = next(r for r in x["table2"] if r["model"] == name)
+            cells = [cell(full)] + [""] * (len(sizes) - 1)
+            label = f"{label} ({full['n_c']})"
+        else:
+            cells = [cell(rows.get((name, n))) for n in sizes]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _closed_loop(x: dict) -> str:
+    lines = ["| case | σ_y (b) sampled | (c) MuJoCo | long twin ± SE | MuJoCo − twin ± SE | estimate ± SE | "
+             "σ_u (b) | (c) | long twin ± SE | estimate ± SE | verdict | detects (σ_y: plain / paired / long twin) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in x["closed_loop"]:
+        if "sigma_y" not in c:
+            lines.append(f"| {c['method']}, N_C = {c['n_c']}, {c['feedback']} | {c['status']} |" + " |" * 10)
+            continue
+        y, u, d = c["sigma_y"], c["sigma_u"], c["detectable"]["sigma_y"]
+        lt = c["long_twin"]
+        lines.append(
+            f"| {c['method']}, N_C = {c['n_c']}, {c['feedback']} | {y['analytic_sampled']:.5g} | {y['simulated']:.4g} | "
+            f"{y['long_twin']:.5g} ± {100 * lt['rel_se_sigma_y']:.2f} % | {y['difference']:+.2g} ± "
+            f"{y['difference_se']:.2g} | {y['estimate']:.5g} ± {y['estimate_se']:.2g} | {u['analytic_sampled']:.5g} | "
+            f"{u['simulated']:.4g} | {u['long_twin']:.5g} ± {100 * lt['rel_se_sigma_u']:.2f} % | {u['estimate']:.6g} ± "
+            f"{u['estimate_se']:.2g} | {c['verdict']} | {100 * d['plain']:.2g} / {100 * d['paired']:.2g} / "
+            f"{100 * d['long_twin']:.2g} % |")
+    lines.append("")
+    lines.append(f"Run verdict: **{x['checks']['verdict']}** ({len(x['checks']['failed'])} failed checks; "
+                 f"family-wise false-alarm rate {100 * x['checks']['family_alpha']:g} %). Cause of a MuJoCo − twin "
+                 "difference: " + "; ".join(f"{c['method']} {c['n_c']}: {c['cause']}" for c in x["closed_loop"]
+                                            if "cause" in c) + ".")
+    return "\n".join(lines)
+
+
+def render_blocks(x: dict) -> dict[str, str]:
+    """Markdown of each README block from an extract.
+
+    Parameters
+    ----------
+    x : the extract (``extract``, as stored in ``docs/default_run.json``).
+    """
+    return {"identification": _identification(x), "table2": _table2(x), "closed-loop": _closed_loop(x)}
+
+
+def block_pattern(name: str) -> re.Pattern:
+    """The regular expression of README block ``name`` (its body is group 1).
+
+    Parameters
+    ----------
+    name : one of ``BLOCKS``.
+    """
+    return re.compile(rf"<!-- default-run:{re.escape(name)} -->\n(.*?)\n<!-- /default-run:{re.escape(name)} -->",
+                      re.DOTALL)
+
+
+def readme_blocks(text: str) -> dict[str, str]:
+    """The bodies of the README's generated blocks.
+
+    Parameters
+    ----------
+    text : README.md's text.
+    """
+    out = {}
+    for name in BLOCKS:
+        m = block_pattern(name).search(text)
+        if m is None:
+            raise ValueError(f"README has no block <!-- default-run:{name} -->")
+        out[name] = m.group(1)
+    return out
+
+
+def rewrite_readme(text: str, blocks: dict[str, str]) -> str:
+    """README text with every generated block replaced by ``blocks``.
+
+    Parameters
+    ----------
+    text : README.md's text.
+    blocks : Markdown per block name.
+    """
+    for name in BLOCKS:
+        pat = block_pattern(name)
+        if pat.search(text) is None:
+            raise ValueError(f"README has no block <!-- default-run:{name} -->")
+        text = pat.sub(lambda _m: f"<!-- default-run:{name} -->\n{blocks[name]}\n<!-- /default-run:{name} -->", text)
+    return text
+
+
+def main(argv: list[str]) -> int:
+    """``python -m harness.report.readme RUN_DIR [REPO]``: write the extract and rewrite the README blocks.
+
+    Parameters
+    ----------
+    argv : [run directory, repository root (default .)].
+    """
+    run_dir, root = Path(argv[0]), Path(argv[1] if len(argv) > 1 else ".")
+    x = extract(run_dir)
+    write_text(root / EXTRACT, json.dumps(x, indent=1, sort_keys=True) + "\n")
+    readme = root / README
+    write_text(readme, rewrite_readme(readme.read_text(), render_blocks(x)))
+    print(f"wrote {root / EXTRACT} and the {len(BLOCKS)} blocks of {readme}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
