@@ -89,13 +89,13 @@ def setting():
     return cfg, p, model, plan
 
 
-def run(setting, faults: LoopFaults) -> stage.CaseResult:
+def run(setting, faults: LoopFaults, *, diagnose: bool = False) -> stage.CaseResult:
     cfg, p, _, plan = setting
     stream = f"closed-loop/{plan.case.name}"
     return stage.run_case(plan, p, cfg.closed_loop, rng=rng_for(cfg, stream),
                           initial_rng=rng_for(cfg, f"{stream}/{stage.INITIAL_STATE_STREAM}"),
                           long_rng=rng_for(cfg, f"{stream}/{stage.LONG_TWIN_STREAM}"), faults=faults,
-                          alpha=checks.FAMILY_ALPHA)
+                          alpha=checks.FAMILY_ALPHA, diagnose=diagnose)
 
 
 def expected_nrms(p, plan, faults: LoopFaults) -> np.ndarray:
@@ -155,9 +155,6 @@ def test_every_fault_fails_a_check(setting, name):
     res = run(setting, faults)
     assert_checks_see_what_they_can(setting, name, faults, res)
     assert res.verdict == "failed", f"{name}: no check failed: {[stage.check_text(r, k) for r in res.rows[:2] for k in checks.CHECKS]}"
-    if name == "stiffness x1.05 (MuJoCo)":  # item 4: a constant model error is not amplitude
-        assert res.cause == checks.CAUSE_NOT_AMPLITUDE, res.cause_text
-        assert res.cause_ci_low <= checks.PREDICTED_EXPONENT_LINEAR <= res.cause_ci_high
 
 
 @pytest.mark.parametrize("name", list(BELOW_POWER))
@@ -178,9 +175,15 @@ def test_the_unmodified_loop_passes_every_check(setting):
     assert not np.isnan(sy.estimate) and sy.estimate_note == ""
 
 
+def test_a_constant_stiffness_error_is_attributed_to_not_amplitude(setting):
+    res = run(setting, FAULTS["stiffness x1.05 (MuJoCo)"], diagnose=True)
+    assert res.cause == checks.CAUSE_NOT_AMPLITUDE, res.cause_text
+    assert res.cause_ci_low <= checks.PREDICTED_EXPONENT_LINEAR <= res.cause_ci_high
+
+
 def test_an_amplitude_scaled_nonlinearity_is_attributed_to_amplitude(setting):
-    res = run(setting, LoopFaults(actuator_cubic_per_n2=CUBIC_PER_N2))
-    assert res.rows[0].verdict_paired == "failed" or res.rows[1].verdict_paired == "failed"
+    res = run(setting, LoopFaults(actuator_cubic_per_n2=CUBIC_PER_N2), diagnose=True)
+    assert any(r.verdict_paired == "failed" for r in res.rows)
     assert res.cause == checks.CAUSE_AMPLITUDE, res.cause_text
     assert res.cause_exponent == pytest.approx(checks.PREDICTED_EXPONENT_NONLINEAR, abs=0.1)
 

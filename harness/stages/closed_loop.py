@@ -619,7 +619,7 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
              initial_rng: np.random.Generator | None = None, sink: Callable[[sim.LoopBlock], None] | None = None,
              cancel: CancelToken | None = None, progress: Reporter | None = None,
              long_rng: np.random.Generator | None = None, faults: LoopFaults = NO_FAULTS,
-             alpha: float = checks.FAMILY_ALPHA) -> CaseResult:
+             alpha: float = checks.FAMILY_ALPHA, diagnose: bool = True) -> CaseResult:
     """Simulate a planned case against the MuJoCo truss and its linear twin; estimate and check the covariances.
 
     Parameters
@@ -637,6 +637,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     long_rng : Generator of the long twin (``harness.sim.long_twin``); default a child of ``rng``'s seed.
     faults : injected faults (``harness.sim.faults``; tests); the analysis does not know of them.
     alpha : this case's family-wise false-alarm level (``closed_loop`` gives FAMILY_ALPHA / cases).
+    diagnose : rerun the pair at other intensities when it differs significantly (``verdicts.attribute_cause``);
+        off, a significant difference keeps ``cause = "not significant"`` and ``cause_text`` says it was not run.
     """
     reruns = (copy.deepcopy(rng), copy.deepcopy(initial_rng))  # the cause diagnosis reuses the seeds
     if long_rng is None:
@@ -648,11 +650,13 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
                           truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress)
     long = _long_twin(plan, cfg, rng=long_rng, faults=faults, truth_modal=truth_modal, cancel=cancel)
     res = _case_result(plan, plant.truss, pair.stats, pair.wall_s, pair.twin_wall_s, long=long, alpha=alpha)
-    if res.rows[0].verdict_paired != FAILED and res.rows[1].verdict_paired != FAILED:
+    failed = [i for i, r in enumerate(res.rows) if r.verdict_paired == FAILED]
+    if not failed:
         return res
-    # diagnose the larger significant difference of sigma_y / sigma_u by its scaling with the intensity
-    k = max((0, 1), key=lambda i: abs(res.rows[i].difference / res.rows[i].difference_se)
-            if res.rows[i].verdict_paired == FAILED else -1.0)
+    if not diagnose:
+        return dataclasses.replace(res, cause_text="MuJoCo differs significantly from its twin; cause diagnosis not run")
+    # diagnose the most significant difference (sigma_y, sigma_u or a channel) by its scaling with the intensity
+    k = max(failed, key=lambda i: abs(res.rows[i].difference / res.rows[i].difference_se))
     row = res.rows[k]
     scales, batches = [1.0], [_batch_differences(pair.stats, k) / row.analytic_sampled]
     for s in checks.CAUSE_INTENSITY_SCALES:
@@ -662,7 +666,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
                                scale=s, faults=faults, truth_modal=truth_modal, sink=None, cancel=cancel, progress=None)
         scales.append(s)
         batches.append(_batch_differences(again.stats, k) / (s * row.analytic_sampled))
-    kappa = (res.batch_kappa_sigma_y, res.batch_kappa_sigma_u)[k]
+    *_, pred = _quantities(plan, plant.truss)[k]
+    kappa = batch_kappa(pred, pair.stats.complete_batches, pair.stats.batch_ticks)
     cause = checks.attribute_cause(row.quantity, np.array(scales), np.column_stack(batches),
                                    se_scale=1.0 / np.sqrt(kappa))
     return dataclasses.replace(res, cause=cause.cause, cause_text=cause.text(), cause_exponent=cause.exponent,
@@ -769,10 +774,10 @@ def _quantities(plan: CasePlan, truss) -> list[tuple[str, float, float, TraceEst
 
 
 def _batch_differences(stats: BatchStats, i: int) -> np.ndarray:
-    """(n_batches,) per-batch MuJoCo - twin of row ``i`` (sigma_y: 0, sigma_u: 1)."""
+    """(n_batches,) per-batch MuJoCo - twin of row ``i`` (sigma_y: 0, sigma_u: 1, then each channel)."""
     nb = stats.complete_batches
     means = stats.sums[:, :nb] / stats.batch_ticks
-    part = slice(0, stats.n_y) if i == 0 else slice(stats.n_y, None)
+    part = (slice(0, stats.n_y), slice(stats.n_y, None))[i] if i < 2 else slice(i - 2, i - 1)
     return means[0, :, part].sum(axis=1) - means[1, :, part].sum(axis=1)
 
 

@@ -151,7 +151,7 @@ class CauseDiagnosis:
     ----------
     cause : ``NOT_SIGNIFICANT`` (no significant difference, nothing rerun), ``CAUSE_AMPLITUDE``,
         ``CAUSE_NOT_AMPLITUDE`` or ``CAUSE_UNEXPLAINED``.
-    quantity : the row diagnosed (sigma_y or sigma_u, the more significant), or "".
+    quantity : the row diagnosed (the most significant MuJoCo - twin difference), or "".
     scales : (k,) intensity factors s (1 first); rel_difference : (k,) (c - d) / (b) at each s.
     exponent, ci_low, ci_high : the local exponent of the difference in W and its ``CAUSE_LEVEL``
         interval (``moms.verdicts.fit_amplitude_scaling``; NaN if not fitted).
