@@ -18,6 +18,7 @@ from pathlib import Path
 
 from harness.config import Config, to_toml
 from harness.io.rundir import read_manifest, write_text
+from harness.report.claims import PAPER_TABLE2
 
 #: Where the extract lives, relative to the repository root.
 EXTRACT = Path("docs") / "default_run.json"
@@ -26,7 +27,7 @@ README = Path("README.md")
 BLOCKS = ("identification", "table2", "closed-loop")
 #: Table 2's rows as the README shows them: (manifest model name, README label).
 TABLE2_ROWS = (("Full order", "full order"), ("MOMS", "MOMS"), ("MT-MSV", "MT-MSV"),
-               ("Balanced reduction", "balanced reduction"), ("MT-MSM (Eq. 28)", "MT-MSM (Eq. 28)"))
+               ("Balanced Reduction", "balanced reduction"), ("MT-MSM", "MT-MSM (Eq. 28)"))
 
 
 def default_config_hash() -> str:
@@ -54,10 +55,16 @@ def extract(run_dir: Path) -> dict[str, object]:
 
 def _identification(x: dict) -> str:
     i = x["identify"]
-    return (f"ERA order {i['order']}: {i['n_modes_identified']} modes identified, max frequency error "
-            f"{i['max_abs_freq_err_percent']:.3f} %, K̄ error {i['Kbar_rel_err_percent']:.3f} %, static completeness "
-            f"error {i['static_completeness_percent_norm_difference']:.4f} % (difference of norms) / "
-            f"{i['static_completeness_percent_error_norm']:.4f} % (norm of the difference).")
+    missed = ", ".join(str(m) for m in i["missed_truth_modes"]) or "none"
+    return (f"ERA order {i['order']}: {i['n_modes_identified']} modes identified (truth modes not found: {missed}), "
+            f"{i['n_rejected_poles']} poles rejected, {len(i['spurious_kept'])} spurious kept; frequency error "
+            f"≤ {i['max_abs_freq_err_percent']:.3f} % (median {i['median_abs_freq_err_percent']:.4f} %), damping-ratio "
+            f"error ≤ {i['max_abs_zeta_err']:.2g} (median {i['median_abs_zeta_err']:.2g}); K̄ within "
+            f"{i['Kbar_rel_err_percent']:.3f} % of the truth's Guyan K̄, converged from order "
+            f"{i['kbar_converged_order']} on; static completeness error of the full identified model (Eq. 29) "
+            f"**{i['static_completeness_percent_norm_difference']:.4f} %** (difference of norms, the paper's measure; "
+            f"paper {PAPER_TABLE2[('Full order', 70)]} %), {i['static_completeness_percent_error_norm']:.4f} % "
+            "(norm of the difference).")
 
 
 def _table2(x: dict) -> str:
@@ -65,7 +72,11 @@ def _table2(x: dict) -> str:
     sizes = sorted({r["n_c"] for r in x["table2"] if r["model"] != "Full order"}, reverse=True)
 
     def cell(r: dict | None) -> str:
-        return f"{r['percent_norm_difference']:.4f} / {r['percent_error_norm']:.4f}" if r else ""
+        if not r:
+            return ""
+        paper = PAPER_TABLE2.get((r["model"], r["n_c"]))
+        return (f"{r['percent_norm_difference']:.4f} / {r['percent_error_norm']:.4f}"
+                + (f" [{paper}]" if paper is not None else ""))
 
     lines = ["| model | " + " | ".join(f"N_C = {n}" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
     for name, label in TABLE2_ROWS:
@@ -121,7 +132,7 @@ def block_pattern(name: str) -> re.Pattern:
     ----------
     name : one of ``BLOCKS``.
     """
-    return re.compile(rf"<!-- default-run:{re.escape(name)} -->\n(.*?)\n<!-- /default-run:{re.escape(name)} -->",
+    return re.compile(rf"<!-- default-run:{re.escape(name)} -->\n(.*?)<!-- /default-run:{re.escape(name)} -->",
                       re.DOTALL)
 
 
@@ -137,7 +148,7 @@ def readme_blocks(text: str) -> dict[str, str]:
         m = block_pattern(name).search(text)
         if m is None:
             raise ValueError(f"README has no block <!-- default-run:{name} -->")
-        out[name] = m.group(1)
+        out[name] = m.group(1).rstrip("\n")
     return out
 
 
