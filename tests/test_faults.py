@@ -119,7 +119,8 @@ def expected_nrms(p, plan, faults: LoopFaults) -> np.ndarray:
     c_t, d_t = np.hstack([np.zeros_like(mj.c), tw.c]), tw.d
     var_d = np.diag(c_d @ x @ c_d.T + d_d @ e @ d_d.T)
     var_t = np.diag(c_t @ x @ c_t.T + d_t @ e @ d_t.T)
-    return np.sqrt(np.array([var_d[:n_y].sum() / var_t[:n_y].sum(), var_d[n_y:].sum() / var_t[n_y:].sum()]))
+    ratio = np.array([var_d[:n_y].sum() / var_t[:n_y].sum(), var_d[n_y:].sum() / var_t[n_y:].sum()])
+    return np.sqrt(np.maximum(ratio, 0.0))  # a difference the fault does not reach is 0 to rounding (~-1e-17)
 
 
 def assert_checks_see_what_they_can(setting, name: str, faults: LoopFaults, res: stage.CaseResult) -> list[str]:
