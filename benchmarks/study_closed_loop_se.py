@@ -61,7 +61,8 @@ def replica(args: tuple[float, int]) -> list[list[float]]:
     plan = stage.plan_case(parse_case(CASE), model, p, cfg.closed_loop, cfg.control,
                            truth_modal=lqg.to_modal_coordinates(p.truth.second_order.state_space()))
     res = stage.run_case(plan, p, cfg.closed_loop, rng=np.random.default_rng([seed, 1]),
-                         initial_rng=np.random.default_rng([seed, 2]))
+                         initial_rng=np.random.default_rng([seed, 2]), long_rng=np.random.default_rng([seed, 3]),
+                         diagnose=False)  # the study measures SEs: no cause reruns
     kappa = (res.batch_kappa_sigma_y, res.batch_kappa_sigma_u)
     return [[r.simulated - r.analytic_sampled, r.predicted_std_error, r.std_error, r.difference, r.difference_se,
              kappa[i], float(r.within_3se), float(r.within_3se_difference)] for i, r in enumerate(res.rows[:2])]
