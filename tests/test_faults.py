@@ -39,9 +39,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from harness import campaign as cp
 from harness import cli
 from harness.config import config_from_dict, parse_case, rng_for
-from harness.io.rundir import RunDir
+from harness.io.rundir import RunDir, read_manifest
 from harness.progress import Reporter
 from harness.run import failed_checks, simulate_cases
 from harness.sim import faults as sim_faults
@@ -192,7 +193,7 @@ def test_an_amplitude_scaled_nonlinearity_is_attributed_to_amplitude(setting):
 def test_a_failed_check_reaches_csv_manifest_and_exit_status(setting, tmp_path):
     """Through the stage runner (``harness simulate``'s): covariance.csv has the verdicts, the manifest
     the failed checks, and the CLI's status is EXIT_CHECK_FAILED (3), 0 with fail_on_check off;
-    the estimate is withheld where the twin failed its long run."""
+    the estimate is withheld where the twin failed its long run; a campaign cell keeps the verdict."""
     cfg, p, model, _ = setting
     simulate_cases(RunDir(tmp_path), cfg, p, model, progress=Reporter(lambda s: None), cancel=None,
                    faults=LoopFaults(sensor_noise_scale=2.0))
@@ -206,3 +207,11 @@ def test_a_failed_check_reaches_csv_manifest_and_exit_status(setting, tmp_path):
     assert {"verdict", "detectable_plain", "verdict_long_twin", "long_twin_se"} <= set(rows[0])
     su = next(r for r in rows if r["quantity"] == "sigma_u")
     assert su["verdict_long_twin"] == "failed" and su["estimate"] == "nan" and su["estimate_note"].startswith("withheld")
+    # a campaign cell with this manifest keeps the verdict in cells.csv, and the summary counts it
+    camp = cp.parse_campaign({"campaign": {"seeds": 1}}, source="test")
+    data = cp.CellData(cell=camp.cells[0], status=cp.COMPLETE, summary=read_manifest(tmp_path)["summary"], sweep=(),
+                       table2=())
+    row = cp.cell_row(data, {"wall_s": 1.0}, camp)
+    assert row["verdict"] == "failed" and row["cl_MOMS_24_collocated_verdict"] == "failed"
+    assert "MOMS_nc24_collocated:sigma_u:long_twin" in row["failed_checks"].split("+")
+    assert "0 cells passed every check, 1 failed (s000" in cp._verdict_counts([row])
