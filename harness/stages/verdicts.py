@@ -28,9 +28,9 @@ the strictest threshold of its family (``moms.verdicts.detectable_error``).
 Trajectory limit. MuJoCo differs from its twin sample by sample by its integration error
 (RK4 at h = 1e-4 s against the exact ZOH: 0.08 % rms of y, amplitude-independent) and by the bars'
 geometric nonlinearity (an O(|q| / L) relative force error: 1.1 % rms of y at the paper's W on
-MOMS:24:collocated, measured; per channel at most 1.6 %, on v_b9_x, and 0.1 % for the actuators).
-A limit of 20 %, 12x the largest measured channel, leaves the noise level room for a factor ~150 in W
-(the nonlinear part grows as sqrt(W)) and still sees any fault that moves the trajectory by 20 %:
+MOMS:24:collocated, measured; per channel at most 1.9 %, on v_b9_x over the default run's three cases, and
+0.1 % for the actuators). A limit of 20 %, 10x the largest measured channel, leaves the noise level room for a
+factor ~100 in W (the nonlinear part grows as sqrt(W)) and still sees any fault that moves the trajectory by 20 %:
 a sign error (NRMS 2 on its channel), a gain, stiffness or damping error of a few %. It is a bound,
 not a test statistic: its false-alarm rate is not a probability but the margin above.
 
