@@ -38,6 +38,8 @@ def test_override_a_subset(tmp_path):
     ({"control": {"methods": ["POD"]}}, "control.methods"),
     ({"identification": {"order": 71}}, "identification.order"),
     ({"closed_loop": {"cases": ["MOMS:24"]}}, "closed-loop case"),
+    ({"closed_loop": {"long_twin_rel_se": 0.0}}, "closed_loop.long_twin_rel_se"),
+    ({"closed_loop": {"fail_on_check": "no"}}, "closed_loop.fail_on_check"),
     ({"stages": ["plant", "identify"]}, "prefix"),
     ({"seed": True}, "seed"),
     ({"impulse": {"duration_s": 2.0}}, "hankel_block_rows/cols"),
