@@ -16,6 +16,7 @@ Reduced-Order Control"):
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
 ``moms.lqg``              LQG design and closed-loop covariances (Eqs. 30-40), sampled data
 ``moms.statistics``       standard error of simulated covariance estimates
+``moms.verdicts``         verdicts of checks: p-values, Holm over a family, power, amplitude-scaling fit
 ``moms.scoring``          identified modes against a known truth (simulated data only)
 ``moms.types``            ``StateSpace``, ``SecondOrderModel``, ``NormalModes``; axis conventions
 ========================  ==============================================================
@@ -28,7 +29,7 @@ are reached through their modules.
 """
 
 from moms import (cbsi, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, sampling, scoring, selection,
-                  statistics, types)
+                  statistics, types, verdicts)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
@@ -55,11 +56,13 @@ from moms.selection import ModeSelection, SelectionCriteria, persistence, select
 from moms.statistics import (PairedBatchMeans, TraceEstimatorVariance, paired_batch_means, stationary_draw,
                              trace_estimator_variance)
 from moms.types import NormalModes, SecondOrderModel, StateSpace
+from moms.verdicts import (ScalingFit, critical_value, detectable_error, fit_amplitude_scaling, holm_reject,
+                           two_sided_p)
 
 __all__ = [
     # submodules
     "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "sampling", "scoring", "selection",
-    "statistics", "types",
+    "statistics", "types", "verdicts",
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
     # moms.sampling
@@ -96,4 +99,6 @@ __all__ = [
     # moms.rigid
     "RigidCluster", "RigidModes", "merge_modes", "planar_rigid_shapes", "rigid_cluster", "rigid_modes",
     "unreached_rigid_motion",
+    # moms.verdicts
+    "ScalingFit", "critical_value", "detectable_error", "fit_amplitude_scaling", "holm_reject", "two_sided_p",
 ]
