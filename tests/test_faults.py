@@ -28,8 +28,8 @@ f -> f + c f^3, relative force error c f^2 ~ 1 % at the paper's W) is attributed
 variance: measured 1.04 [1.02, 1.06]), a constant 5 % stiffness error to "not amplitude"
 (measured -0.002 [-0.011, 0.006]).
 
-Run time (measured on the shared 2-core machine): 56 s for the 13 tests at load average ~4 (2.7-8.5 s
-each, 43 s CPU), 245 s at load ~10; hence ``slow`` as a module. The fixture plans the case once.
+Run time (measured on the shared 2-core machine): 38 s for the 13 tests at load average ~2.5 (2.2-4.6 s
+each), 56 s at load ~4, 245 s at load ~10; hence ``slow`` as a module. The fixture plans the case once.
 """
 
 from __future__ import annotations
