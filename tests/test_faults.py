@@ -22,6 +22,26 @@ A sign flip of a fed-back sensor makes the loop unstable (no stationary sigma; o
 sigma grows by a finite amount that the plain check may or may not see): there the trajectory
 check must fail.
 
+Measured at this length (seed 1818; effect on sigma_y / sigma_u from the faulted linear loop, the failing
+checks of the sigma_y / sigma_u rows, and the detectable sizes the run stated for them):
+
+=====================================  =================  ====================================================
+fault                                  effect y / u       fails (detectable size at 5 s)
+=====================================  =================  ====================================================
+sensor noise x2 (shared)               +56 % / +268 %     long_twin y, u (2.6 %, 1.4 %); plain y, u (71 %, 37 %)
+feedback sensor sign flipped           unstable           trajectory y, u (NRMS 1.2, 0.45 vs 0.2); paired y
+monitored sensor sign flipped          0 / 0              trajectory y (NRMS 0.56); every other check: no effect
+stiffness x1.05 (MuJoCo)               +2.4 % / -0.18 %   trajectory y, u (1.2, 0.41); paired y (unpaired)
+controller fed the wrong row (shared)  +39 % / -4.0 %     long_twin y, u (2.6 %, 1.4 %); plain below power (71 %)
+update one tick late (MuJoCo)          +0.85 % / +0.45 %  trajectory u (0.49); paired below power (12 %, 3.1 %)
+actuator gain x0.5 (MuJoCo)            -66 % / -5.8 %     paired y (82 %), trajectory y (0.47)
+modal damping x3 (MuJoCo)              -42 % / -3.1 %     paired y (45 %), trajectory y (0.40)
+update one tick late (shared)          +0.85 % / +0.45 %  none: below long_twin's 2.6 % / 1.4 %, reported so
+=====================================  =================  ====================================================
+
+(The paired check's detectable size grows with the fault: a different plant decorrelates MuJoCo from its
+twin; the trajectory check is the one that sees such faults whatever their effect on sigma.)
+
 Cause diagnosis (item 4): an artificial amplitude-scaled nonlinearity (actuator force
 f -> f + c f^3, relative force error c f^2 ~ 1 % at the paper's W) is attributed to amplitude
 (its 99 % interval of the exponent in W above 1/2, near the perturbation prediction 1 for a
