@@ -44,10 +44,12 @@ from harness.io.record import (
     recover_main,
     recover_mcap,
 )
+from harness.io.view import rerun_binary
 from harness.sim.truss import build_truss
 
 REPO = Path(__file__).resolve().parents[1]
-RERUN = shutil.which("rerun")
+#: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
+RERUN = rerun_binary()
 #: Child's block: 50 samples at 1 kHz (1 or 2 truss frames at 30 Hz); ~8 kB of messages.
 N_BLOCK = 50
 #: Small chunks (16 KiB uncompressed, about 2 blocks) so that 30 blocks span many chunk boundaries.
@@ -208,8 +210,7 @@ def test_sigkilled_run_leaves_a_partial_file_that_recovers_its_complete_chunks(t
     assert np.array_equal(r.frames.q, r_ref.frames.q[:n_frames])
     assert r.metadata["run"] == {"seed": "2024"}
     assert r.metadata[RECOVERY_METADATA]["messages_recovered"] == str(report.messages_recovered)
-    if RERUN is not None:
-        rerun_mcap_check(final)
+    rerun_mcap_check(final)
     # the numbers of this run (shown with -s or on failure); messages handed over: the geometry and every
     # message of the reported blocks
     written = sum(m[0] == TOPIC_GEOMETRY or m[2] < printed * N_BLOCK * 1_000_000 for m in messages_in_file_order(ref))
@@ -331,8 +332,7 @@ def test_recovering_a_finished_file_copies_it(reference, tmp_path):
     r, r_ref = read_recording(tmp_path / "whole.mcap"), read_recording(reference)
     assert r.attachments == r_ref.attachments and r.library == r_ref.library
     assert {k: v for k, v in r.metadata.items() if k != RECOVERY_METADATA} == r_ref.metadata
-    if RERUN is not None:
-        rerun_mcap_check(tmp_path / "whole.mcap")
+    rerun_mcap_check(tmp_path / "whole.mcap")
 
 
 # --------------------------------------------------------------------------- refusals and the CLI entry

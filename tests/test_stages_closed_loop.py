@@ -32,7 +32,6 @@ import math
 import os
 import queue
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -47,6 +46,7 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from harness.io import artifacts
+from harness.io.view import rerun_binary
 from harness.io import recording as io_recording
 from harness.io.rundir import RunDir
 from harness.stages import closed_loop as closed_loop_stage
@@ -63,7 +63,8 @@ from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 
 pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
-RERUN = shutil.which("rerun")
+#: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
+RERUN = rerun_binary()
 PERIOD_S = 1e-3
 BLOCK_TICKS = sim_loop.DEFAULT_BLOCK_TICKS
 FRAME_RATE_HZ = record.DEFAULT_FRAME_RATE_HZ
@@ -124,8 +125,6 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="session")
 def rerun_cli():
-    if RERUN is None:
-        pytest.skip("rerun CLI not on PATH")
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
     return RERUN
 

@@ -10,7 +10,6 @@ positions, colours, arrows and running RMS equal direct numpy computations;
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -31,6 +30,7 @@ from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeom
 from harness.sim.truss import build_truss
 from harness.io.view import (
     AUTO_DISPLAY_FRACTION,
+    rerun_binary,
     DEFAULT_FLUSH_EVERY_S,
     ENTITY_BARS,
     ENTITY_FORCES,
@@ -54,7 +54,8 @@ FRAME_RATE_HZ = 30.0
 COV_RATE_HZ = 100.0
 ANALYTIC = {TOPIC_Y: 2.4, TOPIC_U: 1.7}
 REPO = Path(__file__).resolve().parents[1]
-RERUN = shutil.which("rerun")
+#: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
+RERUN = rerun_binary()
 
 
 def expected_ticks(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -275,7 +276,6 @@ def test_running_mean_square_is_blocking_independent():
     assert np.array_equal(parts, whole) and acc.n_samples == 1000
 
 
-@pytest.mark.skipif(RERUN is None, reason="rerun CLI not on PATH")
 def test_rerun_cli_verifies_files(run):
     d = run["dir"]
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
@@ -325,10 +325,9 @@ def test_save_mode_writes_the_partial_name_until_closed(geometry, truss, tmp_pat
     assert rows[(ENTITY_NODES, False)]["rows"] == expected_ticks(t, FRAME_RATE_HZ).size
     viewer.close()  # again: nothing changes
     assert [p.name for p in tmp_path.iterdir()] == ["v.rrd"]
-    if RERUN is not None:
-        out = subprocess.run([RERUN, "rrd", "verify", str(final)], capture_output=True, text=True, timeout=60,
-                             env={**os.environ, "RERUN_ANALYTICS": "0"})
-        assert out.returncode == 0, (out.stdout, out.stderr)
+    out = subprocess.run([RERUN, "rrd", "verify", str(final)], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "RERUN_ANALYTICS": "0"})
+    assert out.returncode == 0, (out.stdout, out.stderr)
 
 
 def test_save_mode_refuses_an_existing_partial_file(tmp_path):
@@ -445,27 +444,27 @@ def test_serve_mode_serves_the_web_viewer(run, tmp_path):
             pass
         assert listening_addresses(grpc_port) in ({"127.0.0.1"}, None)  # localhost only
         assert listening_addresses(web_port) in ({"127.0.0.1"}, None)
-        if RERUN is not None:  # a late viewer gets the whole run from the server
-            got = tmp_path / "from_server.rrd"
-            saver = subprocess.Popen([RERUN, "--save", str(got), f"rerun+http://127.0.0.1:{grpc_port}/proxy"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     env={**os.environ, "RERUN_ANALYTICS": "0"})
-            try:
-                expected = {k: v["rows"] for k, v in rrd_content(run["dir"] / "replay.rrd").items()
-                            if k[0] != "/__properties"}
-                deadline, rows = time.monotonic() + 20, {}
-                while time.monotonic() < deadline:
-                    time.sleep(0.5)
-                    try:
-                        rows = {k: v["rows"] for k, v in rrd_content(got).items() if k[0] != "/__properties"}
-                    except Exception:  # noqa: BLE001 (file still being written)
-                        continue
-                    if rows == expected:
-                        break
-                assert rows == expected
-            finally:
-                saver.terminate()
-                saver.wait(timeout=10)
+        # a late viewer gets the whole run from the server
+        got = tmp_path / "from_server.rrd"
+        saver = subprocess.Popen([RERUN, "--save", str(got), f"rerun+http://127.0.0.1:{grpc_port}/proxy"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 env={**os.environ, "RERUN_ANALYTICS": "0"})
+        try:
+            expected = {k: v["rows"] for k, v in rrd_content(run["dir"] / "replay.rrd").items()
+                        if k[0] != "/__properties"}
+            deadline, rows = time.monotonic() + 20, {}
+            while time.monotonic() < deadline:
+                time.sleep(0.5)
+                try:
+                    rows = {k: v["rows"] for k, v in rrd_content(got).items() if k[0] != "/__properties"}
+                except Exception:  # noqa: BLE001 (file still being written)
+                    continue
+                if rows == expected:
+                    break
+            assert rows == expected
+        finally:
+            saver.terminate()
+            saver.wait(timeout=10)
     finally:
         proc.send_signal(2)
         proc.wait(timeout=30)

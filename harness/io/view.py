@@ -765,8 +765,9 @@ def _has_display() -> bool:
     return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
-def _rerun_binary() -> str:
-    """The ``rerun`` executable shipped with rerun-sdk (the ``rerun`` on PATH is a Python wrapper)."""
+def rerun_binary() -> str:
+    """The ``rerun`` executable shipped with rerun-sdk (the ``rerun`` on PATH is a Python wrapper, and on PATH
+    only in an activated environment); the tests use this lookup too."""
     if os.environ.get("RERUN_CLI_PATH"):
         return os.environ["RERUN_CLI_PATH"]
     try:
@@ -804,7 +805,7 @@ def _start_server(grpc_port: int, web_port: int, server_memory_limit: str) -> su
     _check_port_free(grpc_port, "gRPC")
     _check_port_free(web_port, "web viewer")
     log = tempfile.TemporaryFile()
-    cmd = [_rerun_binary(), "--serve-web", "--bind", LOCALHOST, "--port", str(grpc_port),
+    cmd = [rerun_binary(), "--serve-web", "--bind", LOCALHOST, "--port", str(grpc_port),
            "--web-viewer-port", str(web_port), "--server-memory-limit", server_memory_limit]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "RERUN_APP_ONLY": "true"})
