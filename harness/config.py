@@ -210,6 +210,10 @@ class ClosedLoopConfig:
     MuJoCo's averages); batches shorter than the correlation time of |y|^2 (seconds for the
     truss's 0.1 %-damped modes) are corrected by the exact batch-means bias of the twin's own
     series (``harness.stages.closed_loop``). 30 batches: the SE is uncertain by ~13 %.
+    ``delay_ticks``: 0 (default) or 1, a computational delay: u computed from z_k is applied at
+    tick k + 1 (``moms.delay``); the analysis and the linear twin include it. ``delay_aware_design``:
+    the LQG controller designed for that delay (LQR gain on the one-step state prediction,
+    ``moms.delay.delay_aware_design``); needs ``delay_ticks = 1``.
     ``rerun``: ``"none"`` (default: the MCAP is the record; ``harness replay X.mcap --save X.rrd``
     writes the Rerun file on demand, the same view), ``"save"`` (an .rrd beside each MCAP, about
     +30 MB per case), ``"spawn"`` or ``"serve"`` (live viewers).
@@ -225,6 +229,8 @@ class ClosedLoopConfig:
     max_duration_s: float = 600.0
     n_batches: int = 30
     rerun: str = "none"
+    delay_ticks: int = 0
+    delay_aware_design: bool = False
 
 
 @dataclass(frozen=True)
@@ -539,6 +545,11 @@ def validate(cfg: Config) -> None:
     _positive("closed_loop.max_duration_s", cl.max_duration_s)
     if cl.n_batches < 2:
         raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
+    if cl.delay_ticks not in (0, 1):
+        raise ConfigError(f"closed_loop.delay_ticks = {cl.delay_ticks}: must be 0 or 1")
+    if cl.delay_aware_design and cl.delay_ticks != 1:
+        raise ConfigError("closed_loop.delay_aware_design = true needs closed_loop.delay_ticks = 1 (the design "
+                          "predicts one tick ahead)")
     if cl.rerun not in RERUN_MODES:
         raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of {', '.join(RERUN_MODES)}")
     if cl.rerun == "spawn" and "closed_loop" in cfg.stages and not has_display():

@@ -979,7 +979,7 @@ def evaluate_sampled_loop(truth: StateSpace, design: SampledLqgDesign) -> Sample
         A spectral radius >= 1 is recorded as unstable (sigma = inf), never raised.
     """
     cont = design.continuous
-    n_c = design.rom_d.n_states
+    n_c = design.controller.n_states  # the ROM's, or more with a delay (``moms.delay``)
     n_x, n_y, n_u = truth.n_states + n_c, truth.n_outputs, truth.n_inputs
     inf = np.inf
 

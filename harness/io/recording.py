@@ -86,6 +86,8 @@ def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
     """
     for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
                         (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
+        if data.shape[1] == 0:  # xhat of an external controller (harness.sil): its state is its own
+            continue
         n, unit = names[topic]
         rec.add_signal_block(topic, b.t_s, data, names=n, units=unit)
         rv.log_signal(topic, b.t_s, data, names=n, units=unit)
@@ -131,7 +133,7 @@ def case_metadata(plan: CasePlan, *, seed: int) -> dict[str, dict[str, str]]:
     return {"case": {"method": plan.case.method, "n_c": str(plan.n_c), "feedback": plan.case.feedback,
                      "rho": repr(plan.rho), "controller_period_s": repr(period),
                      "burn_in_s": repr(plan.burn_ticks * period), "duration_s": repr(plan.n_ticks * period),
-                     "seed": str(seed), "start": plan.start,
+                     "seed": str(seed), "start": plan.start, "delay_ticks": str(plan.delay_ticks),
                      "timing": "z_k read at t_k after mj_forward; u_k = C xi_k + D z_k applied with w_k over [t_k, t_k+T_c)"},
             "analytic": {"sigma_y_continuous": repr(cont.sigma_y), "sigma_u_continuous": repr(cont.sigma_u),
                          "sigma_y_sampled": repr(samp.sigma_y), "sigma_u_sampled": repr(samp.sigma_u)},
@@ -177,12 +179,17 @@ class CaseSinks:
     truss : geometry and names.
     seed : the run's seed (metadata).
     rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
+    metadata : further MCAP metadata records (e.g. ``harness.sil``'s ``sil`` record).
+    block_hook : called after each block is recorded, with the open recorder, the Rerun view and
+        the block (``harness.sil`` adds its wire messages and timing); must be picklable for workers.
     """
 
     run: RunDir
     truss: Truss
     seed: int
     rerun: str
+    metadata: dict[str, dict[str, str]] | None = None
+    block_hook: Callable[[record.McapRecorder, view.RunView, LoopBlock], None] | None = None
 
     @contextlib.contextmanager
     def __call__(self, plan: CasePlan) -> Iterator[Callable[[LoopBlock], None]]:
@@ -201,14 +208,21 @@ class CaseSinks:
         viewer = view.open_viewer(rerun, rrd_path=run.path(rrd_rel) if rerun == "save" else None,
                                   recording_id=plan.case.name,
                                   blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
-        names = signal_names(truss, plan.feedback_rows, plan.design.controller.a.shape[0])
-        with record.McapRecorder(run.path(mcap_rel), geometry=geometry,
-                                 metadata=case_metadata(plan, seed=self.seed)) as rec, \
+        names = signal_names(truss, plan.feedback_rows, plan.controller.a.shape[0])
+        meta = {**case_metadata(plan, seed=self.seed), **(self.metadata or {})}
+        hook = self.block_hook
+
+        def on_block(b: LoopBlock) -> None:
+            record_block(rec, rv, b, names)
+            if hook is not None:
+                hook(rec, rv, b)
+
+        with record.McapRecorder(run.path(mcap_rel), geometry=geometry, metadata=meta) as rec, \
                 view.RunView(viewer.rec, geometry, analytic_rms=analytic_rms) as rv:
             rec.add_attachment("controller.npz", controller_npz(plan), "application/x-npz")
             rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
             try:
-                yield lambda b: record_block(rec, rv, b, names)
+                yield on_block
             finally:
                 rv.flush()
                 rec.add_metadata(view.VIEW_METADATA, rv.view_metadata())

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import mujoco
 import numpy as np
@@ -67,6 +68,25 @@ class DiscreteController:
     d: np.ndarray
     dt_s: float
     feedback_rows: np.ndarray
+
+
+class ExternalController(Protocol):
+    """A controller outside this loop (``harness.sil``): sent z_k each tick, it answers the u to apply.
+
+    Per tick k: ``send(k, t_k, z_k)``, then ``applied(k)`` gives the force applied over
+    [t_k, t_{k+1}) (without w_k), then the physics steps, then ``stepped(k)``. Where the
+    controller's answer goes (this tick, or held for the next: a computational delay), how
+    long to wait for it and what a late one means are the controller's business.
+    """
+
+    def send(self, tick: int, t_s: float, z: np.ndarray) -> None:
+        """Hand over the measurement of tick ``tick`` (time ``t_s``, s; ``z`` (n_z,) m/s)."""
+
+    def applied(self, tick: int) -> np.ndarray:
+        """(n_u,) control force to apply over the tick, N."""
+
+    def stepped(self, tick: int) -> None:
+        """The physics of tick ``tick`` is done."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,7 +146,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
              on_block: Callable[[LoopBlock], None] | None = None,
              progress: Callable[[int, int], None] | None = None,
              cancel: CancelToken | None = None, q0: np.ndarray | None = None, v0: np.ndarray | None = None,
-             xi0: np.ndarray | None = None) -> int:
+             xi0: np.ndarray | None = None, external: ExternalController | None = None) -> int:
     """Run the MuJoCo closed loop for ``burn_in_ticks + n_ticks`` ticks, from rest or from (q0, v0, xi0).
 
     Parameters
@@ -146,6 +166,9 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     q0 : (n_dof,) nodal displacements at t = 0, m (default 0: the as-built rest shape).
     v0 : (n_dof,) nodal velocities at t = 0, m/s (default 0).
     xi0 : (n_c,) controller state at tick 0 (default 0).
+    external : if given, computes u instead of ``controller`` (whose a, b, c, d are then unused;
+        ``dt_s`` and ``feedback_rows`` still apply); the blocks' ``xhat`` are then (n, 0): the
+        controller's state is its own.
 
     Returns
     -------
@@ -183,20 +206,34 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             u = np.empty((n, ck.shape[0]))
             z = np.empty((n, len(rows)))
             y = np.empty((n, len(sens)))
-            xs = np.empty((n, ak.shape[0]))
+            xs = np.empty((n, 0 if external is not None else ak.shape[0]))
             q = np.empty((n, m.nq))
-            for k in range(n):
-                yk = qvel[sens]
-                y[k] = yk
-                q[k] = qpos
-                zk = yk[rows] + v[k]
-                z[k] = zk
-                xs[k] = x
-                uk = ck @ x + dk @ zk
-                u[k] = uk
-                x = ak @ x + bk @ zk
-                ctrl[act] = uk + w[k]
-                mujoco.mj_step(m, d, nstep=n_sub)
+            if external is not None:
+                for k in range(n):  # the same operations as below, u from outside
+                    yk = qvel[sens]
+                    y[k] = yk
+                    q[k] = qpos
+                    zk = yk[rows] + v[k]
+                    z[k] = zk
+                    external.send(done + k, t[k], zk)
+                    uk = external.applied(done + k)
+                    u[k] = uk
+                    ctrl[act] = uk + w[k]
+                    mujoco.mj_step(m, d, nstep=n_sub)
+                    external.stepped(done + k)
+            else:
+                for k in range(n):
+                    yk = qvel[sens]
+                    y[k] = yk
+                    q[k] = qpos
+                    zk = yk[rows] + v[k]
+                    z[k] = zk
+                    xs[k] = x
+                    uk = ck @ x + dk @ zk
+                    u[k] = uk
+                    x = ak @ x + bk @ zk
+                    ctrl[act] = uk + w[k]
+                    mujoco.mj_step(m, d, nstep=n_sub)
             if on_block is not None:
                 on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
             done += n

@@ -80,6 +80,7 @@ from harness.stages.control import rom
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
 from moms import lqg, reduction, statistics
+from moms.delay import delay_aware_design, delayed_controller, with_delay
 from moms.lqg import ClosedLoopCovariance, SampledLoopCovariance, SampledLqgDesign
 from moms.statistics import TraceEstimatorVariance
 from moms.types import StateSpace
@@ -142,6 +143,9 @@ class CasePlan:
     start : ``"stationary"`` or ``"rest"`` (module docstring).
     modal_to_physical : (n, n) T with [q; q'] = T x for the truth state x of ``loop``
         (the transform of ``moms.lqg.to_modal_coordinates``).
+    delay_ticks : computational delay, ticks (0 or 1): ``design.controller`` computes u_k from z_k, and
+        the loop applies it ``delay_ticks`` later; ``sampled``, ``loop`` and ``controller`` include the
+        delay (``moms.delay``), ``design`` does not (it is what an external controller runs).
     """
 
     case: Case
@@ -163,11 +167,12 @@ class CasePlan:
     slowest_time_constant_s: float
     start: str
     modal_to_physical: np.ndarray
+    delay_ticks: int = 0
 
     @property
     def controller(self) -> sim.DiscreteController:
-        """The discrete controller as the MuJoCo loop runs it."""
-        c = self.design.controller
+        """The discrete controller as the MuJoCo loop runs it (followed by the delay, if any)."""
+        c = delayed_controller(self.design.controller, ticks=self.delay_ticks)
         return sim.DiscreteController(a=c.a, b=c.b, c=c.c, d=c.d, dt_s=self.period_s,
                                       feedback_rows=np.array(self.feedback_rows))
 
@@ -461,11 +466,14 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
                  feedback=case.feedback, rho=cfg.rho)
     if not design.ok:
         return _not_simulated(label, DESIGN_FAILED, failure=design.failure, spectral_radius=np.nan)
+    if cfg.delay_aware_design:
+        design = delay_aware_design(design)
+    run_as = with_delay(design, ticks=cfg.delay_ticks)  # the loop as it runs: the analysis follows it
     cont = lqg.evaluate_closed_loop(truth_modal, design.continuous)
-    samp = lqg.evaluate_sampled_loop(truth_modal, design)
+    samp = lqg.evaluate_sampled_loop(truth_modal, run_as)
     if not samp.stable:
         return _not_simulated(label, UNSTABLE, failure="", spectral_radius=samp.spectral_radius)
-    loop = lqg.assemble_sampled_loop(truth_modal, design)
+    loop = lqg.assemble_sampled_loop(truth_modal, run_as)
     w = design.continuous.weights
     n_u, n_z = plant.truss.B_force.shape[1], len(fb.rows)
     e = np.diag(np.r_[np.full(n_u, w.w_intensity), np.full(n_z, w.v_intensity)]) / period  # Eq. (35)
@@ -494,7 +502,7 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
                     loop=loop, predicted_y=pred["sigma_y"], predicted_u=pred["sigma_u"],
                     predicted_channels=per_channel, n_ticks=n_ticks,
                     burn_ticks=burn, slowest_time_constant_s=tau, start=cfg.start,
-                    modal_to_physical=_modal_to_physical(plant, truth_modal))
+                    modal_to_physical=_modal_to_physical(plant, truth_modal), delay_ticks=cfg.delay_ticks)
 
 
 def _modal_to_physical(plant: PlantResult, truth_modal: StateSpace) -> np.ndarray:
@@ -525,7 +533,8 @@ def _not_simulated(label: dict, status: str, *, failure: str, spectral_radius: f
 
 def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
              initial_rng: np.random.Generator | None = None, sink: Callable[[sim.LoopBlock], None] | None = None,
-             cancel: CancelToken | None = None, progress: Reporter | None = None) -> CaseResult:
+             cancel: CancelToken | None = None, progress: Reporter | None = None,
+             external: sim.ExternalController | None = None) -> CaseResult:
     """Simulate a planned case against the MuJoCo truss and its linear twin; estimate the covariances.
 
     Parameters
@@ -540,6 +549,9 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     sink : called with every block (burn-in included), e.g. the MCAP/Rerun recorder.
     cancel : checked between blocks.
     progress : counts the burn-in, then the measured simulated seconds (bar or lines with ETA).
+    external : an external controller (``harness.sil``) computing u in place of ``plan.controller``;
+        the twin still runs ``plan.loop`` (the exported design), so the rows compare the external
+        program with the analysis of the design it was given.
     """
     period, truss = plan.period_s, plant.truss
     w = plan.design.continuous.weights
@@ -582,7 +594,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
 
     with counters:
         sim.simulate(plant.plant, plan.controller, noise, n_ticks=plan.n_ticks, burn_in_ticks=plan.burn_ticks,
-                     on_block=on_block, progress=tick_progress, cancel=cancel, q0=q0, v0=v0, xi0=xi0)
+                     on_block=on_block, progress=tick_progress, cancel=cancel, q0=q0, v0=v0, xi0=xi0,
+                     external=external)
     wall = time.perf_counter() - t0
     return _case_result(plan, truss, stats, wall, twin_wall[0])
 

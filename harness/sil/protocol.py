@@ -1,0 +1,186 @@
+"""The software-in-the-loop wire protocol: messages, framing, and what a client did wrong.
+
+One definition of the messages (protobuf, proto3, package ``moms_harness.sil``, built at
+runtime like ``harness.io.record``'s) is used on the wire and in the MCAP record. Every
+field is a scalar or a packed repeated double / a repeated string, so a client in any language
+can encode and decode the messages by hand (``examples/sil_client.c`` does, with libc only).
+
+Frame (both directions, on a byte stream: a Unix socket or TCP)::
+
+    u32 body length L, little endian | u8 message type | L bytes: the protobuf message
+
+Message types and fields (proto3: a field equal to its default, 0 / "" / empty, is absent):
+
+=====  ==========  ====================  ===========================================================
+type   name        direction             fields (number: type name)
+=====  ==========  ====================  ===========================================================
+1      Hello       client -> server      1: uint32 protocol_version, 2: string client_name
+2      Welcome     server -> client      1: uint32 protocol_version, 2: uint32 n_z, 3: uint32 n_u,
+                                         4: double period_s, 5: string sensor_names (repeated),
+                                         6: string actuator_names (repeated), 7: string case,
+                                         8: uint32 delay_ticks, 9: bool realtime,
+                                         10: double controller_x0 (packed), 11: uint64 n_ticks,
+                                         12: double deadline_s
+3      Sensor      server -> client      1: uint64 tick, 2: double t_sim_s, 3: double z (packed)
+4      Actuator    client -> server      1: uint64 tick, 2: double u (packed), 3: uint64 compute_ns
+5      Goodbye     either                1: string reason, 2: uint64 ticks, 3: bool ok
+=====  ==========  ====================  ===========================================================
+
+Session: the client connects and sends Hello; the server answers Welcome (or, for another
+protocol version, Goodbye with ok = false and the reason, and closes); then per tick k the
+server sends Sensor{k, t_k, z_k} and the client answers Actuator{k, u_k, compute_ns} (compute_ns:
+the client's own time from receiving the Sensor to sending the Actuator, ns); at the end the
+server sends Goodbye{ok = true, ticks}. A client that wants to stop sends Goodbye; the server
+ends the run as a fault. ``controller_x0`` is the controller's state at tick 0 (the closed-loop
+stage's start, e.g. a stationary draw), in the coordinates of the exported controller.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import DecodeError
+
+#: Version of the protocol above; a client of another version is refused.
+PROTOCOL_VERSION = 1
+#: Largest body accepted, bytes (a Welcome of a few hundred names and states is ~10 kB).
+MAX_BODY_B = 1 << 20
+#: Frame header: body length (u32, little endian) and message type (u8).
+HEADER = struct.Struct("<IB")
+
+HELLO, WELCOME, SENSOR, ACTUATOR, GOODBYE = 1, 2, 3, 4, 5
+TYPE_NAMES = {HELLO: "Hello", WELCOME: "Welcome", SENSOR: "Sensor", ACTUATOR: "Actuator", GOODBYE: "Goodbye"}
+
+
+class ControllerFault(Exception):
+    """The external controller did something that ends the run; the message names what it did."""
+
+
+class ProtocolRefused(ControllerFault):
+    """The client speaks another protocol version (or never sent a Hello)."""
+
+
+def _message_classes() -> dict[str, type]:
+    """Build the ``moms_harness.sil`` messages at runtime (no protoc), as the module docstring lists them."""
+    fld = descriptor_pb2.FieldDescriptorProto
+    fdp = descriptor_pb2.FileDescriptorProto(name="moms_harness/sil.proto", package="moms_harness.sil",
+                                             syntax="proto3")
+    rep = fld.LABEL_REPEATED
+    one = fld.LABEL_OPTIONAL
+    layouts = {
+        "Hello": [("protocol_version", fld.TYPE_UINT32, one), ("client_name", fld.TYPE_STRING, one)],
+        "Welcome": [("protocol_version", fld.TYPE_UINT32, one), ("n_z", fld.TYPE_UINT32, one),
+                    ("n_u", fld.TYPE_UINT32, one), ("period_s", fld.TYPE_DOUBLE, one),
+                    ("sensor_names", fld.TYPE_STRING, rep), ("actuator_names", fld.TYPE_STRING, rep),
+                    ("case", fld.TYPE_STRING, one), ("delay_ticks", fld.TYPE_UINT32, one),
+                    ("realtime", fld.TYPE_BOOL, one), ("controller_x0", fld.TYPE_DOUBLE, rep),
+                    ("n_ticks", fld.TYPE_UINT64, one), ("deadline_s", fld.TYPE_DOUBLE, one)],
+        "Sensor": [("tick", fld.TYPE_UINT64, one), ("t_sim_s", fld.TYPE_DOUBLE, one), ("z", fld.TYPE_DOUBLE, rep)],
+        "Actuator": [("tick", fld.TYPE_UINT64, one), ("u", fld.TYPE_DOUBLE, rep),
+                     ("compute_ns", fld.TYPE_UINT64, one)],
+        "Goodbye": [("reason", fld.TYPE_STRING, one), ("ticks", fld.TYPE_UINT64, one), ("ok", fld.TYPE_BOOL, one)],
+    }
+    for msg_name, fields in layouts.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for number, (name, ftype, label) in enumerate(fields, start=1):
+            msg.field.add(name=name, number=number, type=ftype, label=label)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"moms_harness.sil.{n}"))
+            for n in layouts}
+
+
+_CLASSES = _message_classes()
+Hello = _CLASSES["Hello"]
+Welcome = _CLASSES["Welcome"]
+Sensor = _CLASSES["Sensor"]
+Actuator = _CLASSES["Actuator"]
+Goodbye = _CLASSES["Goodbye"]
+CLASS_OF_TYPE = {HELLO: Hello, WELCOME: Welcome, SENSOR: Sensor, ACTUATOR: Actuator, GOODBYE: Goodbye}
+
+
+def frame(kind: int, body: bytes) -> bytes:
+    """One frame: header (body length, type) and the serialized message.
+
+    Parameters
+    ----------
+    kind : message type (``HELLO`` .. ``GOODBYE``).
+    body : the serialized protobuf message.
+    """
+    return HEADER.pack(len(body), kind) + body
+
+
+def encode(message) -> bytes:
+    """The frame of a message object of one of the five classes.
+
+    Parameters
+    ----------
+    message : a ``Hello``, ``Welcome``, ``Sensor``, ``Actuator`` or ``Goodbye``.
+    """
+    kind = next(k for k, cls in CLASS_OF_TYPE.items() if isinstance(message, cls))
+    return frame(kind, message.SerializeToString())
+
+
+def decode(kind: int, body: bytes, *, tick: int | None = None):
+    """Parse a frame's body as its type's message.
+
+    Parameters
+    ----------
+    kind : the frame's message type.
+    body : its bytes.
+    tick : the tick the server is at, for the fault message (None before the loop).
+
+    Raises
+    ------
+    ControllerFault : unknown type or a body that is not that message.
+    """
+    where = f" at tick {tick}" if tick is not None else " during the handshake"
+    cls = CLASS_OF_TYPE.get(kind)
+    if cls is None:
+        raise ControllerFault(f"the controller sent a malformed message{where}: unknown message type {kind} "
+                              f"(valid: {', '.join(f'{k} {n}' for k, n in TYPE_NAMES.items())})")
+    try:
+        return cls.FromString(bytes(body))
+    except DecodeError as exc:
+        raise ControllerFault(f"the controller sent a malformed message{where}: {len(body)} bytes that are not a "
+                              f"{TYPE_NAMES[kind]} message ({exc})") from exc
+
+
+def check_actuator(msg, *, tick: int, n_u: int) -> np.ndarray:
+    """The u of an Actuator message, after checking it answers ``tick`` with n_u finite values.
+
+    Parameters
+    ----------
+    msg : a decoded ``Actuator``.
+    tick : the tick whose Sensor it must answer.
+    n_u : the number of actuators.
+
+    Returns
+    -------
+    (n_u,) array of float, N.
+
+    Raises
+    ------
+    ControllerFault : wrong tick, wrong length, or a NaN / inf.
+    """
+    if msg.tick != tick:
+        raise ControllerFault(f"the controller answered the Sensor of tick {tick} with an Actuator for tick "
+                              f"{msg.tick} (wrong tick number)")
+    u = msg.u
+    if len(u) != n_u:
+        raise ControllerFault(f"the controller sent {len(u)} actuator values at tick {tick}; the plant has {n_u} "
+                              "actuators (wrong dimensions)")
+    out = np.array(u, dtype=float)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ControllerFault(f"the controller sent a non-finite actuator value at tick {tick}: u[{i}] = "
+                              f"{_fmt(out[i])}")
+    return out
+
+
+def _fmt(x: float) -> str:
+    return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
