@@ -1,7 +1,8 @@
 """The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover, run campaigns.
 
 Expected errors (bad config, existing output, bad MCAP file) print one line
-``harness: error: ...`` and exit with code 2; an interrupted run exits 130.
+``harness: error: ...`` and exit with code 2; an interrupted run exits 130; an external
+controller that misbehaves in ``harness sil`` prints ``harness: controller fault: ...`` and exits 4.
 """
 
 from __future__ import annotations
@@ -19,10 +20,15 @@ from harness.io.rundir import CONFIG, RunDirError
 from harness.io.record import recover_main
 from harness.io.view import replay_main
 from harness.run import run_experiment, simulate_from_run
+from harness.sil import run as sil_run
+from harness.sil import server as sil_server
+from harness.sil.protocol import ControllerFault
 from harness.sim import truss
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+#: ``harness sil``: the external controller crashed, hung, or sent something invalid.
+EXIT_CONTROLLER_FAULT = 4
 #: Expected errors: one line and exit 2, no traceback.
 EXPECTED_ERRORS = (ConfigError, RunDirError, CodecError)
 #: What ``harness simulate`` needs in the run it starts from.
@@ -82,6 +88,47 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sil_config(args: argparse.Namespace):
+    return sil_run.case_config(Path(args.run), args.case, delay_ticks=args.delay_ticks,
+                               delay_aware_design=True if args.delay_aware else None, rho=args.rho,
+                               duration_s=args.duration_s)
+
+
+def cmd_export_controller(args: argparse.Namespace) -> int:
+    """``harness export-controller``: the case's discrete controller as a JSON document."""
+    out = sil_run.export_from_run(Path(args.run), _sil_config(args), Path(args.out))
+    print(f"controller written to {out}")
+    return 0
+
+
+def cmd_sil(args: argparse.Namespace) -> int:
+    """``harness sil``: the case against the MuJoCo truss with its controller in another process."""
+    if args.socket and args.tcp:
+        raise ConfigError("give --socket PATH or --tcp HOST:PORT, not both")
+    try:
+        address = (sil_server.Address(kind="unix", path=args.socket) if args.socket
+                   else sil_server.parse_tcp(args.tcp) if args.tcp else None)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    for key in ("tick_timeout_s", "connect_timeout_s"):
+        if not getattr(args, key) > 0:
+            raise ConfigError(f"--{key.replace('_', '-')} = {getattr(args, key)}: must be > 0 s")
+    cfg = _sil_config(args)
+    period = 1.0 / cfg.closed_loop.controller_rate_hz
+    deadline = args.deadline_s if args.deadline_s is not None else \
+        sil_server.DEFAULT_DEADLINE_FRACTION[cfg.closed_loop.delay_ticks] * period
+    if not 0 < deadline <= 2 * period:
+        raise ConfigError(f"--deadline-s = {deadline}: must be in (0, {2 * period:g}] s (two periods)")
+    settings = sil_server.SessionSettings(realtime=args.realtime, delay_ticks=cfg.closed_loop.delay_ticks,
+                                          deadline_s=deadline, miss_policy=args.on_miss,
+                                          tick_timeout_s=args.tick_timeout_s)
+    request = sil_run.SilRequest(case=args.case, address=address, settings=settings,
+                                 controller_cmd=args.controller_cmd or "", connect_timeout_s=args.connect_timeout_s)
+    out = sil_run.sil_from_run(Path(args.run), cfg, request, cancel=args.cancel)
+    print(f"SIL run written to {out}")
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """``harness replay``: rebuild the Rerun view of a recorded MCAP file."""
     return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve, cancel=args.cancel)
@@ -125,6 +172,39 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("out", help="the MCAP file to write (never overwritten)")
     rc.set_defaults(func=cmd_recover)
     campaign.add_parser(sub)
+    for name, helptext, func in (("export-controller", "write a case's discrete controller as JSON (for SIL)",
+                                  cmd_export_controller),
+                                 ("sil", "run a case with its controller in another process (software in the loop)",
+                                  cmd_sil)):
+        x = sub.add_parser(name, help=helptext)
+        x.add_argument("run", help="a run directory that has finished 'identify'")
+        x.add_argument("--case", required=True, help="<method>:<n_c>[:<feedback>], e.g. MOMS:24:collocated")
+        x.add_argument("--delay-ticks", dest="delay_ticks", type=int, choices=(0, 1),
+                       help="computational delay: u computed from z[k] is applied at tick k+1")
+        x.add_argument("--delay-aware", dest="delay_aware", action="store_true",
+                       help="the LQG design for the one-tick delay (needs --delay-ticks 1)")
+        x.add_argument("--rho", type=float)
+        x.set_defaults(func=func)
+        if name == "export-controller":
+            x.add_argument("--out", required=True, help="the JSON file to write (never overwritten)")
+            x.add_argument("--duration-s", dest="duration_s", type=float, help=argparse.SUPPRESS)
+            continue
+        x.add_argument("--socket", help="Unix socket path to listen on (default: a new temporary one)")
+        x.add_argument("--tcp", help="HOST:PORT to listen on instead (for a controller on another machine)")
+        x.add_argument("--realtime", action="store_true", help="pace the ticks to the wall clock")
+        x.add_argument("--deadline-s", dest="deadline_s", type=float,
+                       help="real time: answer deadline after each Sensor, s (default 0.5 period, 0.9 with delay)")
+        x.add_argument("--on-miss", dest="on_miss", choices=sil_server.MISS_POLICIES, default="hold",
+                       help="real time: what a missed deadline applies")
+        x.add_argument("--duration-s", dest="duration_s", type=float, help="simulated time after burn-in (0: auto)")
+        x.add_argument("--controller-cmd", dest="controller_cmd",
+                       help=f"start the controller as a child ({{address}} and ${sil_run.ADDRESS_ENV} give it "
+                            "the address); it is ended with the run")
+        x.add_argument("--tick-timeout-s", dest="tick_timeout_s", type=float,
+                       default=sil_server.DEFAULT_TICK_TIMEOUT_S, help="lockstep: seconds before a silent "
+                                                                       "controller is taken to hang")
+        x.add_argument("--connect-timeout-s", dest="connect_timeout_s", type=float,
+                       default=sil_server.DEFAULT_CONNECT_TIMEOUT_S)
     return p
 
 
@@ -149,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     except EXPECTED_ERRORS as exc:
         print(f"harness: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ControllerFault as exc:
+        print(f"harness: controller fault: {exc}", file=sys.stderr)
+        return EXIT_CONTROLLER_FAULT
     except KeyboardInterrupt:  # harness.cancel.Cancelled included
         print("harness: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -241,13 +241,7 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     p = artifacts.load_plant(source, cfg)
     ident = artifacts.load_result(source, "identify")
     check_cases(cfg, ident)
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = source / SIMULATIONS / stamp
-    k = 1
-    while out.exists():
-        out = source / SIMULATIONS / f"{stamp}-{k}"
-        k += 1
-    out.mkdir(parents=True)
+    out = new_stamped_dir(source / SIMULATIONS)
     run = RunDir(out)
     lock = RunLock(out)
     lock.acquire()
@@ -255,6 +249,23 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
         _simulate(run, cfg, p, ident, progress=progress or Reporter(), cancel=cancel)
     finally:
         lock.release()
+    return out
+
+
+def new_stamped_dir(parent: Path) -> Path:
+    """A new directory ``parent/<time>`` (``-1``, ``-2``, ... if that exists), created.
+
+    Parameters
+    ----------
+    parent : where (created if missing).
+    """
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = parent / stamp
+    k = 1
+    while out.exists():
+        out = parent / f"{stamp}-{k}"
+        k += 1
+    out.mkdir(parents=True)
     return out
 
 

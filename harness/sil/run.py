@@ -1,0 +1,350 @@
+"""``harness export-controller`` and ``harness sil``: a case of a run, its controller outside the harness.
+
+``sil_from_run`` runs one closed-loop case of an identified run exactly as ``harness simulate``
+does (same plan, noise streams, initial state, twin, statistics and MCAP), except that u comes
+from an external process over the SIL protocol (``harness.sil.protocol``). Its outputs go to
+``<run>/sil/<time>/``: ``config.toml``, ``closed_loop/<case>.mcap`` (with the ``/sil/timing``
+signal: per tick the plant's send and receive monotonic times, the client's compute time and the
+misses), ``closed_loop/covariance.csv`` and ``results/closed_loop.npz`` (rows as for an in-process
+run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor) and the
+manifest. A client fault ends the loop: the MCAP keeps every whole block, the manifest says
+``failed`` with the reason, and ``ControllerFault`` propagates (the CLI prints one line).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import os
+import shlex
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from harness.cancel import CancelToken
+from harness.config import STAGES, Config, ConfigError, load_config, parse_case, rng_for, to_toml, validate
+from harness.io import artifacts, record, recording, view
+from harness.io.rundir import CONFIG, RunDir, RunDirError, RunLock, read_manifest, write_manifest, write_text
+from harness.progress import Reporter
+from harness.run import check_cases, new_stamped_dir
+from harness.sil import export, protocol as pb, server
+from harness.sim.closed_loop import LoopBlock
+from harness.stages.closed_loop import INITIAL_STATE_STREAM, CasePlan, CaseResult, ClosedLoopResult, plan_case, run_case
+from harness.stages.plant import PlantResult
+from moms import lqg
+
+#: Where SIL runs go inside the source run.
+SIL_DIR = "sil"
+SIL_JSON = "sil.json"
+#: Topic of the per-tick timing signal in the case's MCAP.
+TOPIC_TIMING = "/sil/timing"
+TIMING_COLUMNS = ("send_s", "round_trip_s", "compute_s", "missed")
+#: What ``harness sil`` needs in the source run (as ``harness simulate``).
+NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
+#: Environment variable giving a ``--controller-cmd`` child the server's address (``unix:PATH`` or
+#: ``tcp:HOST:PORT``); ``{address}`` in the command is replaced by it too.
+ADDRESS_ENV = "MOMS_SIL_ADDRESS"
+#: Seconds a child gets to exit after the Goodbye, then SIGTERM, then as long again before SIGKILL.
+CHILD_EXIT_S = 5.0
+
+
+@dataclass(frozen=True)
+class SilRequest:
+    """What ``harness sil`` was asked for.
+
+    Attributes
+    ----------
+    case : ``METHOD:N_C[:FEEDBACK]``.
+    address : where to listen (None: a Unix socket in a new temporary directory).
+    settings : lockstep / real time, delay, deadline, miss policy, per-tick timeout.
+    controller_cmd : command starting the client as a child process ("" : none; connect yourself).
+    connect_timeout_s : seconds to wait for the client to connect and say Hello.
+    """
+
+    case: str
+    address: server.Address | None
+    settings: server.SessionSettings
+    controller_cmd: str = ""
+    connect_timeout_s: float = server.DEFAULT_CONNECT_TIMEOUT_S
+
+
+def load_source(source: Path, cfg: Config) -> tuple[PlantResult, object]:
+    """Plant and identify result of a finished run, checked as ``harness simulate`` checks them.
+
+    Parameters
+    ----------
+    source : the run directory.
+    cfg : its configuration with the overrides applied (validated).
+    """
+    for need in NEEDS:
+        if not (source / need).is_file():
+            raise ConfigError(f"--run {str(source)!r}: no {need} there; give a run directory that finished the "
+                              "'identify' stage (harness run)")
+    m = read_manifest(source)
+    if m is None:
+        raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
+    if m["status"] == "running":
+        raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
+    p = artifacts.load_plant(source, cfg)
+    ident = artifacts.load_result(source, "identify")
+    check_cases(cfg, ident)
+    return p, ident
+
+
+def case_config(source: Path, case: str, **closed_loop: object) -> Config:
+    """The source run's configuration with one closed-loop case and the given overrides, validated.
+
+    Parameters
+    ----------
+    source : the run directory (its config.toml).
+    case : ``METHOD:N_C[:FEEDBACK]``.
+    closed_loop : ``ClosedLoopConfig`` fields to override (None values are ignored).
+    """
+    if not (source / CONFIG).is_file():
+        raise ConfigError(f"--run {str(source)!r}: no {CONFIG} there; give a run directory (harness run)")
+    cfg = load_config(source / CONFIG)
+    over = {k: v for k, v in closed_loop.items() if v is not None}
+    cfg = dataclasses.replace(cfg, stages=STAGES, closed_loop=dataclasses.replace(cfg.closed_loop, cases=(case,),
+                                                                                  **over))
+    validate(cfg)
+    return cfg
+
+
+def plan_one(cfg: Config, p: PlantResult, ident) -> CasePlan:
+    """The plan of the configuration's one case, as the closed-loop stage makes it.
+
+    Parameters
+    ----------
+    cfg : a configuration with one closed-loop case.
+    p : the plant.
+    ident : the identify result.
+    """
+    text = cfg.closed_loop.cases[0]
+    truth_modal = lqg.to_modal_coordinates(p.truth.second_order.state_space())
+    plan = plan_case(parse_case(text), ident.model, p, cfg.closed_loop, cfg.control, truth_modal=truth_modal)
+    if isinstance(plan, CaseResult):
+        why = plan.failure or f"spectral radius {plan.spectral_radius:.6f}"
+        raise ConfigError(f"--case {text!r}: the controller cannot run ({plan.status}: {why}); choose another case "
+                          "or rho")
+    return plan
+
+
+def export_from_run(source: Path, cfg: Config, out: Path) -> Path:
+    """``harness export-controller``: write the case's controller document to ``out`` (never replaced).
+
+    Parameters
+    ----------
+    source : the identified run.
+    cfg : from ``case_config``.
+    out : the JSON file to create.
+    """
+    if out.exists():
+        raise ConfigError(f"--out {str(out)!r} exists; the export never overwrites a file")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {str(out)!r}: directory {str(out.parent)!r} does not exist")
+    p, ident = load_source(source, cfg)
+    plan = plan_one(cfg, p, ident)
+    doc = export.controller_document(plan, p, seed=cfg.seed, delay_aware=cfg.closed_loop.delay_aware_design)
+    write_text(out, export.dumps(doc))
+    return out
+
+
+@dataclass(frozen=True)
+class TimingHook:
+    """Block hook of the case's recording: the ticks' send / round-trip / compute / miss record."""
+
+    session: server.SilSession
+    period_s: float
+
+    def __call__(self, rec: record.McapRecorder, rv: view.RunView, b: LoopBlock) -> None:
+        log = self.session.log
+        k = np.rint(b.t_s / self.period_s).astype(np.int64)
+        ok = log.recv_ns[k] > 0
+        t0 = self.session.wall_start_ns
+        values = np.column_stack([(log.send_ns[k] - t0) * 1e-9,
+                                  np.where(ok, (log.recv_ns[k] - log.send_ns[k]) * 1e-9, np.nan),
+                                  np.where(ok, log.compute_ns[k] * 1e-9, np.nan), log.missed[k].astype(float)])
+        rec.add_signal_block(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=["s", "s", "s", "1"])
+        rv.log_signal(TOPIC_TIMING, b.t_s, values[:, 1:3] * 1e6, names=["round_trip_us", "compute_us"], units="us")
+
+
+class _Child:
+    """The ``--controller-cmd`` process: started after the socket listens, ended with the run."""
+
+    def __init__(self, cmd: str, address: server.Address) -> None:
+        argv = shlex.split(cmd.replace("{address}", str(address)))
+        if not argv:
+            raise ConfigError("--controller-cmd is empty; give the command that starts the controller")
+        try:
+            self.proc = subprocess.Popen(argv, env={**os.environ, ADDRESS_ENV: str(address)}, stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            raise ConfigError(f"--controller-cmd {cmd!r}: cannot start {argv[0]!r} ({exc.strerror})") from None
+
+    def exited(self) -> str | None:
+        rc = self.proc.poll()
+        return None if rc is None else f"process exited with status {rc}"
+
+    def end(self) -> int | None:
+        """Wait for it to exit; SIGTERM, then SIGKILL, this child only (by its pid). Its exit status."""
+        try:
+            return self.proc.wait(timeout=CHILD_EXIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+        try:
+            return self.proc.wait(timeout=CHILD_EXIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+@contextmanager
+def _listening(address: server.Address | None) -> Iterator[server.Listener]:
+    """A listener on ``address``, or on a Unix socket in a new temporary directory (removed after)."""
+    tmp = None
+    if address is None:
+        tmp = tempfile.mkdtemp(prefix="moms-sil-")
+        address = server.Address(kind="unix", path=os.path.join(tmp, "sil.sock"))
+    try:
+        listener = server.Listener(address)
+    except FileExistsError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {address}: {exc.strerror}") from None
+    try:
+        yield listener
+    finally:
+        listener.close()
+        if tmp is not None:
+            os.rmdir(tmp)  # safe: the empty temporary directory mkdtemp made for this socket
+
+
+def sil_from_run(source: Path, cfg: Config, request: SilRequest, *, progress: Reporter | None = None,
+                 cancel: CancelToken | None = None) -> Path:
+    """Run the case of ``cfg`` with an external controller (module docstring); the output directory.
+
+    Parameters
+    ----------
+    source : the identified run.
+    cfg : from ``case_config`` (its ``closed_loop.delay_ticks`` is the session's).
+    request : address, mode, child command.
+    progress : progress lines (default stdout).
+    cancel : the Ctrl-C token.
+
+    Raises
+    ------
+    harness.sil.protocol.ControllerFault : what the client did wrong (after every file is finished).
+    """
+    progress = progress or Reporter()
+    p, ident = load_source(source, cfg)
+    plan = plan_one(cfg, p, ident)
+    out = new_stamped_dir(source / SIL_DIR)
+    run = RunDir(out)
+    lock = RunLock(out)
+    lock.acquire()
+    try:
+        _sil(run, cfg, p, plan, request, progress=progress, cancel=cancel)
+    finally:
+        lock.release()
+    return out
+
+
+def _welcome(plan: CasePlan, p: PlantResult, settings: server.SessionSettings, x0: np.ndarray):
+    k = plan.design.controller
+    return pb.Welcome(protocol_version=pb.PROTOCOL_VERSION, n_z=k.b.shape[1], n_u=k.c.shape[0],
+                      period_s=plan.period_s, sensor_names=[p.truss.sensor_names[i] for i in plan.feedback_rows],
+                      actuator_names=list(p.truss.actuator_names), case=export.case_text(plan),
+                      delay_ticks=plan.delay_ticks, realtime=settings.realtime, controller_x0=x0,
+                      n_ticks=plan.n_ticks + plan.burn_ticks, deadline_s=settings.deadline_s)
+
+
+def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest, *, progress: Reporter,
+         cancel: CancelToken | None) -> None:
+    write_text(run.root / CONFIG, to_toml(cfg))
+    settings = request.settings
+    mode = "realtime" if settings.realtime else "lockstep"
+    stream = f"closed-loop/{plan.case.name}"
+    rng, initial_rng = rng_for(cfg, stream), rng_for(cfg, f"{stream}/{INITIAL_STATE_STREAM}")
+    # the initial state as the closed-loop stage draws it; the client gets the exported controller's part
+    n_x = plan.design.controller.n_states
+    # a copy of the stream: run_case then draws the same bits from the original
+    xi0 = plan.physical_state(plan.initial_state(copy.deepcopy(initial_rng)))[2]
+    summary: dict[str, object] = {"sil": {"mode": mode, "delay_ticks": plan.delay_ticks, "case": plan.case.name}}
+    timings: dict[str, float] = {}
+
+    def manifest(status: str, error: str | None = None) -> None:
+        write_manifest(run, status=status, seed=cfg.seed, stages=("closed_loop",),
+                       done=("closed_loop",) if status == "complete" else (), timings_s=timings, summary=summary,
+                       error=error)
+
+    manifest("running")
+    t_start = time.perf_counter()
+    child = None
+    session = None
+    conn = None
+    try:
+        with _listening(request.address) as listener:
+            progress.line(f"SIL {mode}, delay {plan.delay_ticks} tick(s): case {plan.case.name}, listening on "
+                          f"{listener.address}")
+            if request.controller_cmd:
+                child = _Child(request.controller_cmd, listener.address)
+            conn = listener.accept(timeout_s=request.connect_timeout_s,
+                                   alive=child.exited if child else (lambda: None), cancel=cancel)
+            reader = server.FrameReader(conn, cancel=cancel)
+            name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]),
+                                    timeout_s=request.connect_timeout_s)
+            summary["sil"]["client"] = name
+            progress.line(f"controller {name!r} connected")
+            session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
+                                        n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
+                                        held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
+            sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
+                                        metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
+                                                          "client": name, "protocol_version":
+                                                              str(pb.PROTOCOL_VERSION)}},
+                                        block_hook=TimingHook(session, plan.period_s))
+            with sinks(plan) as sink:
+                res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
+                               progress=progress.indented(), external=session)
+            timing = server.summarize(session, period_s=plan.period_s)
+            server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
+            conn.close()
+            conn = None
+    except BaseException as exc:
+        interrupted = isinstance(exc, KeyboardInterrupt) or (cancel is not None and cancel.requested)
+        reason = "interrupted" if interrupted else str(exc)
+        if conn is not None:
+            server.goodbye(conn, reason=f"the plant server stopped: {reason}", ticks=session.log.ticks if session
+                           else 0, ok=False)
+            conn.close()
+        if child is not None:
+            summary["sil"]["client_exit_status"] = child.end()
+        if session is not None:
+            summary["sil"]["timing"] = dataclasses.asdict(server.summarize(session, period_s=plan.period_s))
+        timings["closed_loop"] = time.perf_counter() - t_start
+        if interrupted:
+            manifest("incomplete", error="interrupted")
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            raise KeyboardInterrupt("interrupted") from exc  # the client's EOF was the Ctrl-C reaching it too
+        manifest("failed", error=f"{type(exc).__name__}: {reason}")
+        raise
+    if child is not None:
+        summary["sil"]["client_exit_status"] = child.end()
+    timings["closed_loop"] = time.perf_counter() - t_start
+    summary["sil"]["timing"] = dataclasses.asdict(timing)
+    summary["closed_loop"] = ClosedLoopResult(cases=(res,)).summary()
+    artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
+    write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
+    t = timing
+    progress.line(f"SIL {mode}: {t.ticks} ticks, round trip p50 / p99 / max {t.round_trip_p50_us:.1f} / "
+                  f"{t.round_trip_p99_us:.1f} / {t.round_trip_max_us:.1f} us, client compute p50 "
+                  f"{t.compute_p50_us:.1f} us, misses {t.misses}, real-time factor {t.realtime_factor:.3g}")
+    manifest("complete")
+
