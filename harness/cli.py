@@ -77,7 +77,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     over = {}
     if args.case:
         over["cases"] = tuple(args.case)
-    for key in ("rho", "duration_s", "rerun"):
+    for key in ("rho", "duration_s", "rerun", "delay_ticks"):
         if getattr(args, key) is not None:
             over[key] = getattr(args, key)
     # validated as a config that runs the closed loop (the source run may have stopped after identify)
@@ -159,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rho", type=float)
     s.add_argument("--duration-s", dest="duration_s", type=float, help="simulated time after burn-in (0: auto)")
     s.add_argument("--rerun", choices=RERUN_MODES)
+    s.add_argument("--delay-ticks", dest="delay_ticks", type=int, choices=(0, 1),
+                   help="computational delay: u computed from z[k] is applied at tick k+1")
     s.set_defaults(func=cmd_simulate)
     rp = sub.add_parser("replay", help="rebuild the Rerun view of a recorded MCAP file")
     rp.add_argument("file")

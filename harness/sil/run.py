@@ -53,6 +53,8 @@ NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 ADDRESS_ENV = "MOMS_SIL_ADDRESS"
 #: Seconds a child gets to exit after the Goodbye, then SIGTERM, then as long again before SIGKILL.
 CHILD_EXIT_S = 5.0
+#: The same after a fault or an interrupt (the child may be the one that hangs).
+FAULT_EXIT_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -191,14 +193,14 @@ class _Child:
         rc = self.proc.poll()
         return None if rc is None else f"process exited with status {rc}"
 
-    def end(self) -> int | None:
-        """Wait for it to exit; SIGTERM, then SIGKILL, this child only (by its pid). Its exit status."""
+    def end(self, *, grace_s: float = CHILD_EXIT_S) -> int | None:
+        """Wait ``grace_s`` for it to exit; then SIGTERM, then SIGKILL, this child only. Its exit status."""
         try:
-            return self.proc.wait(timeout=CHILD_EXIT_S)
+            return self.proc.wait(timeout=grace_s)
         except subprocess.TimeoutExpired:
             self.proc.terminate()
         try:
-            return self.proc.wait(timeout=CHILD_EXIT_S)
+            return self.proc.wait(timeout=grace_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             return self.proc.wait()
@@ -324,7 +326,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
                            else 0, ok=False)
             conn.close()
         if child is not None:
-            summary["sil"]["client_exit_status"] = child.end()
+            summary["sil"]["client_exit_status"] = child.end(grace_s=FAULT_EXIT_S)
         if session is not None:
             summary["sil"]["timing"] = dataclasses.asdict(server.summarize(session, period_s=plan.period_s))
         timings["closed_loop"] = time.perf_counter() - t_start

@@ -1,0 +1,247 @@
+"""Software in the loop: the example clients against ``harness sil``, faults, real time, Ctrl-C.
+
+Oracles:
+* Lockstep with the Python example client (``examples/sil_client.py``, numpy only, the protobuf
+  encoded by hand) on the exported controller equals ``harness simulate`` of the same case and seed
+  bit for bit: every recorded signal (y, u, w, v, z), the truss frames and the covariance rows.
+* The C example client (``examples/sil_client.c``, compiled here with the system ``cc``) computes
+  the same affine maps with another summation order than numpy's BLAS, so u differs by a few ulp
+  per tick. u must agree to 1e-12 of its rms. y is held to ``C_Y_RTOL`` of its rms: MuJoCo's loop
+  amplifies *any* ulp-level change of the applied force (measured: one 1-ulp change of u at one
+  tick, in-process, grows to 2.5e-12 of y's rms within 90 ticks and 2e-11 within 0.5 s), because
+  a bar's length change (~1e-4 m) is the difference of ~1 m positions, so re-rounded bar forces
+  differ at ~ulp(1 m) / 1e-4 m ~ 1e-12 relative whenever the state differs at all.
+* Every fault of issue 17 item 6 ends the run with one line on stderr naming what the client did,
+  exit status ``EXIT_CONTROLLER_FAULT``, an MCAP that reads back with every whole block before the
+  fault (the fault is at tick 600: the first 500-tick block), and a manifest that says why.
+* Real time: a 2 s paced run reports latency percentiles, misses and the real-time factor (no
+  timing threshold: the machine is shared).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness import cli
+from harness.io.record import read_recording
+from harness.sil import protocol as pb
+from harness.sil import run as sil_run
+
+pytestmark = pytest.mark.mujoco
+
+ROOT = Path(__file__).resolve().parents[1]
+PY_CLIENT = ROOT / "examples" / "sil_client.py"
+C_CLIENT = ROOT / "examples" / "sil_client.c"
+FAULT_CLIENT = ROOT / "tests" / "sil_fault_client.py"
+CASE = "MOMS:12:collocated"
+DURATION = "1"  # s simulated: 990 ticks (33 per batch x 30)
+FAULT_TICK = 600
+BLOCK = 500
+#: u of the C client vs numpy: a few ulp per tick through the controller's state (measured 2e-13).
+C_U_RTOL = 1e-12
+#: y of the C client: MuJoCo's amplification of ulp-level force differences (module docstring);
+#: measured 3e-11 of rms over 2 s, bound 100x that.
+C_Y_RTOL = 3e-9
+IDENTIFY_TOML = """\
+stages = ["plant", "impulse", "identify"]
+[impulse]
+duration_s = 2.0
+[identification]
+hankel_block_rows = 100
+hankel_block_cols = 900
+order_sweep_min = 68
+order_sweep_max = 70
+"""
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sil")
+    (d / "id.toml").write_text(IDENTIFY_TOML)
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cli.main(["run", "--config", str(d / "id.toml"), "--out", str(d / "run")]) == 0
+        assert cli.main(["export-controller", str(d / "run"), "--case", CASE, "--out", str(d / "ctrl.json")]) == 0
+    return d / "run", d / "ctrl.json"
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str]:
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = cli.main(argv)
+    return rc, capsys.readouterr().err
+
+
+def newest(run: Path, sub: str) -> Path:
+    return sorted((run / sub).iterdir())[-1]
+
+
+def signals(out: Path) -> dict[str, np.ndarray]:
+    rec = read_recording(next((out / "closed_loop").glob("*.mcap")))
+    return {**{k: s.values for k, s in rec.signals.items()}, "q": rec.frames.q}
+
+
+def sil(run: Path, client: str, capsys, *extra: str) -> tuple[int, str, Path]:
+    rc, err = run_cli(["sil", str(run), "--case", CASE, "--duration-s", DURATION, "--controller-cmd", client,
+                       *extra], capsys)
+    return rc, err, newest(run, sil_run.SIL_DIR)
+
+
+def test_export_is_the_plans_controller(identified):
+    run, ctrl = identified
+    doc = json.loads(ctrl.read_text())
+    plan = sil_run.plan_one(sil_run.case_config(run, CASE), *sil_run.load_source(run, sil_run.case_config(run, CASE)))
+    k = plan.design.controller
+    for key, m in zip("ABCD", (k.a, k.b, k.c, k.d)):
+        np.testing.assert_array_equal(np.array(doc[key]), m)  # bit for bit through JSON
+    assert (doc["n_x"], doc["n_z"], doc["n_u"]) == (12, 3, 3) and doc["period_s"] == plan.period_s
+    assert list(doc)[-4:] == ["A", "B", "C", "D"]
+
+
+def test_lockstep_python_client_equals_simulate_bitwise(identified, capsys):
+    run, ctrl = identified
+    rc, err = run_cli(["simulate", "--run", str(run), "--case", CASE, "--duration-s", DURATION], capsys)
+    assert rc == 0, err
+    ref_dir = newest(run, "simulations")
+    rc, err, out = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl}", capsys)
+    assert rc == 0, err
+    ref, got = signals(ref_dir), signals(out)
+    for key in ("/signals/y", "/signals/u", "/signals/w", "/signals/v", "/signals/z", "q"):
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    assert "/signals/xhat" not in got and got["/sil/timing"].shape == (990, 4)
+    ref_rows = (ref_dir / "closed_loop" / "covariance.csv").read_text()
+    assert (out / "closed_loop" / "covariance.csv").read_text() == ref_rows
+    info = json.loads((out / sil_run.SIL_JSON).read_text())
+    assert info["mode"] == "lockstep" and info["timing"]["ticks"] == 990 and info["timing"]["misses"] == 0
+    assert info["client_exit_status"] == 0
+
+
+@pytest.fixture(scope="module")
+def c_client(tmp_path_factory):
+    cc = shutil.which("cc")
+    if cc is None:
+        pytest.skip("no system C compiler (cc)")
+    exe = tmp_path_factory.mktemp("cclient") / "sil_client"
+    res = subprocess.run([cc, "-std=c11", "-D_POSIX_C_SOURCE=200809L", "-O2", "-Wall", "-Wextra", "-Werror",
+                          "-o", str(exe), str(C_CLIENT)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    return exe
+
+
+def test_lockstep_c_client_matches_simulate(identified, c_client, capsys):
+    run, ctrl = identified
+    rc, err = run_cli(["simulate", "--run", str(run), "--case", CASE, "--duration-s", DURATION], capsys)
+    assert rc == 0, err
+    ref = signals(newest(run, "simulations"))
+    rc, err, out = sil(run, f"{c_client} {ctrl}", capsys)
+    assert rc == 0, err
+    got = signals(out)
+    for key in ("/signals/w", "/signals/v"):
+        np.testing.assert_array_equal(got[key], ref[key])
+    for key, rtol in (("/signals/u", C_U_RTOL), ("/signals/y", C_Y_RTOL), ("/signals/z", C_Y_RTOL)):
+        rms = np.sqrt((ref[key] ** 2).mean(axis=0))
+        err_rel = (np.abs(got[key] - ref[key]) / rms).max()
+        assert err_rel <= rtol, f"{key}: {err_rel:.3g} of rms > {rtol:g}"
+        assert err_rel > 0 or key != "/signals/y"  # the C arithmetic differs: the comparison is not vacuous
+
+
+FAULT_WORDS = {"eof": "EOF", "hang": "hangs", "malformed": "malformed", "unknown_type": "unknown message type 9",
+               "huge_frame": "announcing", "dims": "wrong dimensions", "tick": "wrong tick", "nan": "u[1] = nan",
+               "inf": "u[0] = inf", "goodbye": "operator stop"}
+
+
+@pytest.mark.parametrize("fault", sorted(FAULT_WORDS))
+def test_fault_ends_cleanly(identified, fault, capsys):
+    run, ctrl = identified
+    rc, err, out = sil(run, f"{sys.executable} {FAULT_CLIENT} {ctrl} {fault} {FAULT_TICK}", capsys,
+                       "--tick-timeout-s", "0.5")
+    assert rc == cli.EXIT_CONTROLLER_FAULT, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("harness: controller fault: "), err
+    assert FAULT_WORDS[fault] in lines[0] and f"tick {FAULT_TICK}" in lines[0], lines[0]
+    got = signals(out)
+    assert got["/signals/y"].shape[0] == BLOCK and got["/sil/timing"].shape[0] == BLOCK  # every whole block
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and FAULT_WORDS[fault] in manifest["error"]
+    assert not list(out.rglob("*partial*"))
+
+
+def test_other_protocol_version_is_refused(identified, capsys, tmp_path):
+    run, ctrl = identified
+    log = tmp_path / "client.err"
+    cmd = f"sh -c '{sys.executable} {FAULT_CLIENT} {ctrl} version 0 2> {log}'"
+    rc, err, out = sil(run, cmd, capsys)
+    assert rc == cli.EXIT_CONTROLLER_FAULT
+    assert len(err.strip().splitlines()) == 1 and "protocol version 99" in err and "refused" in err
+    assert "refused: the controller speaks protocol version 99" in log.read_text()  # the client was told why
+    assert json.loads((out / "manifest.json").read_text())["status"] == "failed"
+
+
+def test_realtime_reports_latency_and_misses(identified, capsys):
+    run, ctrl = identified
+    rc, err = run_cli(["sil", str(run), "--case", CASE, "--duration-s", "2", "--realtime", "--controller-cmd",
+                       f"{sys.executable} {PY_CLIENT} {ctrl}"], capsys)
+    assert rc == 0, err
+    out = newest(run, sil_run.SIL_DIR)
+    t = json.loads((out / sil_run.SIL_JSON).read_text())["timing"]
+    assert t["ticks"] == 1980 and 0 <= t["misses"] <= t["ticks"] and t["answered"] + t["misses"] == t["ticks"]
+    assert 0 < t["round_trip_p50_us"] <= t["round_trip_p99_us"] <= t["round_trip_max_us"]
+    assert 0 < t["compute_p50_us"] and 0 < t["realtime_factor"] < 2  # paced: about 1, never much faster
+    timing = signals(out)["/sil/timing"]
+    assert np.all(np.diff(timing[:, 0]) > 0) and set(np.unique(timing[:, 3])) <= {0.0, 1.0}
+    assert int(timing[:, 3].sum()) == t["misses"]
+
+
+def test_delay_tick_sil_equals_in_process_delayed_loop(identified, capsys):
+    """--delay-ticks 1: the server holds the client's u for a tick; the in-process loop does it by
+    augmenting the controller (``moms.delay``: [0, I] picks the held force, exactly). Same samples."""
+    run, ctrl = identified
+    rc, err = run_cli(["simulate", "--run", str(run), "--case", CASE, "--duration-s", DURATION, "--delay-ticks", "1"],
+                      capsys)
+    assert rc == 0, err
+    ref = signals(newest(run, "simulations"))
+    rc, err, out = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl}", capsys, "--delay-ticks", "1")
+    assert rc == 0, err
+    got = signals(out)
+    for key in ("/signals/y", "/signals/u", "/signals/z"):
+        np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    assert ref["/signals/xhat"].shape[1] == 12 + 3  # the controller state and the held force
+    np.testing.assert_array_equal(ref["/signals/u"][1:], ref["/signals/xhat"][1:, 12:])
+    assert json.loads((out / sil_run.SIL_JSON).read_text())["delay_ticks"] == 1
+
+
+def test_sigint_ends_server_and_client(identified, tmp_path):
+    """Ctrl-C (SIGINT to the server) mid-run: the client is sent a Goodbye and ends, the server exits 130
+    with the MCAP finished and the manifest 'incomplete'."""
+    run, ctrl = identified
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "harness", "sil", str(run), "--case", CASE, "--duration-s", "60",
+                             "--controller-cmd", f"{sys.executable} {PY_CLIENT} {ctrl}"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        for line in proc.stdout:
+            if "connected" in line or time.monotonic() - t0 > 60:
+                break
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == cli.EXIT_INTERRUPTED, proc.stderr.read()
+    out = newest(run, sil_run.SIL_DIR)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "incomplete" and manifest["summary"]["sil"]["client_exit_status"] is not None
+    assert signals(out)["/signals/y"].shape[0] % BLOCK == 0
