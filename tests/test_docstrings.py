@@ -32,7 +32,8 @@ import moms
 EXTRA_MODULES: tuple[str, ...] = (
     "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
     "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
-    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse")
+    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.sil.protocol",
+    "harness.sil.server", "harness.sil.export", "harness.sil.run")
 
 MOMS_MODULES = tuple(sorted(f"moms.{m.name}" for m in pkgutil.iter_modules(moms.__path__)))
 PARAMETER_SECTIONS = ("Parameters", "Other Parameters")

@@ -320,7 +320,14 @@ class SilSession:
         self.wall_end_ns = 0
 
     def send(self, tick: int, t_s: float, z: np.ndarray) -> None:
-        """Send tick ``tick``'s Sensor (in real time, at its wall time)."""
+        """Send tick ``tick``'s Sensor (in real time, at its wall time).
+
+        Parameters
+        ----------
+        tick : the tick number k.
+        t_s : its simulated time t_k, s.
+        z : (n_z,) measurement, m/s.
+        """
         if self._t0 is None:
             self._t0 = time.monotonic()
             self.wall_start_ns = time.monotonic_ns()
@@ -337,7 +344,16 @@ class SilSession:
                 from None
 
     def applied(self, tick: int) -> np.ndarray:
-        """The force over tick ``tick``: this tick's answer, or (delay) the one held from the last."""
+        """The force over tick ``tick``: this tick's answer, or (delay) the one held from the last.
+
+        Parameters
+        ----------
+        tick : the tick number k.
+
+        Returns
+        -------
+        (n_u,) force, N.
+        """
         if self._s.delay_ticks == 0:
             u = self._receive(tick)
         else:
@@ -346,7 +362,12 @@ class SilSession:
         return u
 
     def stepped(self, tick: int) -> None:
-        """With the delay: receive tick ``tick``'s answer now, to apply over the next tick."""
+        """With the delay: receive tick ``tick``'s answer now, to apply over the next tick.
+
+        Parameters
+        ----------
+        tick : the tick number k whose physics is done.
+        """
         if self._s.delay_ticks:
             self._held = self._receive(tick)
         self.log.ticks = tick + 1
