@@ -124,6 +124,18 @@ def test_lockstep_python_client_equals_simulate_bitwise(identified, capsys):
     info = json.loads((out / sil_run.SIL_JSON).read_text())
     assert info["mode"] == "lockstep" and info["timing"]["ticks"] == 990 and info["timing"]["misses"] == 0
     assert info["client_exit_status"] == 0
+    # both directions recorded with the wire's own schemas: they decode to the recorded z and u
+    rec = read_recording(next((out / "closed_loop").glob("*.mcap")))
+    for topic, cls, column, signal in ((sil_run.TOPIC_SENSOR, pb.Sensor, "z", "/signals/z"),
+                                       (sil_run.TOPIC_ACTUATOR, pb.Actuator, "u", "/signals/u")):
+        schema, log_ns, wall_ns, data = rec.messages[topic]
+        assert schema == cls.DESCRIPTOR.full_name and len(data) == 990
+        msgs = [cls.FromString(d) for d in data]
+        assert [m.tick for m in msgs] == list(range(990))
+        np.testing.assert_array_equal(np.array([list(getattr(m, column)) for m in msgs]), got[signal])
+        np.testing.assert_array_equal(log_ns, np.round(np.arange(990) * 1e6).astype(np.int64))
+    sensor_wall, actuator_wall = rec.messages[sil_run.TOPIC_SENSOR][2], rec.messages[sil_run.TOPIC_ACTUATOR][2]
+    assert np.all(actuator_wall > sensor_wall) and np.all(np.diff(sensor_wall) > 0)
 
 
 @pytest.fixture(scope="module")

@@ -140,6 +140,9 @@ TOPIC_FRAMES_Q = "/truss/q"
 TOPIC_NODES = "/truss/nodes"
 TOPIC_SCENE = "/truss/scene"
 RESERVED_PREFIX = "/truss/"
+#: Topics of other protobuf messages (``McapRecorder.add_messages``), e.g. ``harness.sil``'s wire
+#: messages; ``read_recording`` returns them undecoded in ``Recording.messages``.
+MESSAGES_PREFIX = "/messages/"
 #: Conventional closed-loop signal topics (the view plots y and u by default).
 TOPIC_Y = "/signals/y"
 TOPIC_U = "/signals/u"
@@ -403,6 +406,8 @@ class Recording:
     signals : by topic, each with its blocks concatenated.
     frames : decimated truss frames, or ``None`` if none were written.
     message_count : number of MCAP messages in the file.
+    messages : by topic under ``MESSAGES_PREFIX``: (schema name, log times (n,) ns, publish times
+        (n,) ns, the n serialized messages), in sequence order.
     """
 
     path: Path
@@ -414,6 +419,7 @@ class Recording:
     signals: dict[str, Signal]
     frames: TrussFrames | None
     message_count: int
+    messages: dict[str, tuple[str, np.ndarray, np.ndarray, tuple[bytes, ...]]]
 
 
 class FrameDecimator:
@@ -654,6 +660,7 @@ class McapRecorder:
         self._closed = False
         self._sequence: dict[int, int] = {}
         self._channels: dict[str, _SignalChannel] = {}
+        self._message_channels: dict[str, tuple[int, str]] = {}
         self._last_t: dict[str, float] = {}
         self._metadata_names: set[str] = set()
         self._attachment_names: set[str] = set()
@@ -850,6 +857,48 @@ class McapRecorder:
         line.indices.extend(self.geometry.bars.ravel().tolist())
         return scene
 
+    def add_messages(self, topic: str, message_class: type, log_times_ns: Sequence[int],
+                     publish_times_ns: Sequence[int], data: Sequence[bytes]) -> None:
+        """Write serialized protobuf messages of one class on a topic under ``MESSAGES_PREFIX``.
+
+        The class's schema is registered on first use (as every schema here: its file descriptor
+        set), so a reader decodes them with the same definition that encoded them.
+
+        Parameters
+        ----------
+        topic : under ``MESSAGES_PREFIX``, e.g. ``"/messages/sil/sensor"``.
+        message_class : the protobuf message class (one per topic).
+        log_times_ns : (n,) simulation times of the messages, ns (non-decreasing per topic).
+        publish_times_ns : (n,) e.g. the monotonic wall times they were sent or received, ns.
+        data : (n,) the serialized messages.
+        """
+        self._check_open()
+        _check_topic(topic)
+        if not topic.startswith(MESSAGES_PREFIX):
+            raise ValueError(f"topic {topic!r}: message topics must be under {MESSAGES_PREFIX}")
+        name = message_class.DESCRIPTOR.full_name
+        if name not in self._schema_ids:
+            self._schema_ids[name] = self._writer.register_schema(
+                name=name, encoding=SchemaEncoding.Protobuf,
+                data=build_file_descriptor_set(message_class).SerializeToString())
+        channel = self._message_channels.get(topic)
+        if channel is None:
+            channel = self._message_channels[topic] = (self._register(topic, name, {}), name)
+        elif channel[1] != name:
+            raise ValueError(f"{topic}: messages of {name}, but the topic carries {channel[1]}")
+        if not len(log_times_ns) == len(publish_times_ns) == len(data):
+            raise ValueError(f"{topic}: {len(log_times_ns)} log times, {len(publish_times_ns)} publish times and "
+                             f"{len(data)} messages: must be equal")
+        cid = channel[0]
+        seq = self._sequence[cid]
+        for lt, pt, d in zip(log_times_ns, publish_times_ns, data):
+            self._writer.add_message(channel_id=cid, log_time=int(lt), publish_time=int(pt), sequence=seq, data=d)
+            seq += 1
+        self._message_count += seq - self._sequence[cid]
+        self._sequence[cid] = seq
+        if len(data):
+            self._last_log_time_ns = max(self._last_log_time_ns, int(log_times_ns[-1]))
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write a metadata record ``name`` (unique) with str keys and values."""
         self._check_open()
@@ -1007,8 +1056,19 @@ def _read(f: Any, path: Path) -> Recording:
         raise RecordingError(f"{path}: corrupt MCAP ({n_messages} messages, statistics say {statistics.message_count})")
 
     by_topic: dict[str, tuple[Channel, list[Message]]] = {}
+    raw: dict[str, tuple[str, np.ndarray, np.ndarray, tuple[bytes, ...]]] = {}
     for cid, channel in channels.items():
         schema = schemas.get(channel.schema_id)
+        if channel.topic.startswith(MESSAGES_PREFIX):
+            if schema is None or schema.encoding != SchemaEncoding.Protobuf:
+                raise RecordingError(f"{path}: channel {channel.topic!r} has no protobuf schema")
+            msgs = sorted(messages.get(cid, []), key=lambda m: m.sequence)
+            if [m.sequence for m in msgs] != list(range(len(msgs))):
+                raise RecordingError(f"{path}: channel {channel.topic!r} has gaps in its message sequence numbers")
+            raw[channel.topic] = (schema.name, np.array([m.log_time for m in msgs], dtype=np.int64),
+                                  np.array([m.publish_time for m in msgs], dtype=np.int64),
+                                  tuple(m.data for m in msgs))
+            continue
         expected = {TOPIC_GEOMETRY: SCHEMA_GEOMETRY, TOPIC_NODES: SCHEMA_POINT_CLOUD,
                     TOPIC_SCENE: SCHEMA_SCENE_UPDATE}.get(channel.topic, SCHEMA_SIGNAL_BLOCK)
         if schema is None or schema.name != expected or schema.encoding != SchemaEncoding.Protobuf:
@@ -1050,7 +1110,7 @@ def _read(f: Any, path: Path) -> Recording:
         path=path, library=header.library, metadata=metadata,
         attachments={n: a.data for n, a in attachments.items()},
         attachment_media_types={n: a.media_type for n, a in attachments.items()},
-        geometry=geometry, signals=signals, frames=frames, message_count=n_messages)
+        geometry=geometry, signals=signals, frames=frames, message_count=n_messages, messages=raw)
 
 
 def _check_summary_crc(f: Any, path: Path, size: int, footer: Footer) -> None:

@@ -182,6 +182,7 @@ class CaseSinks:
     metadata : further MCAP metadata records (e.g. ``harness.sil``'s ``sil`` record).
     block_hook : called after each block is recorded, with the open recorder, the Rerun view and
         the block (``harness.sil`` adds its wire messages and timing); must be picklable for workers.
+    extra_signal_topics : further signal topics the hook logs, added to the viewer's blueprint.
     """
 
     run: RunDir
@@ -190,6 +191,7 @@ class CaseSinks:
     rerun: str
     metadata: dict[str, dict[str, str]] | None = None
     block_hook: Callable[[record.McapRecorder, view.RunView, LoopBlock], None] | None = None
+    extra_signal_topics: tuple[str, ...] = ()
 
     @contextlib.contextmanager
     def __call__(self, plan: CasePlan) -> Iterator[Callable[[LoopBlock], None]]:
@@ -207,7 +209,8 @@ class CaseSinks:
                         record.TOPIC_U: float(np.sqrt(plan.sampled.sigma_u))}
         viewer = view.open_viewer(rerun, rrd_path=run.path(rrd_rel) if rerun == "save" else None,
                                   recording_id=plan.case.name,
-                                  blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
+                                  blueprint=view.default_blueprint(geometry,
+                                                                   [*SIGNAL_TOPICS, *self.extra_signal_topics]))
         names = signal_names(truss, plan.feedback_rows, plan.controller.a.shape[0])
         meta = {**case_metadata(plan, seed=self.seed), **(self.metadata or {})}
         hook = self.block_hook

@@ -43,9 +43,14 @@ from moms import lqg
 #: Where SIL runs go inside the source run.
 SIL_DIR = "sil"
 SIL_JSON = "sil.json"
-#: Topic of the per-tick timing signal in the case's MCAP.
+#: Topic of the per-tick timing signal in the case's MCAP: per tick the Sensor's send time (monotonic,
+#: s since the first tick), the round trip and the client's compute time (s; NaN if missed), missed (0/1).
 TOPIC_TIMING = "/sil/timing"
 TIMING_COLUMNS = ("send_s", "round_trip_s", "compute_s", "missed")
+#: The wire messages, as sent and received (the protocol's own protobuf schemas): log time = the
+#: simulated time of the tick they belong to, publish time = the plant's monotonic send / receive time.
+TOPIC_SENSOR = record.MESSAGES_PREFIX + "sil/sensor"
+TOPIC_ACTUATOR = record.MESSAGES_PREFIX + "sil/actuator"
 #: What ``harness sil`` needs in the source run (as ``harness simulate``).
 NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: Environment variable giving a ``--controller-cmd`` child the server's address (``unix:PATH`` or
@@ -173,8 +178,13 @@ class TimingHook:
         values = np.column_stack([(log.send_ns[k] - t0) * 1e-9,
                                   np.where(ok, (log.recv_ns[k] - log.send_ns[k]) * 1e-9, np.nan),
                                   np.where(ok, log.compute_ns[k] * 1e-9, np.nan), log.missed[k].astype(float)])
-        rec.add_signal_block(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=["s", "s", "s", "1"])
-        rv.log_signal(TOPIC_TIMING, b.t_s, values[:, 1:3] * 1e6, names=["round_trip_us", "compute_us"], units="us")
+        units = ["s", "s", "s", "1"]
+        rec.add_signal_block(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=units)
+        rv.log_signal(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=units)
+        for topic, cls, queue in ((TOPIC_SENSOR, pb.Sensor, log.sent), (TOPIC_ACTUATOR, pb.Actuator, log.received)):
+            ticks, wall, data = zip(*queue) if queue else ((), (), ())
+            rec.add_messages(topic, cls, [round(k * self.period_s * 1e9) for k in ticks], wall, data)
+            queue.clear()
 
 
 class _Child:
@@ -310,7 +320,8 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
                                         metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
                                                           "client": name, "protocol_version":
                                                               str(pb.PROTOCOL_VERSION)}},
-                                        block_hook=TimingHook(session, plan.period_s))
+                                        block_hook=TimingHook(session, plan.period_s),
+                                        extra_signal_topics=(TOPIC_TIMING,))
             with sinks(plan) as sink:
                 res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
                                progress=progress.indented(), external=session)

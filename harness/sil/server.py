@@ -217,6 +217,10 @@ class TickLog:
         self.missed = np.zeros(n_ticks, dtype=bool)
         self.ticks = 0
         self.late_discarded = 0
+        #: Wire messages not yet recorded: (tick, monotonic ns, protobuf body), Sensors sent and
+        #: Actuators received (late ones too), drained by the recording (``harness.sil.run``).
+        self.sent: list[tuple[int, int, bytes]] = []
+        self.received: list[tuple[int, int, bytes]] = []
 
 
 @dataclass(frozen=True)
@@ -336,7 +340,8 @@ class SilSession:
             if wait > 0:
                 time.sleep(wait)
         data = pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z))
-        self.log.send_ns[tick] = time.monotonic_ns()
+        self.log.send_ns[tick] = sent = time.monotonic_ns()
+        self.log.sent.append((tick, sent, data[pb.HEADER.size:]))
         try:
             self._sock.sendall(data)
         except (BrokenPipeError, ConnectionResetError) as exc:
@@ -396,11 +401,13 @@ class SilSession:
                 raise pb.ControllerFault(f"the controller sent a malformed message at tick {tick}: a "
                                          f"{pb.TYPE_NAMES[kind]} message where an Actuator was expected")
             msg = pb.decode(kind, body, tick=tick)
+            received = time.monotonic_ns()
+            self.log.received.append((msg.tick, received, body))
             if s.realtime and msg.tick < tick and self.log.missed[msg.tick]:
                 self.log.late_discarded += 1  # the answer to a tick already missed
                 continue
             u = pb.check_actuator(msg, tick=tick, n_u=self._n_u)
-            self.log.recv_ns[tick] = time.monotonic_ns()
+            self.log.recv_ns[tick] = received
             self.log.compute_ns[tick] = msg.compute_ns
             return u
 
