@@ -251,3 +251,64 @@ def plot_running_covariance(t_s: np.ndarray, sy: np.ndarray, su: np.ndarray, row
     fig.suptitle(f"Running covariance estimates: {title}", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_latency_histogram(round_trip_us: np.ndarray, compute_us: np.ndarray, *, deadline_us: float | None,
+                           misses: int, title: str, path: Path) -> None:
+    """Histogram of a SIL session's round-trip latencies and the controller's own compute times.
+
+    Parameters
+    ----------
+    round_trip_us : (n,) Sensor send to Actuator receipt of the answered ticks, µs.
+    compute_us : (n,) the controller's reported compute times, µs.
+    deadline_us : the real-time deadline, µs (a vertical line), or None in lockstep.
+    misses : deadline misses (in the legend).
+    title : figure title.
+    path : PNG to write.
+    """
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    data = [(round_trip_us, "round trip (plant send to receipt)"), (compute_us, "controller compute_ns")]
+    positive = np.concatenate([d[d > 0] for d, _ in data]) if any((d > 0).any() for d, _ in data) else np.ones(1)
+    bins = np.logspace(np.log10(max(positive.min(), 1e-2)), np.log10(positive.max() * 1.01), 80)
+    for d, label in data:
+        if d.size:
+            ax.hist(np.clip(d, bins[0], None), bins=bins, histtype="step", label=f"{label}: p50 "
+                    f"{np.percentile(d, 50):.3g} µs, p99 {np.percentile(d, 99):.3g} µs, max {d.max():.3g} µs")
+    if deadline_us is not None:
+        ax.axvline(deadline_us, color="k", ls="--", label=f"deadline {deadline_us:.3g} µs; {misses} misses")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("µs")
+    ax.set_ylabel("ticks")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_delay_study(labels: Sequence[str], sigma_y: np.ndarray, estimate: np.ndarray, estimate_se: np.ndarray,
+                     variants: Sequence[str], path: Path) -> None:
+    """sigma_y against the computational delay per ROM case: analytic (lines) and MuJoCo estimates (points).
+
+    Parameters
+    ----------
+    labels : (n_cases,) case names.
+    sigma_y : (n_cases, n_variants) analytic sampled sigma_y, (m/s)^2.
+    estimate : (n_cases, n_variants) MuJoCo's combined estimate, (m/s)^2 (NaN: not simulated).
+    estimate_se : (n_cases, n_variants) its standard error.
+    variants : (n_variants,) e.g. ``("0 ticks", "1 tick", "1 tick, delay-aware design")``.
+    path : PNG to write.
+    """
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    x = np.arange(len(variants))
+    for i, label in enumerate(labels):
+        line, = ax.plot(x, sigma_y[i], marker="o", mfc="none", label=f"{label} analytic")
+        ok = np.isfinite(estimate[i])
+        ax.errorbar(x[ok] + 0.04, estimate[i][ok], yerr=3 * estimate_se[i][ok], fmt="x", color=line.get_color(),
+                    label=f"{label} MuJoCo estimate ± 3 SE")
+    ax.set_xticks(x, variants)
+    ax.set_ylabel(r"$\sigma_y$ [(m/s)$^2$]")
+    ax.set_title("closed-loop sigma_y against the computational delay")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, path)

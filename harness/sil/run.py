@@ -6,8 +6,8 @@ from an external process over the SIL protocol (``harness.sil.protocol``). Its o
 ``<run>/sil/<time>/``: ``config.toml``, ``closed_loop/<case>.mcap`` (with the ``/sil/timing``
 signal: per tick the plant's send and receive monotonic times, the client's compute time and the
 misses), ``closed_loop/covariance.csv`` and ``results/closed_loop.npz`` (rows as for an in-process
-run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor) and the
-manifest. A client fault ends the loop: the MCAP keeps every whole block, the manifest says
+run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor), ``report.md``
+(those and the rows), ``closed_loop/latency.png`` (histogram) and the manifest. A client fault ends the loop: the MCAP keeps every whole block, the manifest says
 ``failed`` with the reason, and ``ControllerFault`` propagates (the CLI prints one line).
 """
 
@@ -33,6 +33,8 @@ from harness.config import STAGES, Config, ConfigError, load_config, parse_case,
 from harness.io import artifacts, record, recording, view
 from harness.io.rundir import CONFIG, RunDir, RunDirError, RunLock, read_manifest, write_manifest, write_text
 from harness.progress import Reporter
+from harness.report import figures
+from harness.report.sil import sil_markdown
 from harness.run import check_cases, new_stamped_dir
 from harness.sil import export, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
@@ -43,6 +45,8 @@ from moms import lqg
 #: Where SIL runs go inside the source run.
 SIL_DIR = "sil"
 SIL_JSON = "sil.json"
+REPORT = "report.md"
+LATENCY_PNG = "closed_loop/latency.png"
 #: Topic of the per-tick timing signal in the case's MCAP: per tick the Sensor's send time (monotonic,
 #: s since the first tick), the round trip and the client's compute time (s; NaN if missed), missed (0/1).
 TOPIC_TIMING = "/sil/timing"
@@ -355,6 +359,13 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     summary["closed_loop"] = ClosedLoopResult(cases=(res,)).summary()
     artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
     write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
+    write_text(run.path(REPORT), sil_markdown(summary["sil"], res))
+    log, n = session.log, session.log.ticks
+    ok = log.recv_ns[:n] > 0
+    figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
+                                   deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
+                                   misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
+                                   f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
     t = timing
     progress.line(f"SIL {mode}: {t.ticks} ticks, round trip p50 / p99 / max {t.round_trip_p50_us:.1f} / "
                   f"{t.round_trip_p99_us:.1f} / {t.round_trip_max_us:.1f} us, client compute p50 "

@@ -212,7 +212,7 @@ class TickLog:
 
     def __init__(self, n_ticks: int) -> None:
         self.send_ns = np.zeros(n_ticks, dtype=np.int64)
-        self.recv_ns = np.zeros(n_ticks, dtype=np.int64)  # 0: nothing in time (a miss)
+        self.recv_ns = np.zeros(n_ticks, dtype=np.int64)  # receipt of the tick's answer, late or not; 0: none
         self.compute_ns = np.zeros(n_ticks, dtype=np.int64)
         self.missed = np.zeros(n_ticks, dtype=bool)
         self.ticks = 0
@@ -404,11 +404,17 @@ class SilSession:
             received = time.monotonic_ns()
             self.log.received.append((msg.tick, received, body))
             if s.realtime and msg.tick < tick and self.log.missed[msg.tick]:
-                self.log.late_discarded += 1  # the answer to a tick already missed
+                self.log.recv_ns[msg.tick] = received  # the answer to a tick already missed: discarded
+                self.log.compute_ns[msg.tick] = msg.compute_ns
+                self.log.late_discarded += 1
                 continue
             u = pb.check_actuator(msg, tick=tick, n_u=self._n_u)
             self.log.recv_ns[tick] = received
             self.log.compute_ns[tick] = msg.compute_ns
+            if s.realtime and received * 1e-9 > deadline:  # read only after the deadline: late all the same
+                self.log.missed[tick] = True
+                self.log.late_discarded += 1
+                return self._last_applied if s.miss_policy == "hold" else np.zeros(self._n_u)
             return u
 
 
@@ -419,7 +425,8 @@ class TimingSummary:
     Attributes
     ----------
     ticks : ticks run; answered : ticks with an answer in time.
-    round_trip_p50_us, round_trip_p99_us, round_trip_max_us : Sensor send to Actuator receipt, µs.
+    round_trip_p50_us, round_trip_p99_us, round_trip_max_us : Sensor send to Actuator receipt, µs, over
+        every answer received (late ones too).
     compute_p50_us, compute_p99_us, compute_max_us : the client's own compute_ns, µs.
     misses : deadline misses (real time; 0 in lockstep); late_discarded : late answers thrown away.
     wall_s : wall time of the loop, s; realtime_factor : simulated time / wall time.
@@ -457,7 +464,7 @@ def summarize(session: SilSession, *, period_s: float) -> TimingSummary:
         return float(np.percentile(a, q)) if a.size else math.nan
 
     wall = max((session.wall_end_ns - session.wall_start_ns) * 1e-9, 1e-12)
-    return TimingSummary(ticks=n, answered=int(ok.sum()), round_trip_p50_us=pct(rt, 50), round_trip_p99_us=pct(rt, 99),
+    return TimingSummary(ticks=n, answered=int((ok & ~log.missed[:n]).sum()), round_trip_p50_us=pct(rt, 50), round_trip_p99_us=pct(rt, 99),
                          round_trip_max_us=float(rt.max()) if rt.size else math.nan, compute_p50_us=pct(comp, 50),
                          compute_p99_us=pct(comp, 99), compute_max_us=float(comp.max()) if comp.size else math.nan,
                          misses=int(log.missed[:n].sum()), late_discarded=log.late_discarded, wall_s=wall,
