@@ -257,3 +257,46 @@ def test_sigint_ends_server_and_client(identified, tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "incomplete" and manifest["summary"]["sil"]["client_exit_status"] is not None
     assert signals(out)["/signals/y"].shape[0] % BLOCK == 0
+
+
+def tree(d: Path) -> dict[str, object]:
+    return {str(p.relative_to(d)): (p.read_bytes(), p.stat().st_mtime_ns) if p.is_file() else "dir"
+            for p in sorted(d.rglob("*"))}
+
+
+BAD_SIL = [
+    ("socket exists", lambda d: ["--socket", str(d / "ctrl.json")]),
+    ("socket directory missing", lambda d: ["--socket", str(d / "nowhere" / "s.sock")]),
+    ("socket path too long", lambda d: ["--socket", "/tmp/" + "x" * 120]),
+    ("socket and tcp", lambda d: ["--socket", str(d / "s.sock"), "--tcp", "127.0.0.1:0"]),
+    ("tcp without port", lambda d: ["--tcp", "localhost"]),
+    ("command not found", lambda d: ["--controller-cmd", "no-such-controller-program x"]),
+    ("command unbalanced quote", lambda d: ["--controller-cmd", "python3 'x"]),
+    ("deadline negative", lambda d: ["--deadline-s", "-1"]),
+    ("tick timeout zero", lambda d: ["--tick-timeout-s", "0"]),
+    ("delay-aware without delay", lambda d: ["--delay-aware"]),
+    ("case unknown method", lambda d: ["--case", "LQR:12:collocated"]),
+    ("case above the identified order", lambda d: ["--case", "MOMS:100:collocated"]),
+]
+
+
+@pytest.mark.parametrize("make", [b[1] for b in BAD_SIL], ids=[b[0] for b in BAD_SIL])
+def test_bad_sil_input_is_one_line_and_creates_nothing(identified, make, capsys):
+    run, ctrl = identified
+    before = tree(run.parent)
+    argv = ["sil", str(run), "--case", CASE, "--controller-cmd", f"{sys.executable} {PY_CLIENT} {ctrl}",
+            *make(run.parent)]
+    rc, err = run_cli(argv, capsys)
+    assert rc == cli.EXIT_USAGE and len(err.strip().splitlines()) == 1 and err.startswith("harness: error: "), err
+    assert tree(run.parent) == before
+
+
+def test_bad_export_input_is_one_line(identified, capsys):
+    run, ctrl = identified
+    for argv in (["--out", str(ctrl)], ["--out", str(run / "nowhere" / "c.json")], ["--case", "MOMS:7:collocated"]):
+        before = tree(run.parent)
+        full = ["export-controller", str(run), "--case", CASE, "--out", str(run.parent / "new.json")]
+        full[full.index(argv[0]) + 1] = argv[1]
+        rc, err = run_cli(full, capsys)
+        assert rc == cli.EXIT_USAGE and len(err.strip().splitlines()) == 1, err
+        assert tree(run.parent) == before

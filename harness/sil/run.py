@@ -18,6 +18,7 @@ import dataclasses
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import tempfile
 import time
@@ -86,6 +87,42 @@ class SilRequest:
     connect_timeout_s: float = server.DEFAULT_CONNECT_TIMEOUT_S
 
 
+#: Feedback set of a ``--case METHOD:N_C`` without one.
+DEFAULT_FEEDBACK = "collocated"
+#: Longest Unix socket path, bytes (sockaddr_un.sun_path on Linux, less its terminating NUL).
+MAX_SOCKET_PATH_B = 107
+
+
+def check_request(request: SilRequest) -> None:
+    """Refuse what cannot work before anything is created: a socket path in use, missing or too long,
+    a controller command that does not parse or whose program is not found.
+
+    Parameters
+    ----------
+    request : the request to check.
+    """
+    a = request.address
+    if a is not None and a.kind == "unix":
+        path = Path(a.path)
+        if os.path.lexists(path):
+            raise ConfigError(f"--socket {a.path!r} exists; give a path that does not (the server creates the socket "
+                              "and removes it at the end)")
+        if not path.parent.is_dir():
+            raise ConfigError(f"--socket {a.path!r}: directory {str(path.parent)!r} does not exist")
+        if len(os.fsencode(a.path)) > MAX_SOCKET_PATH_B:
+            raise ConfigError(f"--socket {a.path!r} is {len(os.fsencode(a.path))} bytes long; a Unix socket path "
+                              f"must be at most {MAX_SOCKET_PATH_B}")
+    if request.controller_cmd:
+        try:
+            argv = shlex.split(request.controller_cmd)
+        except ValueError as exc:
+            raise ConfigError(f"--controller-cmd {request.controller_cmd!r}: {exc}") from None
+        if not argv:
+            raise ConfigError("--controller-cmd is empty; give the command that starts the controller")
+        if shutil.which(argv[0]) is None:
+            raise ConfigError(f"--controller-cmd: program {argv[0]!r} not found (not on PATH, or not executable)")
+
+
 def load_source(source: Path, cfg: Config) -> tuple[PlantResult, object]:
     """Plant and identify result of a finished run, checked as ``harness simulate`` checks them.
 
@@ -115,9 +152,11 @@ def case_config(source: Path, case: str, **closed_loop: object) -> Config:
     Parameters
     ----------
     source : the run directory (its config.toml).
-    case : ``METHOD:N_C[:FEEDBACK]``.
+    case : ``METHOD:N_C[:FEEDBACK]`` (feedback ``DEFAULT_FEEDBACK`` if left out).
     closed_loop : ``ClosedLoopConfig`` fields to override (None values are ignored).
     """
+    if case.count(":") == 1:
+        case = f"{case}:{DEFAULT_FEEDBACK}"
     if not (source / CONFIG).is_file():
         raise ConfigError(f"--run {str(source)!r}: no {CONFIG} there; give a run directory (harness run)")
     cfg = load_config(source / CONFIG)
@@ -258,6 +297,7 @@ def sil_from_run(source: Path, cfg: Config, request: SilRequest, *, progress: Re
     harness.sil.protocol.ControllerFault : what the client did wrong (after every file is finished).
     """
     progress = progress or Reporter()
+    check_request(request)
     p, ident = load_source(source, cfg)
     plan = plan_one(cfg, p, ident)
     out = new_stamped_dir(source / SIL_DIR)
