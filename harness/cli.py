@@ -19,7 +19,7 @@ from harness.io.codec import CodecError
 from harness.io.rundir import CONFIG, RunDirError
 from harness.io.record import recover_main
 from harness.io.view import replay_main
-from harness.run import run_experiment, simulate_from_run
+from harness.run import SIMULATE_NEEDS, run_experiment, simulate_from_run
 from harness.sil import run as sil_run
 from harness.sil import server as sil_server
 from harness.sil.protocol import ControllerFault
@@ -31,8 +31,6 @@ EXIT_INTERRUPTED = 130
 EXIT_CONTROLLER_FAULT = 4
 #: Expected errors: one line and exit 2, no traceback.
 EXPECTED_ERRORS = (ConfigError, RunDirError, CodecError)
-#: What ``harness simulate`` needs in the run it starts from.
-SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -34,6 +34,8 @@ from harness.stages.plant import PlantResult, plant
 
 REPORT = "report.md"
 SIMULATIONS = "simulations"
+#: What ``harness simulate`` (and ``harness sil``) needs in the run it starts from.
+SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
 LIVE_VIEWERS = ("spawn", "serve")
 
@@ -233,14 +235,7 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     -------
     The new directory ``<source>/simulations/<time>``.
     """
-    m = read_manifest(source)
-    if m is None:
-        raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
-    if m["status"] == "running":
-        raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
-    p = artifacts.load_plant(source, cfg)
-    ident = artifacts.load_result(source, "identify")
-    check_cases(cfg, ident)
+    p, ident = load_identified(source, cfg)
     out = new_stamped_dir(source / SIMULATIONS)
     run = RunDir(out)
     lock = RunLock(out)
@@ -250,6 +245,25 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     finally:
         lock.release()
     return out
+
+
+def load_identified(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]:
+    """Plant and identify result of a finished run, its closed-loop cases checked against the model.
+
+    Parameters
+    ----------
+    source : a run directory that finished ``identify`` (not still being written).
+    cfg : its configuration with the closed-loop overrides applied (validated).
+    """
+    m = read_manifest(source)
+    if m is None:
+        raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
+    if m["status"] == "running":
+        raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
+    p = artifacts.load_plant(source, cfg)
+    ident = artifacts.load_result(source, "identify")
+    check_cases(cfg, ident)
+    return p, ident
 
 
 def new_stamped_dir(parent: Path) -> Path:

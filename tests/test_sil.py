@@ -38,6 +38,7 @@ from harness import cli
 from harness.io.record import read_recording
 from harness.sil import protocol as pb
 from harness.sil import run as sil_run
+from test_bad_inputs import IDENTIFY_TOML  # the same small identified run
 
 pytestmark = pytest.mark.mujoco
 
@@ -54,16 +55,6 @@ C_U_RTOL = 1e-12
 #: y of the C client: MuJoCo's amplification of ulp-level force differences (module docstring);
 #: measured 3e-11 of rms over 2 s, bound 100x that.
 C_Y_RTOL = 3e-9
-IDENTIFY_TOML = """\
-stages = ["plant", "impulse", "identify"]
-[impulse]
-duration_s = 2.0
-[identification]
-hankel_block_rows = 100
-hankel_block_cols = 900
-order_sweep_min = 68
-order_sweep_max = 70
-"""
 
 
 @pytest.fixture(scope="module")
@@ -260,7 +251,8 @@ def test_sigint_ends_server_and_client(identified, tmp_path):
 
 
 def tree(d: Path) -> dict[str, object]:
-    return {str(p.relative_to(d)): (p.read_bytes(), p.stat().st_mtime_ns) if p.is_file() else "dir"
+    """Every path under ``d`` with its size and modification time (a write changes the mtime)."""
+    return {str(p.relative_to(d)): (p.stat().st_size, p.stat().st_mtime_ns) if p.is_file() else "dir"
             for p in sorted(d.rglob("*"))}
 
 

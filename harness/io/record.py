@@ -186,11 +186,36 @@ class RecordingExistsError(RecordingError, FileExistsError):
 # --------------------------------------------------------------------------- schemas
 
 
-def _message_classes() -> dict[str, type]:
-    """Build the ``moms_harness`` protobuf messages at runtime (no protoc)."""
+def protobuf_messages(file_name: str, package: str, layouts: Mapping[str, Sequence[tuple[str, int, bool]]]
+                      ) -> dict[str, type]:
+    """Protobuf message classes built at runtime (no protoc), proto3, fields numbered from 1 in order.
+
+    Parameters
+    ----------
+    file_name : the .proto file name recorded in the descriptor, e.g. ``"moms_harness/record.proto"``.
+    package : e.g. ``"moms_harness"``.
+    layouts : per message name its fields (name, ``FieldDescriptorProto.TYPE_*``, repeated).
+
+    Returns
+    -------
+    dict : message name -> class (``SerializeToString``, ``FromString``; the same definition goes
+        into the MCAP schema through ``build_file_descriptor_set``).
+    """
     fld = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(
-        name="moms_harness/record.proto", package="moms_harness", syntax="proto3")
+    fdp = descriptor_pb2.FileDescriptorProto(name=file_name, package=package, syntax="proto3")
+    for msg_name, fields in layouts.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for number, (name, ftype, repeated) in enumerate(fields, start=1):
+            msg.field.add(name=name, number=number, type=ftype,
+                          label=fld.LABEL_REPEATED if repeated else fld.LABEL_OPTIONAL)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{package}.{n}")) for n in layouts}
+
+
+def _message_classes() -> dict[str, type]:
+    """The ``moms_harness`` record messages."""
+    fld = descriptor_pb2.FieldDescriptorProto
     layouts = {
         "SignalBlock": [  # (n,) times; (n, width) values, row-major
             ("t_s", fld.TYPE_DOUBLE), ("width", fld.TYPE_UINT32), ("values", fld.TYPE_DOUBLE),
@@ -205,15 +230,8 @@ def _message_classes() -> dict[str, type]:
             ("bay_length_m", fld.TYPE_DOUBLE)],
     }
     scalar = {"width", "bay_length_m"}
-    for msg_name, fields in layouts.items():
-        msg = fdp.message_type.add(name=msg_name)
-        for number, (name, ftype) in enumerate(fields, start=1):
-            label = fld.LABEL_OPTIONAL if name in scalar else fld.LABEL_REPEATED
-            msg.field.add(name=name, number=number, type=ftype, label=label)
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(fdp)
-    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"moms_harness.{n}"))
-            for n in layouts}
+    return protobuf_messages("moms_harness/record.proto", "moms_harness",
+                             {m: [(n, t, n not in scalar) for n, t in f] for m, f in layouts.items()})
 
 
 _CLASSES = _message_classes()

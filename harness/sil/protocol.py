@@ -41,8 +41,10 @@ import math
 import struct
 
 import numpy as np
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
+
+from harness.io.record import protobuf_messages
 
 #: Version of the protocol above; a client of another version is refused.
 PROTOCOL_VERSION = 1
@@ -64,12 +66,9 @@ class ProtocolRefused(ControllerFault):
 
 
 def _message_classes() -> dict[str, type]:
-    """Build the ``moms_harness.sil`` messages at runtime (no protoc), as the module docstring lists them."""
+    """Build the ``moms_harness.sil`` messages, as the module docstring lists them."""
     fld = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(name="moms_harness/sil.proto", package="moms_harness.sil",
-                                             syntax="proto3")
-    rep = fld.LABEL_REPEATED
-    one = fld.LABEL_OPTIONAL
+    rep, one = True, False
     layouts = {
         "Hello": [("protocol_version", fld.TYPE_UINT32, one), ("client_name", fld.TYPE_STRING, one)],
         "Welcome": [("protocol_version", fld.TYPE_UINT32, one), ("n_z", fld.TYPE_UINT32, one),
@@ -83,14 +82,7 @@ def _message_classes() -> dict[str, type]:
                      ("compute_ns", fld.TYPE_UINT64, one)],
         "Goodbye": [("reason", fld.TYPE_STRING, one), ("ticks", fld.TYPE_UINT64, one), ("ok", fld.TYPE_BOOL, one)],
     }
-    for msg_name, fields in layouts.items():
-        msg = fdp.message_type.add(name=msg_name)
-        for number, (name, ftype, label) in enumerate(fields, start=1):
-            msg.field.add(name=name, number=number, type=ftype, label=label)
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(fdp)
-    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"moms_harness.sil.{n}"))
-            for n in layouts}
+    return protobuf_messages("moms_harness/sil.proto", "moms_harness.sil", layouts)
 
 
 _CLASSES = _message_classes()

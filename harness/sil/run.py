@@ -32,14 +32,15 @@ import numpy as np
 from harness.cancel import CancelToken
 from harness.config import STAGES, Config, ConfigError, load_config, parse_case, rng_for, to_toml, validate
 from harness.io import artifacts, record, recording, view
-from harness.io.rundir import CONFIG, RunDir, RunDirError, RunLock, read_manifest, write_manifest, write_text
+from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
 from harness.progress import Reporter
 from harness.report import figures
 from harness.report.sil import sil_markdown
-from harness.run import check_cases, new_stamped_dir
+from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir
 from harness.sil import export, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
 from harness.stages.closed_loop import INITIAL_STATE_STREAM, CasePlan, CaseResult, ClosedLoopResult, plan_case, run_case
+from harness.stages.identify import IdentifyResult
 from harness.stages.plant import PlantResult
 from moms import lqg
 
@@ -56,8 +57,6 @@ TIMING_COLUMNS = ("send_s", "round_trip_s", "compute_s", "missed")
 #: simulated time of the tick they belong to, publish time = the plant's monotonic send / receive time.
 TOPIC_SENSOR = record.MESSAGES_PREFIX + "sil/sensor"
 TOPIC_ACTUATOR = record.MESSAGES_PREFIX + "sil/actuator"
-#: What ``harness sil`` needs in the source run (as ``harness simulate``).
-NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: Environment variable giving a ``--controller-cmd`` child the server's address (``unix:PATH`` or
 #: ``tcp:HOST:PORT``); ``{address}`` in the command is replaced by it too.
 ADDRESS_ENV = "MOMS_SIL_ADDRESS"
@@ -123,7 +122,7 @@ def check_request(request: SilRequest) -> None:
             raise ConfigError(f"--controller-cmd: program {argv[0]!r} not found (not on PATH, or not executable)")
 
 
-def load_source(source: Path, cfg: Config) -> tuple[PlantResult, object]:
+def load_source(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]:
     """Plant and identify result of a finished run, checked as ``harness simulate`` checks them.
 
     Parameters
@@ -131,19 +130,11 @@ def load_source(source: Path, cfg: Config) -> tuple[PlantResult, object]:
     source : the run directory.
     cfg : its configuration with the overrides applied (validated).
     """
-    for need in NEEDS:
+    for need in SIMULATE_NEEDS:
         if not (source / need).is_file():
             raise ConfigError(f"--run {str(source)!r}: no {need} there; give a run directory that finished the "
                               "'identify' stage (harness run)")
-    m = read_manifest(source)
-    if m is None:
-        raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
-    if m["status"] == "running":
-        raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
-    p = artifacts.load_plant(source, cfg)
-    ident = artifacts.load_result(source, "identify")
-    check_cases(cfg, ident)
-    return p, ident
+    return load_identified(source, cfg)
 
 
 def case_config(source: Path, case: str, **closed_loop: object) -> Config:
