@@ -299,7 +299,7 @@ def plot_delay_study(labels: Sequence[str], sigma_y: np.ndarray, estimate: np.nd
     variants : (n_variants,) e.g. ``("0 ticks", "1 tick", "1 tick, delay-aware design")``.
     path : PNG to write.
     """
-    fig, ax = plt.subplots(figsize=(7, 3.8))
+    fig, ax = plt.subplots(figsize=(10, 3.8))
     x = np.arange(len(variants))
     for i, label in enumerate(labels):
         line, = ax.plot(x, sigma_y[i], marker="o", mfc="none", label=f"{label} analytic")
@@ -309,6 +309,6 @@ def plot_delay_study(labels: Sequence[str], sigma_y: np.ndarray, estimate: np.nd
     ax.set_xticks(x, variants)
     ax.set_ylabel(r"$\sigma_y$ [(m/s)$^2$]")
     ax.set_title("closed-loop sigma_y against the computational delay")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     _save(fig, path)

@@ -104,8 +104,14 @@ def closed_loop_markdown(res: ClosedLoopResult, cfg: Config) -> str:
               f"long enough for a predicted relative standard error of MuJoCo's own averages of "
               f"{100 * cl.target_rel_se:g} % and at least {MIN_RUN_TIME_CONSTANTS:g} slowest closed-loop time "
               f"constants (at most {cl.max_duration_s:g} s)")
-    text = ("Sampled-data LQG (current estimator, T_c = "
-            f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss, "
+    design = ("current estimator" if not cl.delay_ticks else
+              "delay-aware design: LQR gain on the one-step prediction" if cl.delay_aware_design else
+              "current estimator designed without the delay")
+    delay = ("" if not cl.delay_ticks else
+             f" with a computational delay of {cl.delay_ticks} tick: u computed from z_k is applied at tick k + 1, "
+             "and (b) and the twin (d) include the delay (moms.delay)")
+    text = (f"Sampled-data LQG ({design}, T_c = "
+            f"{1e3 / cl.controller_rate_hz:g} ms) of each ROM closed around the MuJoCo truss{delay}, "
             f"rho = {cl.rho:g}, simulated {length}, {start}; standard errors by batch means over "
             f"{cl.n_batches} batches (for (c) - (d) corrected by the exact batch-means bias of the twin's own "
             "series), and the predicted SE: the exact one of the twin's average. (a) is the paper's continuous "
