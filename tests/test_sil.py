@@ -109,7 +109,7 @@ def test_lockstep_python_client_equals_simulate_bitwise(identified, capsys):
     ref, got = signals(ref_dir), signals(out)
     for key in ("/signals/y", "/signals/u", "/signals/w", "/signals/v", "/signals/z", "q"):
         np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
-    assert "/signals/xhat" not in got and got["/sil/timing"].shape == (990, 4)
+    assert "/signals/xhat" not in got and got["/sil/timing"].shape == (990, 3) and not got["/sil/missed"].any()
     ref_rows = (ref_dir / "closed_loop" / "covariance.csv").read_text()
     assert (out / "closed_loop" / "covariance.csv").read_text() == ref_rows
     info = json.loads((out / sil_run.SIL_JSON).read_text())
@@ -200,9 +200,9 @@ def test_realtime_reports_latency_and_misses(identified, capsys):
     assert t["ticks"] == 1980 and 0 <= t["misses"] <= t["ticks"] and t["answered"] + t["misses"] == t["ticks"]
     assert 0 < t["round_trip_p50_us"] <= t["round_trip_p99_us"] <= t["round_trip_max_us"]
     assert 0 < t["compute_p50_us"] and 0 < t["realtime_factor"] < 2  # paced: about 1, never much faster
-    timing = signals(out)["/sil/timing"]
-    assert np.all(np.diff(timing[:, 0]) > 0) and set(np.unique(timing[:, 3])) <= {0.0, 1.0}
-    assert int(timing[:, 3].sum()) == t["misses"]
+    got = signals(out)
+    interval, missed = got["/sil/timing"][1:, 0], got["/sil/missed"][:, 0]
+    assert np.all(interval > 0) and set(np.unique(missed)) <= {0.0, 1.0} and int(missed.sum()) == t["misses"]
 
 
 def test_delay_tick_sil_equals_in_process_delayed_loop(identified, capsys):

@@ -49,10 +49,13 @@ SIL_DIR = "sil"
 SIL_JSON = "sil.json"
 REPORT = "report.md"
 LATENCY_PNG = "closed_loop/latency.png"
-#: Topic of the per-tick timing signal in the case's MCAP: per tick the Sensor's send time (monotonic,
-#: s since the first tick), the round trip and the client's compute time (s; NaN if missed), missed (0/1).
+#: Per-tick timing signals in the case's MCAP (and the Rerun view's latency panel): the interval since
+#: the previous tick's Sensor was sent (the jitter of the pacing in real time; the time a tick takes in
+#: lockstep), the round trip and the client's compute time, s (NaN: no answer by the end of the block);
+#: and the misses (0 / 1).
 TOPIC_TIMING = "/sil/timing"
-TIMING_COLUMNS = ("send_s", "round_trip_s", "compute_s", "missed")
+TIMING_COLUMNS = ("tick_interval_s", "round_trip_s", "compute_s")
+TOPIC_MISSED = "/sil/missed"
 #: The wire messages, as sent and received (the protocol's own protobuf schemas): log time = the
 #: simulated time of the tick they belong to, publish time = the plant's monotonic send / receive time.
 TOPIC_SENSOR = record.MESSAGES_PREFIX + "sil/sensor"
@@ -208,13 +211,15 @@ class TimingHook:
         log = self.session.log
         k = np.rint(b.t_s / self.period_s).astype(np.int64)
         ok = log.recv_ns[k] > 0
-        t0 = self.session.wall_start_ns
-        values = np.column_stack([(log.send_ns[k] - t0) * 1e-9,
-                                  np.where(ok, (log.recv_ns[k] - log.send_ns[k]) * 1e-9, np.nan),
-                                  np.where(ok, log.compute_ns[k] * 1e-9, np.nan), log.missed[k].astype(float)])
-        units = ["s", "s", "s", "1"]
-        rec.add_signal_block(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=units)
-        rv.log_signal(TOPIC_TIMING, b.t_s, values, names=list(TIMING_COLUMNS), units=units)
+        previous = log.send_ns[np.maximum(k - 1, 0)]
+        interval = np.where(k > 0, (log.send_ns[k] - previous) * 1e-9, np.nan)
+        values = np.column_stack([interval, np.where(ok, (log.recv_ns[k] - log.send_ns[k]) * 1e-9, np.nan),
+                                  np.where(ok, log.compute_ns[k] * 1e-9, np.nan)])
+        missed = log.missed[k].astype(float)[:, None]
+        for topic, data, names, unit in ((TOPIC_TIMING, values, list(TIMING_COLUMNS), "s"),
+                                         (TOPIC_MISSED, missed, ["missed"], "1")):
+            rec.add_signal_block(topic, b.t_s, data, names=names, units=unit)
+            rv.log_signal(topic, b.t_s, data, names=names, units=unit)
         for topic, cls, queue in ((TOPIC_SENSOR, pb.Sensor, log.sent), (TOPIC_ACTUATOR, pb.Actuator, log.received)):
             ticks, wall, data = zip(*queue) if queue else ((), (), ())
             rec.add_messages(topic, cls, [round(k * self.period_s * 1e9) for k in ticks], wall, data)
@@ -356,7 +361,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
                                                           "client": name, "protocol_version":
                                                               str(pb.PROTOCOL_VERSION)}},
                                         block_hook=TimingHook(session, plan.period_s),
-                                        extra_signal_topics=(TOPIC_TIMING,))
+                                        extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
             with sinks(plan) as sink:
                 res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
                                progress=progress.indented(), external=session)
