@@ -131,7 +131,8 @@ int main(int argc, char **argv) {
     send_frame(HELLO, out, n);
     type = recv_frame(&len); fields(len, x, 10, &cnt);   /* Welcome: field 10 is the initial state */
     if (type == GOODBYE) { fprintf(stderr, "sil_client: refused: %s\n", reason); return 1; }
-    if (type != WELCOME || (int)welcome[2] != nz || (int)welcome[3] != nu) die("the plant's dimensions differ from the controller file's");
+    if (type != WELCOME || (int)welcome[2] != nz || (int)welcome[3] != nu || (cnt && cnt != nx))
+        die("the plant's dimensions differ from the controller file's (export the same case)");
     for (;;) {
         tick = 0; cnt = 0; type = recv_frame(&len); clock_gettime(CLOCK_MONOTONIC, &t0);
         if (type == GOODBYE) { ok = 0; fields(len, z, -1, &cnt); fprintf(stderr, "sil_client: goodbye: %s\n", reason); return ok ? 0 : 1; }

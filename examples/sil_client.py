@@ -108,6 +108,8 @@ def main():
     if (n_z, n_u) != (B.shape[1], C.shape[0]):
         sys.exit(f"the plant has n_z = {n_z}, n_u = {n_u}; {sys.argv[1]} is for {B.shape[1]}, {C.shape[0]}")
     x = doubles(w, 10) if 10 in w else np.zeros(A.shape[0])  # the controller state at tick 0
+    if x.size != A.shape[0]:
+        sys.exit(f"the plant's controller has {x.size} states, {sys.argv[1]} {A.shape[0]}: export the same case")
     while True:
         kind, m = conn.receive()
         t_in = time.perf_counter_ns()

@@ -87,7 +87,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _sil_config(args: argparse.Namespace):
-    return sil_run.case_config(Path(args.run), args.case, delay_ticks=args.delay_ticks,
+    delay = args.delay_ticks if args.delay_ticks is not None else (1 if args.delay_aware else None)
+    return sil_run.case_config(Path(args.run), args.case, delay_ticks=delay,
                                delay_aware_design=True if args.delay_aware else None, rho=args.rho,
                                duration_s=args.duration_s)
 
@@ -182,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
         x.add_argument("--delay-ticks", dest="delay_ticks", type=int, choices=(0, 1),
                        help="computational delay: u computed from z[k] is applied at tick k+1")
         x.add_argument("--delay-aware", dest="delay_aware", action="store_true",
-                       help="the LQG design for the one-tick delay (needs --delay-ticks 1)")
+                       help="the LQG design for the one-tick delay (implies --delay-ticks 1)")
         x.add_argument("--rho", type=float)
         x.set_defaults(func=func)
         if name == "export-controller":

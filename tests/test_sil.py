@@ -223,6 +223,17 @@ def test_delay_tick_sil_equals_in_process_delayed_loop(identified, capsys):
     assert json.loads((out / sil_run.SIL_JSON).read_text())["delay_ticks"] == 1
 
 
+def test_tcp_transport_gives_the_same_samples(identified, capsys):
+    run, ctrl = identified
+    rc, err, unix = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl}", capsys)
+    assert rc == 0, err
+    rc, err, tcp = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl} {{address}}", capsys, "--tcp", "127.0.0.1:0")
+    assert rc == 0, err
+    a, b = signals(unix), signals(tcp)
+    for key in ("/signals/y", "/signals/u"):
+        np.testing.assert_array_equal(a[key], b[key])
+
+
 def test_sigint_ends_server_and_client(identified, tmp_path):
     """Ctrl-C (SIGINT to the server) mid-run: the client is sent a Goodbye and ends, the server exits 130
     with the MCAP finished and the manifest 'incomplete'."""
@@ -266,7 +277,7 @@ BAD_SIL = [
     ("command unbalanced quote", lambda d: ["--controller-cmd", "python3 'x"]),
     ("deadline negative", lambda d: ["--deadline-s", "-1"]),
     ("tick timeout zero", lambda d: ["--tick-timeout-s", "0"]),
-    ("delay-aware without delay", lambda d: ["--delay-aware"]),
+    ("delay-aware with delay 0", lambda d: ["--delay-ticks", "0", "--delay-aware"]),
     ("case unknown method", lambda d: ["--case", "LQR:12:collocated"]),
     ("case above the identified order", lambda d: ["--case", "MOMS:100:collocated"]),
 ]

@@ -134,7 +134,9 @@ def case_metadata(plan: CasePlan, *, seed: int) -> dict[str, dict[str, str]]:
                      "rho": repr(plan.rho), "controller_period_s": repr(period),
                      "burn_in_s": repr(plan.burn_ticks * period), "duration_s": repr(plan.n_ticks * period),
                      "seed": str(seed), "start": plan.start, "delay_ticks": str(plan.delay_ticks),
-                     "timing": "z_k read at t_k after mj_forward; u_k = C xi_k + D z_k applied with w_k over [t_k, t_k+T_c)"},
+                     "timing": "z_k read at t_k after mj_forward; u_k = C xi_k + D z_k applied with w_k over [t_k, t_k+T_c)"
+                               + ("" if not plan.delay_ticks else
+                                  "; with delay_ticks = 1 the u_k recorded is the one applied: computed at t_{k-1}")},
             "analytic": {"sigma_y_continuous": repr(cont.sigma_y), "sigma_u_continuous": repr(cont.sigma_u),
                          "sigma_y_sampled": repr(samp.sigma_y), "sigma_u_sampled": repr(samp.sigma_u)},
             "versions": versions()}
