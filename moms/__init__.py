@@ -15,6 +15,7 @@ Reduced-Order Control"):
 ``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
 ``moms.lqg``              LQG design and closed-loop covariances (Eqs. 30-40), sampled data
+``moms.delay``            a one-tick computational delay: the delayed controller, the delay-aware LQG
 ``moms.statistics``       standard error of simulated covariance estimates
 ``moms.scoring``          identified modes against a known truth (simulated data only)
 ``moms.types``            ``StateSpace``, ``SecondOrderModel``, ``NormalModes``; axis conventions
@@ -27,9 +28,10 @@ those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); consta
 are reached through their modules.
 """
 
-from moms import (cbsi, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, sampling, scoring, selection,
-                  statistics, types)
+from moms import (cbsi, delay, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, sampling, scoring,
+                  selection, statistics, types)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
+from moms.delay import delay_aware_design, delayed_controller, with_delay
 from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
     continuous_subset, era_orders, factor_hankel, hankel_size, realize, signal_order, stabilization_diagram,
@@ -58,8 +60,10 @@ from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 __all__ = [
     # submodules
-    "cbsi", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "sampling", "scoring", "selection",
-    "statistics", "types",
+    "cbsi", "delay", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "sampling", "scoring",
+    "selection", "statistics", "types",
+    # moms.delay
+    "delay_aware_design", "delayed_controller", "with_delay",
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
     # moms.sampling
