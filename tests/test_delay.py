@@ -230,3 +230,12 @@ def test_mujoco_loop_with_the_delay_agrees_with_its_analysis(aware):
                          initial_rng=rng_for(cfg, f"{stream}/{stage.INITIAL_STATE_STREAM}"))
     for row in res.rows[:2]:
         assert row.within_3se and row.within_3se_difference, row
+
+
+@pytest.mark.parametrize("overrides, words", [({"delay_ticks": 2}, "must be 0 or 1"),
+                                              ({"delay_aware_design": True}, "needs closed_loop.delay_ticks = 1")])
+def test_delay_config_is_checked(overrides, words):
+    from harness.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=words):
+        config_from_dict({"closed_loop": overrides})

@@ -11,6 +11,10 @@ Timing, per controller tick k (period T_c, an integer multiple n_sub of the phys
 3. Controller: u_k = C_k x_k + D_k z_k, then x_{k+1} = A_k x_k + B_k z_k.
    With D_k != 0 the control uses the measurement of the same tick (no
    computational delay); the controller design decides (``moms.lqg``).
+   A computational delay is part of the controller here (``moms.delay.delayed_controller``:
+   its output is the force held from the previous tick). An ``ExternalController``
+   (``harness.sil``) computes u_k instead, outside the process, and decides itself when its
+   answer applies.
 4. Actuator force over [t_k, t_k + T_c): u_k + w_k (zero-order hold), with the
    process disturbance w_k ~ N(0, W / T_c) entering at the actuators (H = B).
 5. ``mj_step`` n_sub times with the modal damping callback.

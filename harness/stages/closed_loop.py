@@ -56,6 +56,13 @@ A significant difference is reported as a finding (``CaseResult.finding``), not 
 a failure: it is a property of the MuJoCo truss that the linear analysis omits. The
 gap (a) - (b) is the sampling effect (held disturbance, discrete controller), O(T_c^2).
 
+Computational delay. With ``delay_ticks = 1`` (config) u computed from z_k is applied at tick
+k + 1: the loop runs the controller followed by a one-tick delay (``moms.delay``), and (b), the
+predicted SEs and the twin (d) are those of that loop, so both criteria keep their meaning and
+precision. ``delay_aware_design`` replaces the controller by the one designed for the delay.
+An external controller (``harness.sil``) takes the place of the in-process one through
+``run_case(..., external=)``; everything else is unchanged.
+
 The stage computes only. What the loop produces block by block goes to a *sink*
 that the caller injects (``harness.io.recording`` writes MCAP and Rerun from it);
 without one nothing is recorded, so the same function runs in a worker process.
