@@ -115,6 +115,9 @@ def test_lockstep_python_client_equals_simulate_bitwise(identified, capsys):
     info = json.loads((out / sil_run.SIL_JSON).read_text())
     assert info["mode"] == "lockstep" and info["timing"]["ticks"] == 990 and info["timing"]["misses"] == 0
     assert info["client_exit_status"] == 0
+    sil_rows = (out / sil_run.SIL_CSV).read_text().splitlines()
+    assert sil_rows[0].split(",") == list(sil_run.SIL_COLUMNS) and len(sil_rows) == 1 + len(ref_rows.splitlines()) - 1
+    assert sil_rows[1].startswith(f"MOMS_nc12_collocated,lockstep,0,examples/sil_client.py,sigma_y,")
     # both directions recorded with the wire's own schemas: they decode to the recorded z and u
     rec = read_recording(next((out / "closed_loop").glob("*.mcap")))
     for topic, cls, column, signal in ((sil_run.TOPIC_SENSOR, pb.Sensor, "z", "/signals/z"),

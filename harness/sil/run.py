@@ -6,7 +6,8 @@ from an external process over the SIL protocol (``harness.sil.protocol``). Its o
 ``<run>/sil/<time>/``: ``config.toml``, ``closed_loop/<case>.mcap`` (with the ``/sil/timing``
 signal: per tick the plant's send and receive monotonic times, the client's compute time and the
 misses), ``closed_loop/covariance.csv`` and ``results/closed_loop.npz`` (rows as for an in-process
-run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor), ``report.md``
+run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor),
+``closed_loop/sil.csv`` (the rows with those on each), ``report.md``
 (those and the rows), ``closed_loop/latency.png`` (histogram) and the manifest. A client fault ends the loop: the MCAP keeps every whole block, the manifest says
 ``failed`` with the reason, and ``ControllerFault`` propagates (the CLI prints one line).
 """
@@ -14,7 +15,9 @@ run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time 
 from __future__ import annotations
 
 import copy
+import csv
 import dataclasses
+import io
 import json
 import os
 import shlex
@@ -47,6 +50,12 @@ from moms import lqg
 #: Where SIL runs go inside the source run.
 SIL_DIR = "sil"
 SIL_JSON = "sil.json"
+#: The case's covariance rows with the session's mode, delay, misses and latency percentiles on each.
+SIL_CSV = "closed_loop/sil.csv"
+SIL_COLUMNS = ("case", "mode", "delay_ticks", "client", "quantity", "analytic_continuous", "analytic_sampled",
+               "simulated", "estimate", "estimate_se", "within_3se", "within_3se_difference", "ticks", "misses",
+               "round_trip_p50_us", "round_trip_p99_us", "round_trip_max_us", "compute_p50_us", "compute_p99_us",
+               "realtime_factor")
 REPORT = "report.md"
 LATENCY_PNG = "closed_loop/latency.png"
 #: Per-tick timing signals in the case's MCAP (and the Rerun view's latency panel): the interval since
@@ -198,6 +207,25 @@ def export_from_run(source: Path, cfg: Config, out: Path) -> Path:
     doc = export.controller_document(plan, p, seed=cfg.seed, delay_aware=cfg.closed_loop.delay_aware_design)
     write_text(out, export.dumps(doc))
     return out
+
+
+def sil_csv(info: dict[str, object], res: CaseResult) -> str:
+    """``closed_loop/sil.csv``: each covariance row of the case with the session's mode, delay and timing.
+
+    Parameters
+    ----------
+    info : the ``sil.json`` content (mode, delay_ticks, client, timing).
+    res : the case's result.
+    """
+    t = info["timing"]
+    fixed = {"case": res.name, "mode": info["mode"], "delay_ticks": info["delay_ticks"], "client": info.get("client", ""),
+             **{k: t[k] for k in SIL_COLUMNS if k in t}}
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(SIL_COLUMNS)
+    for r in res.rows:
+        w.writerow([fixed[c] if c in fixed else getattr(r, c) for c in SIL_COLUMNS])
+    return out.getvalue()
 
 
 @dataclass(frozen=True)
@@ -396,6 +424,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
     write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
     write_text(run.path(REPORT), sil_markdown(summary["sil"], res))
+    write_text(run.path(SIL_CSV), sil_csv(summary["sil"], res))
     log, n = session.log, session.log.ticks
     ok = log.recv_ns[:n] > 0
     figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
