@@ -19,7 +19,6 @@
 enum { HELLO = 1, WELCOME, SENSOR, ACTUATOR, GOODBYE, MAXN = 512, VERSION = 1 };
 static int fd, nx, nz, nu;
 static double *A, *B, *C, *D, x[MAXN], xn[MAXN], z[MAXN], u[MAXN];
-
 static void die(const char *m) { fprintf(stderr, "sil_client: %s\n", m); exit(1); }
 static char *slurp(const char *path) {
     FILE *f = fopen(path, "rb"); long n; char *s;
@@ -65,8 +64,7 @@ static int recv_frame(uint32_t *len) {
     recv_all(msg, *len);
     return h[4];
 }
-static uint64_t tick, ok, welcome[16];
-static char reason[256];
+static uint64_t tick, ok, welcome[16]; static char reason[256];
 /* decodes msg: varint fields 1 (tick), 3 (ok) and the Welcome's scalars, string field 1 (reason),
    and the packed doubles of field packed_field, appended to packed[*count...] */
 static void fields(uint32_t len, double *packed, int packed_field, int *count) {
@@ -77,7 +75,9 @@ static void fields(uint32_t len, double *packed, int packed_field, int *count) {
         else if (w == 1) { if (f < 16) memcpy(&welcome[f], p, 8); p += 8; }
         else if (w == 2) {
             n = get_varint(&p);
-            if ((int)f == packed_field) { memcpy(packed + *count, p, n); *count += n / 8; }  /* little-endian host */
+            if ((int)f == packed_field) {  /* little-endian host */
+                if (*count + n / 8 > MAXN || p + n > e) die("a packed field too long");
+                memcpy(packed + *count, p, n); *count += n / 8; }
             else if (f == 1 && n < sizeof reason) { memcpy(reason, p, n); reason[n] = 0; }
             p += n;
         } else die("unexpected wire type");
