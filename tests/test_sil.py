@@ -306,3 +306,18 @@ def test_bad_export_input_is_one_line(identified, capsys):
         rc, err = run_cli(full, capsys)
         assert rc == cli.EXIT_USAGE and len(err.strip().splitlines()) == 1, err
         assert tree(run.parent) == before
+
+
+def test_example_clients_are_small_and_self_contained():
+    """Templates a user copies: each under 150 lines; Python needs numpy only, C libc / POSIX only."""
+    import ast
+    import re
+
+    assert len(PY_CLIENT.read_text().splitlines()) < 150 and len(C_CLIENT.read_text().splitlines()) < 150
+    tree_ = ast.parse(PY_CLIENT.read_text())
+    imported = {a.name.split(".")[0] for n in ast.walk(tree_) if isinstance(n, ast.Import) for a in n.names}
+    imported |= {n.module.split(".")[0] for n in ast.walk(tree_) if isinstance(n, ast.ImportFrom)}
+    assert imported - set(sys.stdlib_module_names) == {"numpy"}
+    headers = set(re.findall(r"#include <([^>]+)>", C_CLIENT.read_text()))
+    assert headers <= {"arpa/inet.h", "netdb.h", "netinet/in.h", "netinet/tcp.h", "stdint.h", "stdio.h", "stdlib.h",
+                       "string.h", "sys/socket.h", "sys/un.h", "time.h", "unistd.h"}
