@@ -321,3 +321,16 @@ def test_example_clients_are_small_and_self_contained():
     headers = set(re.findall(r"#include <([^>]+)>", C_CLIENT.read_text()))
     assert headers <= {"arpa/inet.h", "netdb.h", "netinet/in.h", "netinet/tcp.h", "stdint.h", "stdio.h", "stdlib.h",
                        "string.h", "sys/socket.h", "sys/un.h", "time.h", "unistd.h"}
+
+
+def test_tcp_port_in_use_is_refused_before_anything_is_created(identified, capsys):
+    import socket
+
+    run, ctrl = identified
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        before = tree(run.parent)
+        rc, err = run_cli(["sil", str(run), "--case", CASE, "--tcp", f"127.0.0.1:{busy.getsockname()[1]}"], capsys)
+    assert rc == cli.EXIT_USAGE and "cannot listen on tcp:127.0.0.1:" in err and len(err.strip().splitlines()) == 1
+    assert tree(run.parent) == before

@@ -292,10 +292,11 @@ def _listening(address: server.Address | None) -> Iterator[server.Listener]:
         address = server.Address(kind="unix", path=os.path.join(tmp, "sil.sock"))
     try:
         listener = server.Listener(address)
-    except FileExistsError as exc:
-        raise ConfigError(str(exc)) from None
     except OSError as exc:
-        raise ConfigError(f"cannot listen on {address}: {exc.strerror}") from None
+        if tmp is not None:
+            os.rmdir(tmp)  # safe: the empty temporary directory mkdtemp made above for this socket
+        why = str(exc) if isinstance(exc, FileExistsError) else f"cannot listen on {address}: {exc.strerror}"
+        raise ConfigError(why) from None
     try:
         yield listener
     finally:
@@ -324,14 +325,15 @@ def sil_from_run(source: Path, cfg: Config, request: SilRequest, *, progress: Re
     check_request(request)
     p, ident = load_source(source, cfg)
     plan = plan_one(cfg, p, ident)
-    out = new_stamped_dir(source / SIL_DIR)
-    run = RunDir(out)
-    lock = RunLock(out)
-    lock.acquire()
-    try:
-        _sil(run, cfg, p, plan, request, progress=progress, cancel=cancel)
-    finally:
-        lock.release()
+    with _listening(request.address) as listener:  # a socket that cannot be bound is refused before the output exists
+        out = new_stamped_dir(source / SIL_DIR)
+        run = RunDir(out)
+        lock = RunLock(out)
+        lock.acquire()
+        try:
+            _sil(run, cfg, p, plan, request, listener, progress=progress, cancel=cancel)
+        finally:
+            lock.release()
     return out
 
 
@@ -344,8 +346,8 @@ def _welcome(plan: CasePlan, p: PlantResult, settings: server.SessionSettings, x
                       n_ticks=plan.n_ticks + plan.burn_ticks, deadline_s=settings.deadline_s)
 
 
-def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest, *, progress: Reporter,
-         cancel: CancelToken | None) -> None:
+def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest, listener: server.Listener,
+         *, progress: Reporter, cancel: CancelToken | None) -> None:
     write_text(run.root / CONFIG, to_toml(cfg))
     settings = request.settings
     mode = "realtime" if settings.realtime else "lockstep"
@@ -369,34 +371,33 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     session = None
     conn = None
     try:
-        with _listening(request.address) as listener:
-            progress.line(f"SIL {mode}, delay {plan.delay_ticks} tick(s): case {plan.case.name}, listening on "
-                          f"{listener.address}")
-            if request.controller_cmd:
-                child = _Child(request.controller_cmd, listener.address)
-            conn = listener.accept(timeout_s=request.connect_timeout_s,
-                                   alive=child.exited if child else (lambda: None), cancel=cancel)
-            reader = server.FrameReader(conn, cancel=cancel)
-            name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]),
-                                    timeout_s=request.connect_timeout_s)
-            summary["sil"]["client"] = name
-            progress.line(f"controller {name!r} connected")
-            session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
-                                        n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
-                                        held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
-            sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
-                                        metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
-                                                          "client": name, "protocol_version":
-                                                              str(pb.PROTOCOL_VERSION)}},
-                                        block_hook=TimingHook(session, plan.period_s),
-                                        extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
-            with sinks(plan) as sink:
-                res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
-                               progress=progress.indented(), external=session)
-            timing = server.summarize(session, period_s=plan.period_s)
-            server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
-            conn.close()
-            conn = None
+        progress.line(f"SIL {mode}, delay {plan.delay_ticks} tick(s): case {plan.case.name}, listening on "
+                      f"{listener.address}")
+        if request.controller_cmd:
+            child = _Child(request.controller_cmd, listener.address)
+        conn = listener.accept(timeout_s=request.connect_timeout_s,
+                               alive=child.exited if child else (lambda: None), cancel=cancel)
+        reader = server.FrameReader(conn, cancel=cancel)
+        name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]),
+                                timeout_s=request.connect_timeout_s)
+        summary["sil"]["client"] = name
+        progress.line(f"controller {name!r} connected")
+        session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
+                                    n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
+                                    held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
+        sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
+                                    metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
+                                                      "client": name, "protocol_version":
+                                                          str(pb.PROTOCOL_VERSION)}},
+                                    block_hook=TimingHook(session, plan.period_s),
+                                    extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
+        with sinks(plan) as sink:
+            res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
+                           progress=progress.indented(), external=session)
+        timing = server.summarize(session, period_s=plan.period_s)
+        server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
+        conn.close()
+        conn = None
     except BaseException as exc:
         interrupted = isinstance(exc, KeyboardInterrupt) or (cancel is not None and cancel.requested)
         reason = "interrupted" if interrupted else str(exc)
