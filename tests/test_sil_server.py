@@ -16,20 +16,10 @@ import pytest
 
 from harness.sil import protocol as pb
 from harness.sil import server
+from sil_fault_client import read  # the test client's frame reader
 
 N_U = 2
 DEADLINE_S = 0.2
-
-
-def read(sock: socket.socket, buf: bytearray) -> tuple[int, bytes]:
-    while True:
-        if len(buf) >= pb.HEADER.size:
-            n, kind = pb.HEADER.unpack_from(buf)
-            if len(buf) >= pb.HEADER.size + n:
-                body = bytes(buf[pb.HEADER.size:pb.HEADER.size + n])
-                del buf[:pb.HEADER.size + n]
-                return kind, body
-        buf += sock.recv(65536)
 
 
 def client(sock: socket.socket, late_tick: int, release: threading.Event, ticks: int) -> None:
