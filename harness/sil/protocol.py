@@ -92,6 +92,7 @@ Sensor = _CLASSES["Sensor"]
 Actuator = _CLASSES["Actuator"]
 Goodbye = _CLASSES["Goodbye"]
 CLASS_OF_TYPE = {HELLO: Hello, WELCOME: Welcome, SENSOR: Sensor, ACTUATOR: Actuator, GOODBYE: Goodbye}
+_TYPE_OF_CLASS = {cls: kind for kind, cls in CLASS_OF_TYPE.items()}
 
 
 def frame(kind: int, body: bytes) -> bytes:
@@ -112,8 +113,8 @@ def encode(message) -> bytes:
     ----------
     message : a ``Hello``, ``Welcome``, ``Sensor``, ``Actuator`` or ``Goodbye``.
     """
-    kind = next(k for k, cls in CLASS_OF_TYPE.items() if isinstance(message, cls))
-    return frame(kind, message.SerializeToString())
+    body = message.SerializeToString()
+    return HEADER.pack(len(body), _TYPE_OF_CLASS[type(message)]) + body
 
 
 def decode(kind: int, body: bytes, *, tick: int | None = None):
@@ -161,17 +162,15 @@ def check_actuator(msg, *, tick: int, n_u: int) -> np.ndarray:
     if msg.tick != tick:
         raise ControllerFault(f"the controller answered the Sensor of tick {tick} with an Actuator for tick "
                               f"{msg.tick} (wrong tick number)")
-    u = msg.u
+    u = list(msg.u)
     if len(u) != n_u:
         raise ControllerFault(f"the controller sent {len(u)} actuator values at tick {tick}; the plant has {n_u} "
                               "actuators (wrong dimensions)")
-    out = np.array(u, dtype=float)
-    bad = ~np.isfinite(out)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
+    if not all(map(math.isfinite, u)):
+        i = next(i for i, x in enumerate(u) if not math.isfinite(x))
         raise ControllerFault(f"the controller sent a non-finite actuator value at tick {tick}: u[{i}] = "
-                              f"{_fmt(out[i])}")
-    return out
+                              f"{_fmt(u[i])}")
+    return np.array(u)
 
 
 def _fmt(x: float) -> str:

@@ -46,6 +46,8 @@ DEFAULT_CONNECT_TIMEOUT_S = 30.0
 DEFAULT_DEADLINE_FRACTION = {0: 0.5, 1: 0.9}
 #: Longest single wait on the socket, s: Ctrl-C (the cancel token) is seen within this.
 POLL_S = 0.2
+#: Seconds to poll for an answer without sleeping before a blocking wait (``FrameReader``).
+SPIN_S = 200e-6
 #: Receive buffer per recv call, bytes.
 RECV_B = 1 << 16
 
@@ -154,6 +156,26 @@ class FrameReader:
         self._cancel = cancel
         self._timeout: float | None = -1.0
 
+    def _spin(self, buf: bytearray) -> bool:
+        """Poll the socket without sleeping for up to ``SPIN_S`` (yielding the core between polls); True if
+        bytes came. An answer usually comes within tens of µs: waiting for it awake saves the sleep and
+        the wake-up, ~10-30 µs per tick on this VM."""
+        end = time.perf_counter() + SPIN_S
+        recv, flags = self._sock.recv, socket.MSG_DONTWAIT
+        while time.perf_counter() < end:
+            try:
+                chunk = recv(RECV_B, flags)
+            except BlockingIOError:
+                os.sched_yield()
+                continue
+            except (ConnectionResetError, BrokenPipeError):
+                return False  # the blocking read below reports it
+            if not chunk:
+                return False
+            buf += chunk
+            return True
+        return False
+
     def read(self, *, deadline: float | None, tick: int | None) -> tuple[int, bytes] | None:
         """The next frame (type, body), or None if ``deadline`` (``time.monotonic``) passes first.
 
@@ -177,6 +199,8 @@ class FrameReader:
                     body = bytes(buf[pb.HEADER.size:pb.HEADER.size + n])
                     del buf[:pb.HEADER.size + n]
                     return kind, body
+            if self._spin(buf):
+                continue
             wait = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
             if wait <= 0:
                 return None
@@ -339,7 +363,7 @@ class SilSession:
             wait = self._t0 + tick * self._period - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-        data = pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z))
+        data = pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z.tolist()))
         self.log.send_ns[tick] = sent = time.monotonic_ns()
         self.log.sent.append((tick, sent, data[pb.HEADER.size:]))
         try:
