@@ -154,17 +154,20 @@ class FrameReader:
         self._sock = sock
         self._buf = bytearray()
         self._cancel = cancel
-        self._timeout: float | None = -1.0
+        # a timeout puts the descriptor in non-blocking mode (CPython), which the polling in _spin relies on
+        sock.settimeout(POLL_S)
+        self._timeout: float | None = POLL_S
+        self._fd = sock.fileno()
 
     def _spin(self, buf: bytearray) -> bool:
         """Poll the socket without sleeping for up to ``SPIN_S`` (yielding the core between polls); True if
         bytes came. An answer usually comes within tens of µs: waiting for it awake saves the sleep and
         the wake-up, ~10-30 µs per tick on this VM."""
         end = time.perf_counter() + SPIN_S
-        recv, flags = self._sock.recv, socket.MSG_DONTWAIT
+        read, fd = os.read, self._fd
         while time.perf_counter() < end:
             try:
-                chunk = recv(RECV_B, flags)
+                chunk = read(fd, RECV_B)
             except BlockingIOError:
                 os.sched_yield()
                 continue
@@ -371,6 +374,9 @@ class SilSession:
         except (BrokenPipeError, ConnectionResetError) as exc:
             raise pb.ControllerFault(f"the controller closed the connection at tick {tick} ({exc.strerror})") \
                 from None
+        except TimeoutError:  # the socket's timeout is the last read's: only a full send buffer waits that long
+            raise pb.ControllerFault(f"the controller stopped reading: its Sensor messages fill the socket at "
+                                     f"tick {tick}") from None
 
     def applied(self, tick: int) -> np.ndarray:
         """The force over tick ``tick``: this tick's answer, or (delay) the one held from the last.
