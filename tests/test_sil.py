@@ -334,3 +334,18 @@ def test_tcp_port_in_use_is_refused_before_anything_is_created(identified, capsy
         rc, err = run_cli(["sil", str(run), "--case", CASE, "--tcp", f"127.0.0.1:{busy.getsockname()[1]}"], capsys)
     assert rc == cli.EXIT_USAGE and "cannot listen on tcp:127.0.0.1:" in err and len(err.strip().splitlines()) == 1
     assert tree(run.parent) == before
+
+
+def test_replay_of_a_sil_record_has_the_latency_panel(identified, capsys, tmp_path):
+    """``harness replay`` rebuilds the view from the SIL MCAP alone, the timing signals included."""
+    from test_stages_closed_loop import rrd_rows
+
+    run, ctrl = identified
+    rc, err, out = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl}", capsys)
+    assert rc == 0, err
+    rrd = tmp_path / "view.rrd"
+    rc, err = run_cli(["replay", str(next((out / "closed_loop").glob("*.mcap"))), "--save", str(rrd)], capsys)
+    assert rc == 0, err
+    entities = {e for e, _ in rrd_rows(rrd)}
+    assert any(e.startswith(sil_run.TOPIC_TIMING) for e in entities), sorted(entities)
+    assert any(e.startswith(sil_run.TOPIC_MISSED) for e in entities)
