@@ -38,6 +38,8 @@ REPORT = "report.md"
 #: The manifest summary's key of the validation verdict (``checks_summary``; the CLI's exit status reads it).
 CHECKS = "checks"
 SIMULATIONS = "simulations"
+#: What ``harness simulate`` (and ``harness sil``) needs in the run it starts from.
+SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
 LIVE_VIEWERS = ("spawn", "serve")
 
@@ -262,6 +264,26 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     -------
     The new directory ``<source>/simulations/<time>``.
     """
+    p, ident = load_identified(source, cfg)
+    out = new_stamped_dir(source / SIMULATIONS)
+    run = RunDir(out)
+    lock = RunLock(out)
+    lock.acquire()
+    try:
+        simulate_cases(run, cfg, p, ident.model, progress=progress or Reporter(), cancel=cancel)
+    finally:
+        lock.release()
+    return out
+
+
+def load_identified(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]:
+    """Plant and identify result of a finished run, its closed-loop cases checked against the model.
+
+    Parameters
+    ----------
+    source : a run directory that finished ``identify`` (not still being written).
+    cfg : its configuration with the closed-loop overrides applied (validated).
+    """
     m = read_manifest(source)
     if m is None:
         raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
@@ -270,20 +292,23 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     p = artifacts.load_plant(source, cfg)
     ident = artifacts.load_result(source, "identify")
     check_cases(cfg, ident)
+    return p, ident
+
+
+def new_stamped_dir(parent: Path) -> Path:
+    """A new directory ``parent/<time>`` (``-1``, ``-2``, ... if that exists), created.
+
+    Parameters
+    ----------
+    parent : where (created if missing).
+    """
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = source / SIMULATIONS / stamp
+    out = parent / stamp
     k = 1
     while out.exists():
-        out = source / SIMULATIONS / f"{stamp}-{k}"
+        out = parent / f"{stamp}-{k}"
         k += 1
     out.mkdir(parents=True)
-    run = RunDir(out)
-    lock = RunLock(out)
-    lock.acquire()
-    try:
-        simulate_cases(run, cfg, p, ident.model, progress=progress or Reporter(), cancel=cancel)
-    finally:
-        lock.release()
     return out
 
 

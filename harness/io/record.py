@@ -140,6 +140,9 @@ TOPIC_FRAMES_Q = "/truss/q"
 TOPIC_NODES = "/truss/nodes"
 TOPIC_SCENE = "/truss/scene"
 RESERVED_PREFIX = "/truss/"
+#: Topics of other protobuf messages (``McapRecorder.add_messages``), e.g. ``harness.sil``'s wire
+#: messages; ``read_recording`` returns them undecoded in ``Recording.messages``.
+MESSAGES_PREFIX = "/messages/"
 #: Conventional closed-loop signal topics (the view plots y and u by default).
 TOPIC_Y = "/signals/y"
 TOPIC_U = "/signals/u"
@@ -183,11 +186,36 @@ class RecordingExistsError(RecordingError, FileExistsError):
 # --------------------------------------------------------------------------- schemas
 
 
-def _message_classes() -> dict[str, type]:
-    """Build the ``moms_harness`` protobuf messages at runtime (no protoc)."""
+def protobuf_messages(file_name: str, package: str, layouts: Mapping[str, Sequence[tuple[str, int, bool]]]
+                      ) -> dict[str, type]:
+    """Protobuf message classes built at runtime (no protoc), proto3, fields numbered from 1 in order.
+
+    Parameters
+    ----------
+    file_name : the .proto file name recorded in the descriptor, e.g. ``"moms_harness/record.proto"``.
+    package : e.g. ``"moms_harness"``.
+    layouts : per message name its fields (name, ``FieldDescriptorProto.TYPE_*``, repeated).
+
+    Returns
+    -------
+    dict : message name -> class (``SerializeToString``, ``FromString``; the same definition goes
+        into the MCAP schema through ``build_file_descriptor_set``).
+    """
     fld = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(
-        name="moms_harness/record.proto", package="moms_harness", syntax="proto3")
+    fdp = descriptor_pb2.FileDescriptorProto(name=file_name, package=package, syntax="proto3")
+    for msg_name, fields in layouts.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for number, (name, ftype, repeated) in enumerate(fields, start=1):
+            msg.field.add(name=name, number=number, type=ftype,
+                          label=fld.LABEL_REPEATED if repeated else fld.LABEL_OPTIONAL)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{package}.{n}")) for n in layouts}
+
+
+def _message_classes() -> dict[str, type]:
+    """The ``moms_harness`` record messages."""
+    fld = descriptor_pb2.FieldDescriptorProto
     layouts = {
         "SignalBlock": [  # (n,) times; (n, width) values, row-major
             ("t_s", fld.TYPE_DOUBLE), ("width", fld.TYPE_UINT32), ("values", fld.TYPE_DOUBLE),
@@ -202,15 +230,8 @@ def _message_classes() -> dict[str, type]:
             ("bay_length_m", fld.TYPE_DOUBLE)],
     }
     scalar = {"width", "bay_length_m"}
-    for msg_name, fields in layouts.items():
-        msg = fdp.message_type.add(name=msg_name)
-        for number, (name, ftype) in enumerate(fields, start=1):
-            label = fld.LABEL_OPTIONAL if name in scalar else fld.LABEL_REPEATED
-            msg.field.add(name=name, number=number, type=ftype, label=label)
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(fdp)
-    return {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"moms_harness.{n}"))
-            for n in layouts}
+    return protobuf_messages("moms_harness/record.proto", "moms_harness",
+                             {m: [(n, t, n not in scalar) for n, t in f] for m, f in layouts.items()})
 
 
 _CLASSES = _message_classes()
@@ -403,6 +424,8 @@ class Recording:
     signals : by topic, each with its blocks concatenated.
     frames : decimated truss frames, or ``None`` if none were written.
     message_count : number of MCAP messages in the file.
+    messages : by topic under ``MESSAGES_PREFIX``: (schema name, log times (n,) ns, publish times
+        (n,) ns, the n serialized messages), in sequence order.
     """
 
     path: Path
@@ -414,6 +437,7 @@ class Recording:
     signals: dict[str, Signal]
     frames: TrussFrames | None
     message_count: int
+    messages: dict[str, tuple[str, np.ndarray, np.ndarray, tuple[bytes, ...]]]
 
 
 class FrameDecimator:
@@ -654,6 +678,7 @@ class McapRecorder:
         self._closed = False
         self._sequence: dict[int, int] = {}
         self._channels: dict[str, _SignalChannel] = {}
+        self._message_channels: dict[str, tuple[int, str]] = {}
         self._last_t: dict[str, float] = {}
         self._metadata_names: set[str] = set()
         self._attachment_names: set[str] = set()
@@ -850,6 +875,48 @@ class McapRecorder:
         line.indices.extend(self.geometry.bars.ravel().tolist())
         return scene
 
+    def add_messages(self, topic: str, message_class: type, log_times_ns: Sequence[int],
+                     publish_times_ns: Sequence[int], data: Sequence[bytes]) -> None:
+        """Write serialized protobuf messages of one class on a topic under ``MESSAGES_PREFIX``.
+
+        The class's schema is registered on first use (as every schema here: its file descriptor
+        set), so a reader decodes them with the same definition that encoded them.
+
+        Parameters
+        ----------
+        topic : under ``MESSAGES_PREFIX``, e.g. ``"/messages/sil/sensor"``.
+        message_class : the protobuf message class (one per topic).
+        log_times_ns : (n,) simulation times of the messages, ns (non-decreasing per topic).
+        publish_times_ns : (n,) e.g. the monotonic wall times they were sent or received, ns.
+        data : (n,) the serialized messages.
+        """
+        self._check_open()
+        _check_topic(topic)
+        if not topic.startswith(MESSAGES_PREFIX):
+            raise ValueError(f"topic {topic!r}: message topics must be under {MESSAGES_PREFIX}")
+        name = message_class.DESCRIPTOR.full_name
+        if name not in self._schema_ids:
+            self._schema_ids[name] = self._writer.register_schema(
+                name=name, encoding=SchemaEncoding.Protobuf,
+                data=build_file_descriptor_set(message_class).SerializeToString())
+        channel = self._message_channels.get(topic)
+        if channel is None:
+            channel = self._message_channels[topic] = (self._register(topic, name, {}), name)
+        elif channel[1] != name:
+            raise ValueError(f"{topic}: messages of {name}, but the topic carries {channel[1]}")
+        if not len(log_times_ns) == len(publish_times_ns) == len(data):
+            raise ValueError(f"{topic}: {len(log_times_ns)} log times, {len(publish_times_ns)} publish times and "
+                             f"{len(data)} messages: must be equal")
+        cid = channel[0]
+        seq = self._sequence[cid]
+        for lt, pt, d in zip(log_times_ns, publish_times_ns, data):
+            self._writer.add_message(channel_id=cid, log_time=int(lt), publish_time=int(pt), sequence=seq, data=d)
+            seq += 1
+        self._message_count += seq - self._sequence[cid]
+        self._sequence[cid] = seq
+        if len(data):
+            self._last_log_time_ns = max(self._last_log_time_ns, int(log_times_ns[-1]))
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write a metadata record ``name`` (unique) with str keys and values."""
         self._check_open()
@@ -1007,8 +1074,19 @@ def _read(f: Any, path: Path) -> Recording:
         raise RecordingError(f"{path}: corrupt MCAP ({n_messages} messages, statistics say {statistics.message_count})")
 
     by_topic: dict[str, tuple[Channel, list[Message]]] = {}
+    raw: dict[str, tuple[str, np.ndarray, np.ndarray, tuple[bytes, ...]]] = {}
     for cid, channel in channels.items():
         schema = schemas.get(channel.schema_id)
+        if channel.topic.startswith(MESSAGES_PREFIX):
+            if schema is None or schema.encoding != SchemaEncoding.Protobuf:
+                raise RecordingError(f"{path}: channel {channel.topic!r} has no protobuf schema")
+            msgs = sorted(messages.get(cid, []), key=lambda m: m.sequence)
+            if [m.sequence for m in msgs] != list(range(len(msgs))):
+                raise RecordingError(f"{path}: channel {channel.topic!r} has gaps in its message sequence numbers")
+            raw[channel.topic] = (schema.name, np.array([m.log_time for m in msgs], dtype=np.int64),
+                                  np.array([m.publish_time for m in msgs], dtype=np.int64),
+                                  tuple(m.data for m in msgs))
+            continue
         expected = {TOPIC_GEOMETRY: SCHEMA_GEOMETRY, TOPIC_NODES: SCHEMA_POINT_CLOUD,
                     TOPIC_SCENE: SCHEMA_SCENE_UPDATE}.get(channel.topic, SCHEMA_SIGNAL_BLOCK)
         if schema is None or schema.name != expected or schema.encoding != SchemaEncoding.Protobuf:
@@ -1050,7 +1128,7 @@ def _read(f: Any, path: Path) -> Recording:
         path=path, library=header.library, metadata=metadata,
         attachments={n: a.data for n, a in attachments.items()},
         attachment_media_types={n: a.media_type for n, a in attachments.items()},
-        geometry=geometry, signals=signals, frames=frames, message_count=n_messages)
+        geometry=geometry, signals=signals, frames=frames, message_count=n_messages, messages=raw)
 
 
 def _check_summary_crc(f: Any, path: Path, size: int, footer: Footer) -> None:

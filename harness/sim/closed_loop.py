@@ -11,6 +11,10 @@ Timing, per controller tick k (period T_c, an integer multiple n_sub of the phys
 3. Controller: u_k = C_k x_k + D_k z_k, then x_{k+1} = A_k x_k + B_k z_k.
    With D_k != 0 the control uses the measurement of the same tick (no
    computational delay); the controller design decides (``moms.lqg``).
+   A computational delay is part of the controller here (``moms.delay.delayed_controller``:
+   its output is the force held from the previous tick). An ``ExternalController``
+   (``harness.sil``) computes u_k instead, outside the process, and decides itself when its
+   answer applies.
 4. Actuator force over [t_k, t_k + T_c): u_k + w_k (zero-order hold), with the
    process disturbance w_k ~ N(0, W / T_c) entering at the actuators (H = B).
 5. ``mj_step`` n_sub times with the modal damping callback.
@@ -34,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import mujoco
 import numpy as np
@@ -67,6 +72,25 @@ class DiscreteController:
     d: np.ndarray
     dt_s: float
     feedback_rows: np.ndarray
+
+
+class ExternalController(Protocol):
+    """A controller outside this loop (``harness.sil``): sent z_k each tick, it answers the u to apply.
+
+    Per tick k: ``send(k, t_k, z_k)``, then ``applied(k)`` gives the force applied over
+    [t_k, t_{k+1}) (without w_k), then the physics steps, then ``stepped(k)``. Where the
+    controller's answer goes (this tick, or held for the next: a computational delay), how
+    long to wait for it and what a late one means are the controller's business.
+    """
+
+    def send(self, tick: int, t_s: float, z: np.ndarray) -> None:
+        """Hand over the measurement of tick ``tick`` (time ``t_s``, s; ``z`` (n_z,) m/s)."""
+
+    def applied(self, tick: int) -> np.ndarray:
+        """(n_u,) control force to apply over the tick, N."""
+
+    def stepped(self, tick: int) -> None:
+        """The physics of tick ``tick`` is done."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,7 +151,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
              progress: Callable[[int, int], None] | None = None,
              cancel: CancelToken | None = None, q0: np.ndarray | None = None, v0: np.ndarray | None = None,
              xi0: np.ndarray | None = None, sensor_gain: np.ndarray | None = None,
-             actuator_cubic_per_n2: float = 0.0) -> int:
+             actuator_cubic_per_n2: float = 0.0, external: ExternalController | None = None) -> int:
     """Run the MuJoCo closed loop for ``burn_in_ticks + n_ticks`` ticks, from rest or from (q0, v0, xi0).
 
     Parameters
@@ -150,6 +174,9 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     sensor_gain : (n_y,) factor on each sensor's reading (default none; an injected fault,
         ``harness.sim.faults``).
     actuator_cubic_per_n2 : c of an actuator force f -> f + c f^3, 1/N^2 (default 0; an injected fault).
+    external : if given, computes u instead of ``controller`` (whose a, b, c, d are then unused;
+        ``dt_s`` and ``feedback_rows`` still apply); the blocks' ``xhat`` are then (n, 0): the
+        controller's state is its own.
 
     Returns
     -------
@@ -187,25 +214,44 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             u = np.empty((n, ck.shape[0]))
             z = np.empty((n, len(rows)))
             y = np.empty((n, len(sens)))
-            xs = np.empty((n, ak.shape[0]))
+            xs = np.empty((n, 0 if external is not None else ak.shape[0]))
             q = np.empty((n, m.nq))
-            for k in range(n):
-                yk = qvel[sens]
-                if sensor_gain is not None:
-                    yk = yk * sensor_gain
-                y[k] = yk
-                q[k] = qpos
-                zk = yk[rows] + v[k]
-                z[k] = zk
-                xs[k] = x
-                uk = ck @ x + dk @ zk
-                u[k] = uk
-                x = ak @ x + bk @ zk
-                fk = uk + w[k]
-                if actuator_cubic_per_n2:
-                    fk = fk + actuator_cubic_per_n2 * fk ** 3
-                ctrl[act] = fk
-                mujoco.mj_step(m, d, nstep=n_sub)
+            if external is not None:
+                for k in range(n):  # the same operations as below, u from outside
+                    yk = qvel[sens]
+                    if sensor_gain is not None:
+                        yk = yk * sensor_gain
+                    y[k] = yk
+                    q[k] = qpos
+                    zk = yk[rows] + v[k]
+                    z[k] = zk
+                    external.send(done + k, t[k], zk)
+                    uk = external.applied(done + k)
+                    u[k] = uk
+                    fk = uk + w[k]
+                    if actuator_cubic_per_n2:
+                        fk = fk + actuator_cubic_per_n2 * fk ** 3
+                    ctrl[act] = fk
+                    mujoco.mj_step(m, d, nstep=n_sub)
+                    external.stepped(done + k)
+            else:
+                for k in range(n):
+                    yk = qvel[sens]
+                    if sensor_gain is not None:
+                        yk = yk * sensor_gain
+                    y[k] = yk
+                    q[k] = qpos
+                    zk = yk[rows] + v[k]
+                    z[k] = zk
+                    xs[k] = x
+                    uk = ck @ x + dk @ zk
+                    u[k] = uk
+                    x = ak @ x + bk @ zk
+                    fk = uk + w[k]
+                    if actuator_cubic_per_n2:
+                        fk = fk + actuator_cubic_per_n2 * fk ** 3
+                    ctrl[act] = fk
+                    mujoco.mj_step(m, d, nstep=n_sub)
             if on_block is not None:
                 on_block(LoopBlock(t, u, w, v, z, y, xs, q, burn_in=done < burn_in_ticks))
             done += n

@@ -63,6 +63,13 @@ effect (held disturbance, discrete controller), O(T_c^2).
 Faults (``harness.sim.faults.LoopFaults``, keyword-only ``faults``) are injected where they live;
 the analysis does not know of them (tests/test_faults.py).
 
+Computational delay. With ``delay_ticks = 1`` (config) u computed from z_k is applied at tick
+k + 1: the loop runs the controller followed by a one-tick delay (``moms.delay``), and (b), the
+predicted SEs and the twin (d) are those of that loop, so both criteria keep their meaning and
+precision. ``delay_aware_design`` replaces the controller by the one designed for the delay.
+An external controller (``harness.sil``) takes the place of the in-process one through
+``run_case(..., external=)``; everything else is unchanged.
+
 The stage computes only. What the loop produces block by block goes to a *sink*
 that the caller injects (``harness.io.recording`` writes MCAP and Rerun from it);
 without one nothing is recorded, so the same function runs in a worker process.
@@ -93,6 +100,7 @@ from harness.stages.control import rom
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
 from moms import lqg, reduction, statistics
+from moms.delay import delay_aware_design, delayed_controller, with_delay
 from moms.lqg import ClosedLoopCovariance, SampledLoopCovariance, SampledLqgDesign
 from moms.statistics import TraceEstimatorVariance
 from moms.types import StateSpace
@@ -156,6 +164,9 @@ class CasePlan:
     start : ``"stationary"`` or ``"rest"`` (module docstring).
     modal_to_physical : (n, n) T with [q; q'] = T x for the truth state x of ``loop``
         (the transform of ``moms.lqg.to_modal_coordinates``).
+    delay_ticks : computational delay, ticks (0 or 1): ``design.controller`` computes u_k from z_k, and
+        the loop applies it ``delay_ticks`` later; ``sampled``, ``loop`` and ``controller`` include the
+        delay (``moms.delay``), ``design`` does not (it is what an external controller runs).
     """
 
     case: Case
@@ -177,11 +188,12 @@ class CasePlan:
     slowest_time_constant_s: float
     start: str
     modal_to_physical: np.ndarray
+    delay_ticks: int = 0
 
     @property
     def controller(self) -> sim.DiscreteController:
-        """The discrete controller as the MuJoCo loop runs it."""
-        c = self.design.controller
+        """The discrete controller as the MuJoCo loop runs it (followed by the delay, if any)."""
+        c = delayed_controller(self.design.controller, ticks=self.delay_ticks)
         return sim.DiscreteController(a=c.a, b=c.b, c=c.c, d=c.d, dt_s=self.period_s,
                                       feedback_rows=np.array(self.feedback_rows))
 
@@ -553,11 +565,14 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
                  feedback=case.feedback, rho=cfg.rho)
     if not design.ok:
         return _not_simulated(label, DESIGN_FAILED, failure=design.failure, spectral_radius=np.nan)
+    if cfg.delay_aware_design:
+        design = delay_aware_design(design)
+    run_as = with_delay(design, ticks=cfg.delay_ticks)  # the loop as it runs: the analysis follows it
     cont = lqg.evaluate_closed_loop(truth_modal, design.continuous)
-    samp = lqg.evaluate_sampled_loop(truth_modal, design)
+    samp = lqg.evaluate_sampled_loop(truth_modal, run_as)
     if not samp.stable:
         return _not_simulated(label, UNSTABLE, failure="", spectral_radius=samp.spectral_radius)
-    loop = lqg.assemble_sampled_loop(truth_modal, design)
+    loop = lqg.assemble_sampled_loop(truth_modal, run_as)
     w = design.continuous.weights
     n_u, n_z = plant.truss.B_force.shape[1], len(fb.rows)
     e = np.diag(np.r_[np.full(n_u, w.w_intensity), np.full(n_z, w.v_intensity)]) / period  # Eq. (35)
@@ -586,7 +601,7 @@ def plan_case(case: Case, model: IdentifiedModel, plant: PlantResult, cfg: Close
                     loop=loop, predicted_y=pred["sigma_y"], predicted_u=pred["sigma_u"],
                     predicted_channels=per_channel, n_ticks=n_ticks,
                     burn_ticks=burn, slowest_time_constant_s=tau, start=cfg.start,
-                    modal_to_physical=_modal_to_physical(plant, truth_modal))
+                    modal_to_physical=_modal_to_physical(plant, truth_modal), delay_ticks=cfg.delay_ticks)
 
 
 def _modal_to_physical(plant: PlantResult, truth_modal: StateSpace) -> np.ndarray:
@@ -619,7 +634,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
              initial_rng: np.random.Generator | None = None, sink: Callable[[sim.LoopBlock], None] | None = None,
              cancel: CancelToken | None = None, progress: Reporter | None = None,
              long_rng: np.random.Generator | None = None, faults: LoopFaults = NO_FAULTS,
-             alpha: float = checks.FAMILY_ALPHA, diagnose: bool = True) -> CaseResult:
+             alpha: float = checks.FAMILY_ALPHA, diagnose: bool = True,
+             external: sim.ExternalController | None = None) -> CaseResult:
     """Simulate a planned case against the MuJoCo truss and its linear twin; estimate and check the covariances.
 
     Parameters
@@ -639,6 +655,10 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     alpha : this case's family-wise false-alarm level (``closed_loop`` gives FAMILY_ALPHA / cases).
     diagnose : rerun the pair at other intensities when it differs significantly (``verdicts.attribute_cause``);
         off, a significant difference keeps ``cause = "not significant"`` and ``cause_text`` says it was not run.
+    external : an external controller (``harness.sil``) computing u in place of ``plan.controller``;
+        the twin still runs ``plan.loop`` (the exported design), so the rows compare the external
+        program with the analysis of the design it was given. The cause diagnosis, which reruns the
+        pair, is not run for it (the external program is one session).
     """
     reruns = (copy.deepcopy(rng), copy.deepcopy(initial_rng))  # the cause diagnosis reuses the seeds
     if long_rng is None:
@@ -647,14 +667,16 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     if faults.twin_controller:
         truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     pair = _simulate_pair(plan, plant, cfg, rng=rng, initial_rng=initial_rng, scale=1.0, faults=faults,
-                          truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress)
+                          truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress, external=external)
     long = _long_twin(plan, cfg, rng=long_rng, faults=faults, truth_modal=truth_modal, cancel=cancel)
     res = _case_result(plan, plant.truss, pair.stats, pair.wall_s, pair.twin_wall_s, long=long, alpha=alpha)
     failed = [i for i, r in enumerate(res.rows) if r.verdict_paired == FAILED]
     if not failed:
         return res
-    if not diagnose:
-        return dataclasses.replace(res, cause_text="MuJoCo differs significantly from its twin; cause diagnosis not run")
+    if not diagnose or external is not None:
+        why = "an external controller is one session" if external is not None else "off"
+        return dataclasses.replace(res, cause_text=f"MuJoCo differs significantly from its twin; cause diagnosis "
+                                                   f"not run ({why})")
     # diagnose the most significant difference (sigma_y, sigma_u or a channel) by its scaling with the intensity
     k = max(failed, key=lambda i: abs(res.rows[i].difference / res.rows[i].difference_se))
     row = res.rows[k]
@@ -709,7 +731,8 @@ def _simulated_loop(plan: CasePlan, faults: LoopFaults, truth_modal: StateSpace 
 def _simulate_pair(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: np.random.Generator,
                    initial_rng: np.random.Generator | None, scale: float, faults: LoopFaults,
                    truth_modal: StateSpace | None, sink: Callable[[sim.LoopBlock], None] | None,
-                   cancel: CancelToken | None, progress: Reporter | None) -> _PairRun:
+                   cancel: CancelToken | None, progress: Reporter | None,
+                   external: sim.ExternalController | None = None) -> _PairRun:
     """MuJoCo and its twin on the same noise (intensities x ``scale``) from the same (scaled) initial state."""
     period, truss = plan.period_s, plant.truss
     n_u, n_y = truss.B_force.shape[1], truss.C_vel.shape[0]
@@ -756,7 +779,7 @@ def _simulate_pair(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *,
         sim.simulate(sim_faults.faulty_plant(plant.plant, faults), controller, noise, n_ticks=plan.n_ticks,
                      burn_in_ticks=plan.burn_ticks, on_block=on_block, progress=tick_progress, cancel=cancel,
                      q0=q0, v0=v0, xi0=xi0, sensor_gain=sim_faults.sensor_gain(n_y, faults),
-                     actuator_cubic_per_n2=faults.actuator_cubic_per_n2)
+                     actuator_cubic_per_n2=faults.actuator_cubic_per_n2, external=external)
     return _PairRun(stats=stats, wall_s=time.perf_counter() - t0, twin_wall_s=twin_wall[0])
 
 
