@@ -155,8 +155,9 @@ def test_tolerances_are_the_measurement_times_the_safety_factor():
     assert tolerance("markov.npz:Y_clean") <= 1e-7 and tolerance("lqg.csv:sigma_y") <= 1e-5
 
 
-#: Stored fields that measure the machine, not the numbers (wall-clock timings of the closed loop).
-WALL_CLOCK_FIELDS = ("wall_s", "twin_wall_s", "ticks_per_s")
+#: Suffixes of stored fields that measure the machine, not the numbers (wall-clock timings: ``wall_s``,
+#: ``twin_wall_s``, ``long_twin_wall_s``, ``ticks_per_s`` of the closed-loop cases).
+WALL_CLOCK_SUFFIXES = ("wall_s", "ticks_per_s")
 
 
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
@@ -174,7 +175,7 @@ def test_same_config_and_seed_give_the_same_bits(first_run, tmp_path):
         with np.load(path) as fa, np.load(other) as fb:
             assert set(fa.files) == set(fb.files), path.name
             for k in fa.files:
-                if k.rsplit(".", 1)[-1] in WALL_CLOCK_FIELDS:
+                if k.endswith(WALL_CLOCK_SUFFIXES):
                     continue
                 assert _same_bits(fa[k], fb[k]), f"{path.relative_to(first_run)}:{k} differs"
                 compared += 1

@@ -42,7 +42,8 @@ from harness.report.sil import sil_markdown
 from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir
 from harness.sil import export, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
-from harness.stages.closed_loop import INITIAL_STATE_STREAM, CasePlan, CaseResult, ClosedLoopResult, plan_case, run_case
+from harness.stages.closed_loop import (INITIAL_STATE_STREAM, LONG_TWIN_STREAM, CasePlan, CaseResult, ClosedLoopResult,
+                                       plan_case, run_case)
 from harness.stages.identify import IdentifyResult
 from harness.stages.plant import PlantResult
 from moms import lqg
@@ -393,7 +394,8 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
                                     extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
         with sinks(plan) as sink:
             res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
-                           progress=progress.indented(), external=session)
+                           progress=progress.indented(), external=session,
+                           long_rng=rng_for(cfg, f"{stream}/{LONG_TWIN_STREAM}"))
         timing = server.summarize(session, period_s=plan.period_s)
         server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
         conn.close()

@@ -661,8 +661,9 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
         pair, is not run for it (the external program is one session).
     """
     reruns = (copy.deepcopy(rng), copy.deepcopy(initial_rng))  # the cause diagnosis reuses the seeds
-    if long_rng is None:
-        long_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
+    if long_rng is None:  # a child of rng's seed that does not depend on earlier spawns (spawn() counts them)
+        seq = rng.bit_generator.seed_seq
+        long_rng = np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=(*seq.spawn_key, 0)))
     truth_modal = None
     if faults.twin_controller:
         truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
