@@ -22,7 +22,7 @@ from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
 from harness.parallel import default_workers
 from harness.progress import Reporter
-from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, discard_replaced, new_run_dir, read_manifest,
+from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, abandon, discard_replaced, new_run_dir, read_manifest,
                                write_manifest, write_text)
 from harness.report import plots
 from harness.report.markdown import report_markdown
@@ -102,18 +102,22 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
     try:
         _run_stages(run, cfg, progress=progress, cancel=cancel)
     except BaseException:
+        if run.created and read_manifest(run.root) is None:  # nothing recorded (e.g. a full disk): no orphan directory
+            abandon(run.root)
         if replaced is not None:
             progress.line(f"the run that --force was to replace is kept at {replaced}")
         raise
     finally:
         lock.release()
-    discard_replaced(replaced)
+    if left := discard_replaced(replaced):
+        progress.line(f"the replaced run is kept at {replaced}: it holds what this harness cannot prove it wrote "
+                      f"({', '.join(left[:3])}{', ...' if len(left) > 3 else ''})")
     return run.root
 
 
 def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelToken | None) -> None:
     """The stages of ``cfg`` into ``run`` (locked by the caller), manifest after each."""
-    write_text(run.root / CONFIG, to_toml(cfg))
+    write_text(run.path(CONFIG), to_toml(cfg))
     prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, progress=progress, cancel=cancel)
     inner = progress.indented()
     say = inner.line
@@ -238,6 +242,16 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
         raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
     if m["status"] == "running":
         raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
+    reader = RunLock(source, shared=True)  # for this command's life: no --force replaces the source meanwhile
+    reader.acquire()
+    try:
+        return _simulate_into_new(source, cfg, progress=progress, cancel=cancel)
+    finally:
+        reader.release()
+
+
+def _simulate_into_new(source: Path, cfg: Config, *, progress: Reporter | None,
+                       cancel: CancelToken | None) -> Path:
     p = artifacts.load_plant(source, cfg)
     ident = artifacts.load_result(source, "identify")
     check_cases(cfg, ident)
@@ -248,7 +262,7 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
         out = source / SIMULATIONS / f"{stamp}-{k}"
         k += 1
     out.mkdir(parents=True)
-    run = RunDir(out)
+    run = RunDir(out, created=True)
     lock = RunLock(out)
     lock.acquire()
     try:
@@ -260,7 +274,7 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
 
 def _simulate(run: RunDir, cfg: Config, p: PlantResult, ident: IdentifyResult, *, progress: Reporter,
               cancel: CancelToken | None) -> None:
-    write_text(run.root / CONFIG, to_toml(cfg))
+    write_text(run.path(CONFIG), to_toml(cfg))
     prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), progress=progress, cancel=cancel)
     with prog.finalizing(), prog.stage("closed_loop"):
         cl = run_closed_loop(run, cfg, ident, p, progress=progress.indented(), cancel=cancel)

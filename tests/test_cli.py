@@ -261,4 +261,4 @@ def test_sigterm_during_impulse_stage(tmp_path):
         assert t["M"].shape == (36, 36)
     assert not (out / "markov.npz").exists() and not (out / "impulse.mcap").exists()
     assert m["artifacts"] == sorted(str(p.relative_to(out)) for p in out.rglob("*")
-                                    if p.is_file() and p.name not in ("manifest.json", ".lock"))
+                                    if p.is_file() and p.name not in ("manifest.json", ".lock", ".owned"))

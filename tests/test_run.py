@@ -130,7 +130,7 @@ def test_manifest_versions_timings_and_artifacts(short):
     # total is the sum of the stages; each is rounded to 1 ms, so the sum is within 1.5 ms
     assert abs(t["total"] - (t["plant"] + t["impulse"])) <= 1.5e-3
     on_disk = sorted(str(p.relative_to(short.out)) for p in short.out.rglob("*")
-                     if p.is_file() and p.name not in ("manifest.json", ".lock"))
+                     if p.is_file() and p.name not in ("manifest.json", ".lock", ".owned"))
     assert m["artifacts"] == on_disk
     for need in ("config.toml", "truth.npz", "markov.npz", "impulse.mcap", "model.xml", "frequencies.csv"):
         assert need in on_disk

@@ -8,12 +8,15 @@ A run directory holds ``.lock`` (an OS file lock held by the one process writing
 interrupted run never leaves a half-written file under a final name; its manifest says
 ``status: incomplete`` and lists the stages that are missing. A run killed outright
 (SIGKILL, power cut) leaves ``status: running`` behind without a live lock holder:
-``read_manifest`` reports it as ``interrupted``.
+``read_manifest`` reports it as ``interrupted``. ``.owned`` journals every artifact
+before it is created (``harness.io.ownership``). ``harness simulate`` holds a shared lock
+on its source run for its life.
 
 ``--force`` replaces only a directory that is recognizably a run of this harness (its
-manifest, nothing foreign, no live writer, not the current directory, a parent of it,
-the home directory, a filesystem root or a symbolic link); the old run is moved aside
-and deleted only when the new one is complete.
+manifest, every file proven its own, no live lock anywhere inside it, no other run
+nested in it, not the current directory, a parent of it, the home directory, a
+filesystem root or a symbolic link); the old run is moved aside and, once the new one is
+complete, its proven files are deleted by name (never the directory wholesale).
 """
 
 from __future__ import annotations
@@ -24,36 +27,30 @@ import fcntl
 import json
 import os
 import platform
-import shutil
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata as _md
 from pathlib import Path
 
 import numpy as np
+
+from harness.io.ownership import (INTERRUPTED, JOURNAL, LOCK, MANIFEST, MANIFEST_FORMAT, PARTIAL,  # noqa: F401
+                                  foreign_files, foreign_runs, held_locks, journal_names, lock_is_held,
+                                  read_manifest, remove_owned)
 
 #: Packages whose versions go into every manifest and recording.
 VERSIONED_PACKAGES = ("numpy", "scipy", "mujoco", "control", "slycot", "mcap", "mcap-protobuf-support",
                       "rerun-sdk", "matplotlib", "moms-harness")
 #: Where runs go when no ``--out`` is given.
 DEFAULT_RECORDINGS = Path("recordings")
-MANIFEST = "manifest.json"
 CONFIG = "config.toml"
-#: Infix of temporary files (never listed as artifacts).
-PARTIAL = ".partial"
 
 
 class RunDirError(ValueError):
     """The output directory cannot be used (exists, is a file, cannot be created, is locked)."""
 
 
-#: ``manifest.json``'s ``format``: how this harness recognizes its own run directories.
-MANIFEST_FORMAT = "moms-harness-run/1"
-#: The lock file of a run directory (an OS file lock held for the writer's life; holds its PID).
-LOCK = ".lock"
-#: Status a manifest left at ``running`` by a process that no longer holds the lock reads as.
-INTERRUPTED = "interrupted"
 #: Sibling name of a run that ``--force`` moved aside until the new run is complete.
 REPLACED_INFIX = ".replaced-"
 
@@ -101,13 +98,24 @@ def write_bytes(path: Path, data: bytes) -> None:
 
 @dataclass(frozen=True)
 class RunDir:
-    """A run directory; ``path(name)`` creates the parent folders of an artifact."""
+    """A run directory; ``path(name)`` journals the artifact (``.owned``) and creates its parent folders.
+
+    The journal entry is written *before* the file, so every file a run creates is proven its
+    own even if the run is killed before its manifest lists it (``harness.io.ownership``).
+    """
 
     root: Path
+    #: Whether this process created ``root`` (then it may remove it again if the run never starts).
+    created: bool = False
+    _journaled: set = field(default_factory=set, compare=False, repr=False)
 
     def path(self, name: str) -> Path:
         p = self.root / name
         p.parent.mkdir(parents=True, exist_ok=True)
+        if name not in self._journaled:
+            with open(self.root / JOURNAL, "a") as f:  # one short line per write: O_APPEND keeps workers' lines whole
+                f.write(name + "\n")
+            self._journaled.add(name)
         return p
 
 
@@ -118,27 +126,39 @@ class RunLock:
     file never blocks: only a live holder does.
     """
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, *, shared: bool = False) -> None:
         self.path = root / LOCK
+        self.shared = shared
         self._fd: int | None = None
 
     def acquire(self) -> None:
-        """Take the lock or raise ``RunDirError`` naming the holder's PID."""
+        """Take the lock or raise ``RunDirError`` naming the holder's PID.
+
+        ``shared``: a reader's lock (``harness simulate`` on its source run): many readers
+        at once, but no ``--force`` replaces the run while one holds it. A shared lock
+        does not write its PID (the file names the run's writer).
+        """
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise RunDirError(f"run directory {str(self.path.parent)!r}: cannot create its lock file "
                               f"({exc.strerror})") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
-            raise RunDirError(f"run directory {str(self.path.parent)!r} is being written by another harness "
+            what = "written" if self.shared else "written (or simulated from)"
+            raise RunDirError(f"run directory {str(self.path.parent)!r} is being {what} by another harness "
                               f"process (PID {holder}); wait for it or choose another --out") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._fd = fd
+        if not self.shared:
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            except OSError:
+                self.release()
+                raise
 
     def release(self) -> None:
         """Drop the lock (the file stays: it is part of the run directory)."""
@@ -146,67 +166,6 @@ class RunLock:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
-
-
-def lock_is_held(root: Path) -> bool:
-    """Whether a live process holds the lock of run directory ``root``."""
-    p = root / LOCK
-    if not p.is_file():
-        return False
-    fd = os.open(p, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
-    return False
-
-
-def read_manifest(root: Path) -> dict | None:
-    """The manifest of ``root`` (``None`` if it has none that this harness wrote).
-
-    A manifest left at ``status: running`` by a process that no longer holds the run's
-    lock (killed, power cut) reads as ``status: interrupted``.
-    """
-    try:
-        m = json.loads((root / MANIFEST).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
-        return None
-    if m.get("status") == "running" and not lock_is_held(root):
-        m["status"] = INTERRUPTED
-    return m
-
-
-def foreign_files(root: Path) -> list[str]:
-    """Files under ``root`` that its manifest does not account for (empty for a pure harness run).
-
-    Accounted for: the manifest itself, the lock, every listed artifact, this harness's
-    temporary files, and the files of nested runs with their own manifests
-    (``simulations/<time>/``). Without a manifest of this harness every file is foreign.
-
-    Parameters
-    ----------
-    root : a directory.
-    """
-    m = read_manifest(root)
-    if m is None:
-        return sorted(str(p.relative_to(root)) for p in root.rglob("*") if not p.is_dir() or p.is_symlink())
-    known = set(m.get("artifacts", [])) | {MANIFEST, LOCK}
-    out = []
-    for p in sorted(root.rglob("*")):
-        if p.is_dir() and not p.is_symlink():
-            continue
-        rel = str(p.relative_to(root))
-        if rel in known or (PARTIAL in p.name and not p.is_symlink()):
-            continue
-        nest = next((a for a in p.parents if a != root and root in a.parents and read_manifest(a) is not None), None)
-        if nest is not None and str(p.relative_to(nest)) in set(read_manifest(nest).get("artifacts", [])) | {MANIFEST, LOCK}:
-            continue
-        out.append(rel)
-    return out
 
 
 def _protected(out: Path) -> str | None:
@@ -224,14 +183,32 @@ def _protected(out: Path) -> str | None:
     return None
 
 
+def _vacant(out: Path) -> bool:
+    """Whether ``out`` is empty but for a dead run's bare lock file (an already-full disk's leftover)."""
+    names = {p.name for p in out.iterdir()}
+    if not names <= {LOCK}:
+        return False
+    if not names:
+        return True
+    lock = out / LOCK
+    try:
+        text = lock.read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return not lock.is_symlink() and (not text.strip() or text.strip().isdigit()) and not lock_is_held(out)
+
+
 def new_run_dir(out: Path | None, *, force: bool, seed: int) -> tuple[RunDir, RunLock, Path | None]:
     """Choose, create and lock the run directory.
 
     An existing non-empty ``out`` is refused unless ``force`` and it is recognizably a
-    run of this harness (its manifest, nothing foreign, not being written, not a
-    protected path); then it is moved aside to ``<out>.replaced-<time>`` and returned as
-    the third element, to be deleted by ``discard_replaced`` once the new run is
-    complete (a new run that fails leaves the old one there).
+    run of this harness: its manifest, every file proven its own (``harness.io.ownership``),
+    no live process holding a lock anywhere inside it (its ``simulations/`` included),
+    no other run nested in it, not a protected path. Then it is moved aside to
+    ``<out>.replaced-<time>`` under its exclusive lock and returned as the third element,
+    to be deleted by ``discard_replaced`` once the new run is complete (a new run that
+    fails leaves the old one there). A directory this call created is removed again if
+    the run cannot start (no orphan lock file).
 
     Parameters
     ----------
@@ -255,65 +232,123 @@ def new_run_dir(out: Path | None, *, force: bool, seed: int) -> tuple[RunDir, Ru
     if out.exists() and not out.is_dir():
         raise RunDirError(f"{what} {str(out)!r} is an existing file, not a directory; choose another --out")
     replaced = None
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and not _vacant(out):
         if not force:
             kind = "already holds a run" if read_manifest(out) is not None else "is not empty"
             raise RunDirError(f"{what} {str(out)!r} {kind}; choose another --out"
                               + (" or pass --force to replace it" if kind == "already holds a run" else ""))
-        why = _protected(out)
-        if why is None and read_manifest(out) is None:
-            why = "it is not a run of this harness (no manifest of it)"
-        if why is None and (foreign := foreign_files(out)):
-            why = f"it holds files this harness did not write ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''})"
-        if why is not None:
-            raise RunDirError(f"--force: will not replace {str(out)!r}: {why}; nothing was touched")
-        old_lock = RunLock(out)
-        old_lock.acquire()  # refuses if a live writer holds it
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        replaced = out.with_name(f"{out.name}{REPLACED_INFIX}{stamp}-{os.getpid()}")
-        try:
-            os.rename(out, replaced)
-        finally:
-            old_lock.release()
+        replaced = _move_aside(out)
     elif out.is_symlink() and force:
         raise RunDirError(f"--force: will not replace {str(out)!r}: it is a symbolic link; nothing was touched")
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         _restore(replaced, out)
         raise RunDirError(f"{what} {str(out)!r}: cannot create the run directory ({exc.strerror})") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        _restore(replaced, out)
-        raise RunDirError(f"{what} {str(out)!r}: the directory is not writable")
     lock = RunLock(out)
     try:
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise RunDirError(f"{what} {str(out)!r}: the directory is not writable")
         lock.acquire()
-    except RunDirError:
+    except BaseException:
+        if created:
+            abandon(out)
         _restore(replaced, out)
         raise
-    return RunDir(out), lock, replaced
+    return RunDir(out, created=created), lock, replaced
+
+
+def _why_not_replace(out: Path) -> str | None:
+    """Why ``--force`` must not replace ``out`` now (``None``: it may)."""
+    why = _protected(out)
+    if why is None and read_manifest(out) is None:
+        why = "it is not a run of this harness (no manifest of it)"
+    if why is None and (live := held_locks(out)):
+        why = f"{_holders(live)}; wait for it"
+    if why is None and (nested := foreign_runs(out)):
+        why = f"it holds another run of this harness ({', '.join(nested[:3])}); replace or move that one on its own"
+    if why is None and (foreign := foreign_files(out)):
+        why = f"it holds files this harness did not write ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''})"
+    return why
+
+
+def _holders(live: Sequence[Path]) -> str:
+    """``"a live harness process holds the lock of X (PID n)"`` for the first few held locks."""
+    def one(d: Path) -> str:
+        try:
+            pid = (d / LOCK).read_text().strip() or "unknown"
+        except OSError:
+            pid = "unknown"
+        return f"{d} (PID {pid})"
+    more = f" and {len(live) - 2} more" if len(live) > 2 else ""
+    return f"a live harness process holds the lock of {', '.join(one(d) for d in live[:2])}{more}"
+
+
+def _move_aside(out: Path) -> Path:
+    """Check that ``--force`` may replace ``out``, then rename it aside under its exclusive lock."""
+    why = _why_not_replace(out)
+    if why is not None:
+        raise RunDirError(f"--force: will not replace {str(out)!r}: {why}; nothing was touched")
+    old_lock = RunLock(out)
+    try:
+        old_lock.acquire()  # refuses a live writer, and a live `harness simulate` (its shared lock)
+    except RunDirError as exc:
+        raise RunDirError(f"--force: will not replace {str(out)!r}: {exc}; nothing was touched") from None
+    try:
+        # again under the lock: a nested run may have started since the first look
+        live = [p for p in held_locks(out) if p != out]
+        if live:
+            raise RunDirError(f"--force: will not replace {str(out)!r}: {_holders(live)}; nothing was touched")
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        replaced = out.with_name(f"{out.name}{REPLACED_INFIX}{stamp}-{os.getpid()}")
+        os.rename(out, replaced)
+    finally:
+        old_lock.release()
+    return replaced
 
 
 def _restore(replaced: Path | None, out: Path) -> None:
     """Put a moved-aside run back when the new one could not even start."""
     if replaced is not None:
         with contextlib.suppress(OSError):
-            out.rmdir()
+            out.rmdir()  # safe: rmdir removes only an empty directory
         with contextlib.suppress(OSError):
             os.rename(replaced, out)
 
 
-def discard_replaced(replaced: Path | None) -> None:
+def abandon(root: Path) -> list[str]:
+    """Remove a run directory this process created whose run could not start or record anything.
+
+    Deletes only the files its journal, lock and config prove (``remove_owned`` with the
+    journal as proof) and the directories left empty; returns what is left.
+
+    Parameters
+    ----------
+    root : a directory this process created (``new_run_dir``).
+    """
+    return remove_owned(root, extra=(CONFIG,), trust_journal=True)
+
+
+def discard_replaced(replaced: Path | None) -> list[str]:
     """Delete the earlier run that ``--force`` moved aside, once the new run is complete.
 
-    It is deleted only if it still reads as a run of this harness with nothing foreign.
+    Only its proven files are deleted, and only if no live process holds a lock in it
+    (``harness.io.ownership.remove_owned``); anything else stays where it is.
 
     Parameters
     ----------
     replaced : the moved-aside directory, or ``None``.
+
+    Returns
+    -------
+    The relative paths left in ``replaced`` (empty: it is gone).
     """
-    if replaced is not None and read_manifest(replaced) is not None and not foreign_files(replaced):
-        shutil.rmtree(replaced)  # safe: a run of this harness that --force moved aside, nothing foreign in it
+    if replaced is None:
+        return []
+    if read_manifest(replaced) is None or held_locks(replaced):
+        return sorted(str(p.relative_to(replaced)) for p in replaced.rglob("*"))
+    return remove_owned(replaced)
 
 
 def write_manifest(run: RunDir, *, status: str, seed: int, stages: Sequence[str], done: Sequence[str],
@@ -330,8 +365,8 @@ def write_manifest(run: RunDir, *, status: str, seed: int, stages: Sequence[str]
         "timings_s": {k: round(v, 3) for k, v in timings_s.items()},
         "written_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "command": " ".join(sys.argv),
-        "artifacts": sorted(str(p.relative_to(run.root)) for p in run.root.rglob("*")
-                            if p.is_file() and p.name not in (MANIFEST, LOCK) and PARTIAL not in p.name),
+        # only what this run journaled: a file someone else drops in never becomes "ours"
+        "artifacts": sorted(n for n in journal_names(run.root) if (run.root / n).is_file() and PARTIAL not in n),
         "summary": dict(summary),
     }
     if error:
