@@ -70,7 +70,6 @@ import itertools
 import json
 import math
 import os
-import shutil
 import socket
 import sys
 import time
@@ -86,7 +85,8 @@ from scipy import stats
 from harness.cancel import CancelToken, signals_cancel
 from harness.config import MAX_SEED, STAGES, Config, ConfigError, config_from_dict, to_toml
 from harness.io.artifacts import load_result
-from harness.io.rundir import CONFIG, RunDirError, RunLock, lock_is_held, read_manifest, write_text
+from harness.io.ownership import held_locks, remove_owned
+from harness.io.rundir import CONFIG, LOCK, PARTIAL, RunDirError, RunLock, read_manifest, write_text
 from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.report.claims import compare_curves, curve
@@ -444,9 +444,9 @@ class CellOutcome:
 def run_cell(cell_id: str, cfg: Config, cell_dir: str, log_path: str) -> CellOutcome:
     """Run one cell: ``harness.run.run_experiment(cfg, out=cell_dir)`` (module level, for Dask).
 
-    An earlier attempt in ``cell_dir`` (failed, or interrupted with files its manifest never
-    listed) is deleted first, unless a live process still writes it (then ``run_experiment``
-    refuses and the cell is recorded failed): ``cells/`` belongs to the campaign. An exception
+    An earlier attempt in ``cell_dir`` (failed, or interrupted) is cleared first by
+    ``reset_cell_dir``: only the files its manifest and journal prove are deleted, by name;
+    anything else there makes the cell fail with one line naming it (and stays). An exception
     is caught and reported (the manifest says ``failed`` too); it never stops the campaign.
 
     Parameters
@@ -464,9 +464,7 @@ def run_cell(cell_id: str, cfg: Config, cell_dir: str, log_path: str) -> CellOut
 
         try:
             d = Path(cell_dir)
-            if d.exists() and not lock_is_held(d) and read_manifest(d) is not None:
-                # anything else there is left alone, and run_experiment refuses the non-empty directory
-                shutil.rmtree(d)  # safe: an unfinished cell of this campaign (holds this harness's manifest)
+            reset_cell_dir(d)
             run_experiment(cfg, out=d, progress=Reporter(write))
             status, error = COMPLETE, None
         except Exception as exc:  # noqa: BLE001 (a cell's failure is data: recorded, never fatal)
@@ -477,6 +475,67 @@ def run_cell(cell_id: str, cfg: Config, cell_dir: str, log_path: str) -> CellOut
 
 
 # --------------------------------------------------------------------------- the campaign directory
+
+#: What a campaign directory holds besides temporaries (``harness.io.rundir.PARTIAL``): anything else is not ours.
+CAMPAIGN_ENTRIES = (CAMPAIGN_JSON, CELLS_CSV, SUMMARY_MD, CELLS, LOGS, FIGURES, LOCK)
+
+
+def reset_cell_dir(d: Path) -> None:
+    """Clear an unfinished earlier attempt of a cell: its proven files only (``harness.io.ownership``).
+
+    Parameters
+    ----------
+    d : the cell's run directory (may not exist).
+
+    Raises
+    ------
+    RunDirError : a live process holds a lock in it, or files remain that this harness cannot
+        prove it wrote (they are left where they are).
+    """
+    if not d.exists():
+        return
+    if live := held_locks(d):
+        raise RunDirError(f"cell directory {str(d)!r}: a live harness process holds the lock of {live[0]}; "
+                          "wait for it")
+    if read_manifest(d) is None and not any(d.iterdir()):
+        return
+    left = remove_owned(d) if read_manifest(d) is not None else sorted(str(p.relative_to(d)) for p in d.rglob("*"))
+    if left:
+        raise RunDirError(f"cell directory {str(d)!r} holds files this harness did not write "
+                          f"({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); move them away and resume")
+
+
+def check_campaign_dir(out: Path) -> None:
+    """Refuse a ``--out`` that is not new, empty, or a campaign of this harness (nothing is touched).
+
+    A campaign of this harness has its state file (``campaign.json`` with ``CAMPAIGN_FORMAT``)
+    and nothing at its top level but ``CAMPAIGN_ENTRIES`` and temporaries.
+
+    Parameters
+    ----------
+    out : the campaign directory.
+    """
+    where = f"campaign --out {str(out)!r}"
+    if out.is_symlink():
+        raise CampaignError(f"{where} is a symbolic link; give the directory itself")
+    if out.exists() and not out.is_dir():
+        raise CampaignError(f"{where} is an existing file, not a directory; choose another --out")
+    if not out.exists():
+        return
+    try:
+        names = sorted(p.name for p in out.iterdir())
+    except OSError as exc:
+        raise CampaignError(f"{where}: cannot be listed ({exc.strerror})") from None
+    if not names or names == [LOCK]:
+        return
+    if _read_json(out / CAMPAIGN_JSON).get("format") != CAMPAIGN_FORMAT:
+        kind = ("is a run directory of `harness run`" if read_manifest(out) is not None
+                else "is not empty and is not a campaign of this harness (no campaign.json of it)")
+        raise CampaignError(f"{where} {kind}; give a new or empty directory, or an earlier campaign's to resume it")
+    foreign = [n for n in names if n not in CAMPAIGN_ENTRIES and PARTIAL not in n]
+    if foreign:
+        raise CampaignError(f"{where} holds {', '.join(foreign[:3])}, which this harness did not write; "
+                            "move it away or choose another --out")
 
 
 def cell_is_done(cell_dir: Path, cfg: Config) -> bool:
@@ -612,6 +671,7 @@ def run_campaign(camp: Campaign, out: Path, *, workers: int | None = None, sched
     """
     progress = progress or Reporter()
     t0 = time.perf_counter()
+    check_campaign_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     lock = RunLock(out)
     try:

@@ -276,6 +276,8 @@ def _why_not_replace(out: Path) -> str | None:
 def _holders(live: Sequence[Path]) -> str:
     """``"a live harness process holds the lock of X (PID n)"`` for the first few held locks."""
     def one(d: Path) -> str:
+        if (read_manifest(d) or {}).get("status") != "running":  # a reader's shared lock: the file names the writer
+            return f"{d} (a `harness simulate` reading it)"
         try:
             pid = (d / LOCK).read_text().strip() or "unknown"
         except OSError:
