@@ -28,11 +28,16 @@ import contextlib
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from types import FrameType
+from typing import TypeVar
+
+T = TypeVar("T")
 
 #: Signals that cancel a run: Ctrl-C and the polite kill (``kill``, ``timeout``, batch schedulers).
 CANCEL_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: How often a main thread waiting for ``call_interruptible`` looks at its token, s.
+WAIT_SLICE_S = 0.05
 #: Line printed to stderr on the first signal.
 CANCEL_MESSAGE = "harness: {name}: cancelling after the current block (signal again to abort)"
 
@@ -173,3 +178,44 @@ def signals_cancel(token: CancelToken | None = None) -> Iterator[CancelToken]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+def call_interruptible(fn: Callable[..., T], /, *args: object, cancel: CancelToken | None, **kwargs: object) -> T:
+    """``fn(*args, **kwargs)`` on a daemon thread; raise ``Cancelled`` within ``WAIT_SLICE_S`` of a cancellation.
+
+    For work that writes nothing (pure computation: a stage, parsing, a connection attempt) and
+    may sit for seconds in one C call (LAPACK, BLAS), where no ``check()`` can run: the calling
+    thread waits in slices and looks at the token. On a cancellation the thread is abandoned:
+    its result is dropped and it ends with the computation or with the process (it is a
+    daemon). Exceptions of ``fn`` are re-raised in the caller. Without a token, ``fn`` runs here.
+
+    Parameters
+    ----------
+    fn : the computation; it must not write files.
+    *args, **kwargs : its arguments.
+    cancel : the token to watch (``None``: call ``fn`` directly).
+
+    Returns
+    -------
+    What ``fn`` returned.
+    """
+    if cancel is None:
+        return fn(*args, **kwargs)
+    cancel.check()
+    out: dict[str, object] = {}
+    done = threading.Event()
+
+    def target() -> None:
+        try:
+            out["value"] = fn(*args, **kwargs)
+        except BaseException as exc:  # noqa: BLE001 (handed to the caller)
+            out["error"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=target, name=f"interruptible-{getattr(fn, '__name__', 'call')}", daemon=True).start()
+    while not done.wait(WAIT_SLICE_S):
+        cancel.check()
+    if "error" in out:
+        raise out["error"]  # type: ignore[misc]
+    return out["value"]  # type: ignore[return-value]

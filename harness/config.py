@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from harness import limits
 from harness.sim import truss as truss_mod
+from moms import era as era_mod
 from moms import rigid as rigid_mod
 from moms.lqg import FEEDBACK_NAMES, LqgWeights, feedback_sets
 from moms.reduction import ROM_METHODS
@@ -321,11 +323,10 @@ def load_config(path: str | Path | None, *, stages: tuple[str, ...] | None = Non
     """
     if path is None:
         return config_from_dict({}, stages=stages)
-    p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"config file {str(p)!r} is a directory; give a TOML file")
-    if not p.exists():
-        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        p = limits.input_file(path, what="config file")  # a FIFO, socket or device is refused unopened
+    except limits.LimitError as exc:
+        raise ConfigError(str(exc)) from None
     try:
         text = p.read_bytes().decode("utf-8")
     except OSError as exc:
@@ -400,12 +401,69 @@ def _check_free_free(cfg: Config, t: truss_mod.Truss) -> None:
 
 
 def validate(cfg: Config) -> None:
-    """Check every value that can be checked before work starts; raise ConfigError."""
+    """Check every value that can be checked before work starts; raise ConfigError.
+
+    Sizes too (``harness.limits``): worker counts, the truss size, the physics step, the
+    ERA order and Hankel memory, record and grid sizes, float magnitudes.
+    """
+    try:
+        _validate(cfg)
+    except limits.LimitError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+#: Most rho values of the sweep (a design per value, per ROM and feedback set).
+MAX_N_RHO = 1000
+#: Most batches of the batch-means standard error.
+MAX_N_BATCHES = 10_000
+#: Arrays of the impulse stage per sample and channel pair: the clean, noisy and exact records and one copy.
+IMPULSE_ARRAYS = 4
+
+
+def _magnitudes(cfg: Config) -> None:
+    for sec in dataclasses.fields(cfg):
+        v = getattr(cfg, sec.name)
+        if dataclasses.is_dataclass(v):
+            for f in dataclasses.fields(v):
+                x = getattr(v, f.name)
+                if isinstance(x, float):
+                    limits.check_magnitude(f"{sec.name}.{f.name}", x)
+
+
+def _check_era_size(cfg: Config, *, n_t: int, n_y: int, n_in: int) -> None:
+    """The ERA order and Hankel size against ``harness.limits`` (before the order sweep is even listed)."""
+    idc = cfg.identification
+    try:
+        alpha, beta = era_mod.hankel_size((n_t, n_y, n_in), n_block_rows=idc.hankel_block_rows or None,
+                                          n_block_cols=idc.hankel_block_cols or None)
+    except ValueError:
+        return  # the Hankel/record checks below name the problem
+    big_r, big_c = alpha * n_y, beta * n_in
+    top = max(idc.order, idc.order_sweep_max or idc.order + 10) if idc.order else min(big_r, big_c)
+    if idc.order:
+        limits.check_era(hankel_rows=big_r, hankel_cols=big_c, max_order=top,
+                         key=f"identification.order = {idc.order} (order study up to {top})")
+    limits.check_era(hankel_rows=big_r, hankel_cols=big_c, max_order=min(top, limits.MAX_ERA_ORDER),
+                     key=f"identification.hankel_block_rows/cols = {alpha}/{beta}")
+    if idc.order and top > min(big_r, big_c):
+        raise ConfigError(f"identification.order = {idc.order}: the order study reaches {top}, above the Hankel rank "
+                          f"bound min({alpha} x {n_y}, {beta} x {n_in}) = {min(big_r, big_c)}; use a lower order or "
+                          "more Hankel block rows/columns")
+
+
+def _validate(cfg: Config) -> None:
     if not 0 <= cfg.seed <= MAX_SEED:
         raise ConfigError(f"seed = {cfg.seed}: must be in 0 .. 2**63 - 1 = {MAX_SEED}")
     _finite_floats(cfg)
+    _magnitudes(cfg)
     if cfg.workers < 0:
         raise ConfigError(f"workers = {cfg.workers}: must be >= 0 (0: one per core)")
+    limits.check_workers(cfg.workers, key="workers")
+    n_dof_max = 4 * (cfg.truss.n_bays + 1)  # two DOF per node, two nodes per bay end
+    if n_dof_max > limits.MAX_ERA_ORDER // 2:
+        raise ConfigError(f"truss.n_bays = {cfg.truss.n_bays}: a truss of up to {n_dof_max} DOF has more modes than "
+                          f"ERA can realize here (order <= {limits.MAX_ERA_ORDER}: {limits.MAX_ERA_ORDER // 2} DOF); "
+                          f"at most {limits.MAX_ERA_ORDER // 8 - 1} bays")
     for s in cfg.stages:
         if s not in STAGES:
             raise ConfigError(f"stages: {s!r} is not a stage; valid stages, in order: {', '.join(STAGES)}")
@@ -437,6 +495,7 @@ def validate(cfg: Config) -> None:
     if imp.sample_rate_hz <= 2 * f_max:
         raise ConfigError(f"impulse.sample_rate_hz = {imp.sample_rate_hz:g}: must exceed twice the highest natural "
                           f"frequency ({f_max:.1f} Hz), i.e. > {2 * f_max:.1f} Hz")
+    limits.check_step(timestep_s=ph.timestep_s, omega_max_rad_s=float(omega.max()), f_max_hz=f_max)
     if omega.max() * ph.timestep_s > 1.0:
         raise ConfigError(f"physics.timestep_s = {ph.timestep_s:g}: too large for the top mode ({f_max:.1f} Hz); "
                           f"need omega_max * h <= 1, i.e. h <= {1 / omega.max():.3g} s")
@@ -445,6 +504,15 @@ def validate(cfg: Config) -> None:
     n_t = imp.duration_s * imp.sample_rate_hz
     if n_t < 200:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
+    n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
+    record = IMPULSE_ARRAYS * 8 * (n_t + 1) * n_y * n_in
+    budget = limits.MEMORY_FRACTION * limits.memory_bytes()
+    if record > budget:
+        raise ConfigError(f"impulse.duration_s = {imp.duration_s:g} at {imp.sample_rate_hz:g} Hz: the records need "
+                          f"~{record / 2**30:.1f} GiB; the budget is {budget / 2**30:.1f} GiB "
+                          f"({limits.MEMORY_FRACTION:.0%} of this machine's memory)")
+    if "identify" in cfg.stages:
+        _check_era_size(cfg, n_t=round(n_t) + 1, n_y=n_y, n_in=n_in)
     idc = cfg.identification
     if idc.residue_refit and not cfg.truss.fixed_nodes:
         raise ConfigError("identification.residue_refit = true with truss.fixed_nodes = [] (free-free): not supported "
@@ -459,6 +527,10 @@ def validate(cfg: Config) -> None:
     if idc.hankel_block_rows < 0 or idc.hankel_block_cols < 0:
         raise ConfigError("identification.hankel_block_rows/cols must be >= 0 (0: automatic)")
     lo, hi = idc.order_sweep_min, idc.order_sweep_max
+    for key, v in (("order", idc.order), ("order_sweep_min", lo), ("order_sweep_max", hi)):
+        if v > limits.MAX_ERA_ORDER:
+            raise ConfigError(f"identification.{key} = {v}: at most {limits.MAX_ERA_ORDER} (each realization is one "
+                              "eigendecomposition that no signal can interrupt: 0.4 s at order 600, 7.7 s at 2000)")
     if (lo and lo < 2) or (lo and hi and lo > hi) or idc.order_sweep_step < 2 or idc.order_sweep_step % 2:
         raise ConfigError(f"identification.order_sweep_min/max/step = {lo}/{hi}/{idc.order_sweep_step}: need "
                           "2 <= min <= max (0: automatic, order - 30 / order + 10) and an even step >= 2")
@@ -507,8 +579,8 @@ def validate(cfg: Config) -> None:
                           f"identification.order = {idc.order}")
     if not 0 < ctl.rho_min < ctl.rho_max:
         raise ConfigError(f"control.rho_min/rho_max = {ctl.rho_min:g}/{ctl.rho_max:g}: need 0 < rho_min < rho_max")
-    if ctl.n_rho < 2:
-        raise ConfigError(f"control.n_rho = {ctl.n_rho}: need >= 2")
+    if not 2 <= ctl.n_rho <= MAX_N_RHO:
+        raise ConfigError(f"control.n_rho = {ctl.n_rho}: need 2 .. {MAX_N_RHO}")
     cl = cfg.closed_loop
     for case in cl.cases:
         c = parse_case(case)
@@ -537,8 +609,9 @@ def validate(cfg: Config) -> None:
     if not 0 < cl.target_rel_se < 1:
         raise ConfigError(f"closed_loop.target_rel_se = {cl.target_rel_se}: must be in (0, 1), e.g. 0.025")
     _positive("closed_loop.max_duration_s", cl.max_duration_s)
-    if cl.n_batches < 2:
-        raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need >= 2 for a standard error")
+    if not 2 <= cl.n_batches <= MAX_N_BATCHES:
+        raise ConfigError(f"closed_loop.n_batches = {cl.n_batches}: need 2 .. {MAX_N_BATCHES} (>= 2 for a standard "
+                          "error)")
     if cl.rerun not in RERUN_MODES:
         raise ConfigError(f"closed_loop.rerun = {cl.rerun!r}: must be one of {', '.join(RERUN_MODES)}")
     if cl.rerun == "spawn" and "closed_loop" in cfg.stages and not has_display():

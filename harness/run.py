@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from harness.cancel import CancelToken
+from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
 from harness.parallel import default_workers
@@ -144,7 +144,9 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
         if "identify" in wanted:
             with prog.stage("identify"):
                 need = required_modes(cfg.control, len(cfg.truss.actuators)) if "control" in wanted else 1
-                ident = identify(imp, p, cfg.identification, min_modes=need, cancel=cancel, progress=inner)
+                # pure numpy for seconds inside single LAPACK calls: on a thread, so a signal is honoured at once
+                ident = call_interruptible(identify, imp, p, cfg.identification, min_modes=need, cancel=cancel,
+                                           progress=inner)
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "

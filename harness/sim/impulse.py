@@ -60,6 +60,10 @@ PULSE_N = 1.0
 #: (~27 us per step), so a cancelled run stops within about a second even on a loaded
 #: machine; a call costs ~1 ms besides the steps (thread hand-off, state and control arrays).
 CANCEL_CHECK_SAMPLES = 1000
+#: Physics steps per input and rollout call at most (a fine physics step makes a sample many steps):
+#: ~0.3 s of CPU here, as ``CANCEL_CHECK_SAMPLES`` at the default step; it also bounds the rollout's
+#: state and sensor arrays (n_inputs x steps x state size).
+CANCEL_CHECK_STEPS = 10_000
 #: The state a chunk hands to the next (everything ``mj_step`` reads that is not a user input).
 FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -127,7 +131,7 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
                 cancel.check()
             # the `threads` least advanced inputs, one chunk each: every call keeps every thread busy
             todo = [j for j in np.argsort(pos, kind="stable") if pos[j] < n_steps][:threads]
-            n = min(chunk_samples * n_sub, *(n_steps - pos[j] for j in todo))
+            n = min(chunk_samples * n_sub, CANCEL_CHECK_STEPS, *(n_steps - pos[j] for j in todo))
             ctrl = np.zeros((len(todo), n, m.nu))
             for r, j in enumerate(todo):  # global steps 0 .. n_sub - 1 carry the pulse
                 ctrl[r, :max(0, n_sub - pos[j]), plant.actuator_ids[j]] = PULSE_N
