@@ -82,7 +82,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from harness.cancel import CancelToken, signals_cancel
+from harness import limits
+from harness.cancel import CancelToken, call_interruptible, signals_cancel
 from harness.config import MAX_SEED, STAGES, Config, ConfigError, config_from_dict, to_toml
 from harness.io.artifacts import load_result
 from harness.io.ownership import held_locks, remove_owned
@@ -311,7 +312,37 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
     return out
 
 
-def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
+#: Run-config keys the campaign sets in every cell itself: a grid over them would be ignored.
+OVERRIDDEN_KEYS = {"seed": "the campaign sets each cell's seed from [campaign] seeds; list the seeds there",
+                   "workers": "cells always run with workers = 1; use --workers N for cells at once"}
+#: Longest cell id, bytes: a directory name (NAME_MAX 255) with room for ``.log`` and ``.replaced-<time>-<pid>``.
+MAX_CELL_ID_BYTES = 200
+
+
+def _check_grid_keys(groups: Sequence[Group], *, recordings: bool) -> None:
+    for g in groups:
+        for key, _ in g.grid:
+            if key in OVERRIDDEN_KEYS:
+                raise CampaignError(f"campaign group {g.name!r}: grid key {key!r}: {OVERRIDDEN_KEYS[key]}")
+            if key == "closed_loop.rerun" and not recordings:
+                raise CampaignError(f"campaign group {g.name!r}: grid key 'closed_loop.rerun': campaign.recordings = "
+                                    "false sets it to 'none' in every cell; set campaign.recordings = true")
+
+
+def _check_size(groups: Sequence[Group]) -> None:
+    """Refuse a campaign of more than ``harness.limits.MAX_CELLS`` cells before expanding it."""
+    total = 0
+    for g in groups:
+        n = g.n_seeds
+        for _, values in g.grid:
+            n *= len(values)
+        total += n
+        if total > limits.MAX_CELLS:
+            raise CampaignError(f"campaign group {g.name!r}: {g.n_seeds} seeds x the grid make the campaign "
+                                f"{total}+ cells; at most {limits.MAX_CELLS}")
+
+
+def parse_campaign(data: Mapping, *, source: str = "<dict>", cancel: CancelToken | None = None) -> Campaign:
     """Validate a campaign (a parsed TOML dict) and expand it into its cells.
 
     Every cell's configuration is validated here (``harness.config.config_from_dict``), so a bad
@@ -321,6 +352,7 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
     ----------
     data : the TOML document: ``[campaign]`` and ``[base]`` tables.
     source : where it came from (for messages and ``campaign.json``).
+    cancel : checked before each cell (a large grid validates for seconds).
 
     Returns
     -------
@@ -348,6 +380,9 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
     if not isinstance(raw_groups, list):
         raise CampaignError("campaign.group must be an array of tables ([[campaign.group]])")
     for i, raw in enumerate(raw_groups):
+        if not isinstance(raw, Mapping):
+            raise CampaignError(f"campaign.group[{i}] = {raw!r}: must be a table ([[campaign.group]] with name, seeds, "
+                                "stages, grid)")
         name = raw.get("name", f"group{i + 1}")
         g, s = _group(raw, name=str(name), seeds_default=seeds_default, stages_default=stages_default)
         if isinstance(s, list):
@@ -356,11 +391,19 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
         groups.append(g)
     if len({g.name for g in groups}) != len(groups):
         raise CampaignError(f"campaign groups need distinct names; got {[g.name for g in groups]}")
+    _check_grid_keys(groups, recordings=recordings)
+    _check_size(groups)
     base_seed = base.get("seed", Config().seed)
+    if isinstance(base_seed, bool) or not isinstance(base_seed, int) or not 0 <= base_seed <= MAX_SEED:
+        raise CampaignError(f"[base] seed = {base_seed!r}: must be an integer in 0 .. 2**63 - 1")
     if isinstance(seeds_raw, list):
         for s in seeds_raw:
             if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= MAX_SEED:
                 raise CampaignError(f"campaign seeds: {s!r} is not a seed (an integer in 0 .. 2**63 - 1)")
+        if len(set(seeds_raw)) != len(seeds_raw):
+            dup = next(x for x in seeds_raw if seeds_raw.count(x) > 1)
+            raise CampaignError(f"campaign seeds: {dup} is listed more than once; every seed index needs its own seed "
+                                "(two would be one cell)")
         seeds = tuple(seeds_raw)
     else:
         seeds = derive_seeds(base_seed, max(g.n_seeds for g in groups))
@@ -369,6 +412,9 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
     if "workers" in base:
         raise CampaignError("[base] workers: cells always run with workers = 1 (the cells are the parallelism); "
                             "use --workers N for the number of cells at once")
+    if "seed" in base and not isinstance(seeds_raw, int):
+        raise CampaignError("[base] seed with a list of [campaign] seeds: the list is used as given and base.seed "
+                            "would be ignored; drop one of them")
     cells: dict[str, Cell] = {}
     by_key: dict[str, str] = {}
     for g in groups:
@@ -376,6 +422,8 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
         for combo in itertools.product(*(v for _, v in g.grid)):
             values = tuple(zip(keys, combo, strict=True))
             for k in range(g.n_seeds):
+                if cancel is not None:
+                    cancel.check()
                 d = copy.deepcopy(base)
                 for key, v in values:
                     _set_dotted(d, key, v)
@@ -390,6 +438,10 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
                     raise CampaignError(f"campaign group {g.name!r} ({where}): {exc}") from None
                 ident = json.dumps({**_flatten(d), "stages": None}, sort_keys=True, default=str)
                 cid = _cell_id(values, k)
+                if len(cid.encode()) > MAX_CELL_ID_BYTES:
+                    raise CampaignError(f"campaign group {g.name!r}: the cell id {cid[:40]!r}... has {len(cid.encode())} "
+                                        f"bytes; at most {MAX_CELL_ID_BYTES} (a directory name, with room for "
+                                        "'.log' and the names --force adds); use shorter grid values")
                 if ident in by_key:  # same run as an earlier group's cell: keep the longer stage list
                     prev = cells[by_key[ident]]
                     if len(cfg.stages) > len(prev.config.stages):
@@ -405,25 +457,27 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>") -> Campaign:
                     source=source)
 
 
-def load_campaign(path: str | Path | None) -> Campaign:
+def load_campaign(path: str | Path | None, *, cancel: CancelToken | None = None) -> Campaign:
     """Parse a campaign TOML file (``None``: the built-in ``DEFAULT_CAMPAIGN``).
 
     Parameters
     ----------
-    path : the campaign file.
+    path : the campaign file (a regular file; a FIFO, socket or device is refused unopened).
+    cancel : checked between cells while they are validated.
     """
     if path is None:
-        return parse_campaign(tomllib.loads(DEFAULT_CAMPAIGN), source="built-in default campaign")
-    p = Path(path)
-    if not p.is_file():
-        raise CampaignError(f"campaign file {str(p)!r} does not exist or is not a file")
+        return parse_campaign(tomllib.loads(DEFAULT_CAMPAIGN), source="built-in default campaign", cancel=cancel)
+    try:
+        p = limits.input_file(path, what="campaign file")
+    except limits.LimitError as exc:
+        raise CampaignError(str(exc)) from None
     try:
         data = tomllib.loads(p.read_text())
     except (OSError, UnicodeDecodeError) as exc:
         raise CampaignError(f"campaign file {str(p)!r} cannot be read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CampaignError(f"campaign file {str(p)!r} is not valid TOML: {exc}") from None
-    return parse_campaign(data, source=str(p))
+    return parse_campaign(data, source=str(p), cancel=cancel)
 
 
 # --------------------------------------------------------------------------- one cell (in a worker)
@@ -1361,13 +1415,77 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_campaign)
 
 
+#: Schemes of a Dask scheduler address this command connects to.
+SCHEDULER_SCHEMES = ("tcp", "tls")
+#: How long the scheduler's port may take to accept a connection before the campaign is refused, s.
+SCHEDULER_PROBE_S = 3.0
+
+
+def parse_scheduler(address: str) -> tuple[str, int]:
+    """(host, port) of ``[tcp|tls]://HOST:PORT``; ``CampaignError`` naming what is wrong.
+
+    Parameters
+    ----------
+    address : the ``--scheduler`` value.
+    """
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    host, colon, port_s = rest.rpartition(":")
+    host = host.strip("[]")
+    if scheme not in SCHEDULER_SCHEMES or not colon or not host or "/" in rest:
+        raise CampaignError(f"--scheduler {address!r}: write tcp://HOST:PORT (or tls://), e.g. tcp://127.0.0.1:8786")
+    if not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
+        raise CampaignError(f"--scheduler {address!r}: port {port_s!r} must be an integer in 1 .. 65535")
+    return host, int(port_s)
+
+
+def check_scheduler(address: str, *, cancel: CancelToken | None = None) -> None:
+    """Refuse a scheduler address that is malformed (at once) or does not accept a connection
+    within ``SCHEDULER_PROBE_S`` (before anything is written).
+
+    Parameters
+    ----------
+    address : the ``--scheduler`` value.
+    cancel : a signal ends the wait at once.
+    """
+    host, port = parse_scheduler(address)
+
+    def probe() -> str | None:
+        try:
+            with socket.create_connection((host, port), timeout=SCHEDULER_PROBE_S):
+                return None
+        except OSError as exc:
+            return exc.strerror or type(exc).__name__
+
+    why = call_interruptible(probe, cancel=cancel)
+    if why is not None:
+        raise CampaignError(f"--scheduler {address!r}: cannot connect within {SCHEDULER_PROBE_S:g} s ({why}); "
+                            "start the scheduler first (dask scheduler --host HOST --port PORT)")
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     """``harness campaign``: run (or resume) a campaign and write its summary; 130 if cancelled."""
+    cancel = getattr(args, "cancel", None)
     if args.workers is not None and args.workers < 1:
         raise CampaignError(f"--workers {args.workers}: must be >= 1")
-    camp = load_campaign(args.config)
-    res = run_campaign(camp, Path(args.out) if args.out else DEFAULT_OUT, workers=args.workers,
-                       scheduler=args.scheduler, cancel=getattr(args, "cancel", None))
+    if args.workers is not None:
+        try:
+            limits.check_workers(args.workers, key="--workers")
+        except limits.LimitError as exc:
+            raise CampaignError(str(exc)) from None
+    if args.scheduler is not None:
+        parse_scheduler(args.scheduler)  # the syntax at once, before the campaign is even read
+    out = Path(args.out) if args.out else DEFAULT_OUT
+    try:
+        limits.check_out_dir(out, what="campaign --out")
+    except limits.LimitError as exc:
+        raise CampaignError(str(exc)) from None
+    check_campaign_dir(out)
+    camp = load_campaign(args.config, cancel=cancel)
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler, cancel=cancel)
+    res = run_campaign(camp, out, workers=args.workers, scheduler=args.scheduler, cancel=cancel)
     if res.cancelled:
         print("harness: campaign cancelled; run the same command again to resume", file=sys.stderr)
         return 130
@@ -1388,7 +1506,7 @@ def main(argv: list[str] | None = None) -> int:
         with signals_cancel() as token:
             args.cancel = token
             return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, RunDirError) as exc:
         print(f"harness: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -85,9 +85,17 @@ def input_file(path: str | Path, *, what: str) -> Path:
     return p
 
 
+def _exists(q: Path) -> bool:
+    try:
+        os.stat(q)
+    except OSError:  # ENAMETOOLONG, ENOENT, ELOOP, EACCES, ...: not a usable ancestor
+        return False
+    return True
+
+
 def _existing_ancestor(p: Path) -> Path:
     q = p.absolute()
-    while not q.exists() and q != q.parent:
+    while not _exists(q) and q != q.parent:
         q = q.parent
     return q
 

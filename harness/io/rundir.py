@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from harness import limits
 from harness.io.ownership import (INTERRUPTED, JOURNAL, LOCK, MANIFEST, MANIFEST_FORMAT, PARTIAL,  # noqa: F401
                                   foreign_files, foreign_runs, held_locks, journal_names, lock_is_held,
                                   read_manifest, remove_owned)
@@ -229,6 +230,10 @@ def new_run_dir(out: Path | None, *, force: bool, seed: int) -> tuple[RunDir, Ru
         while out.exists():
             out = DEFAULT_RECORDINGS / f"run-{stamp}-seed{seed}-{k}"
             k += 1
+    try:
+        limits.check_out_dir(out, what=what)
+    except limits.LimitError as exc:
+        raise RunDirError(str(exc)) from None
     if out.exists() and not out.is_dir():
         raise RunDirError(f"{what} {str(out)!r} is an existing file, not a directory; choose another --out")
     replaced = None

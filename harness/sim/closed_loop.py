@@ -48,6 +48,9 @@ from moms.types import StateSpace
 #: is spread over 500 ticks (~0.6 % of the loop instead of ~3 % at 100 ticks). Cancellation and
 #: progress act between blocks: every ~0.15 s of wall time.
 DEFAULT_BLOCK_TICKS = 500
+#: Physics steps between cancellation checks at most (~0.3 s of CPU): with a fine physics step a
+#: block of ticks is many steps, so the loop then also looks at the token inside the block.
+CANCEL_CHECK_STEPS = 10_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,6 +176,9 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     # MjData's array attributes build a new numpy view per access: take them once (~15 % of the
     # loop's own per-tick cost); the arithmetic below is unchanged, operation by operation
     qvel, qpos, ctrl = d.qvel, d.qpos, d.ctrl
+    # a check inside the block only where a block is more than CANCEL_CHECK_STEPS physics steps
+    inner = cancel if cancel is not None and block_ticks * n_sub > CANCEL_CHECK_STEPS else None
+    every = max(1, CANCEL_CHECK_STEPS // n_sub)
     with modal_damping(plant):
         while done < total:
             if cancel is not None:
@@ -186,6 +192,8 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
             xs = np.empty((n, ak.shape[0]))
             q = np.empty((n, m.nq))
             for k in range(n):
+                if inner is not None and k % every == every - 1:
+                    inner.check()
                 yk = qvel[sens]
                 y[k] = yk
                 q[k] = qpos
