@@ -62,6 +62,7 @@ and the verdict rule are defined at ``lqg_at_effort`` and ``claim_statistics``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -70,6 +71,7 @@ import itertools
 import json
 import math
 import os
+import signal
 import socket
 import sys
 import time
@@ -704,6 +706,19 @@ def _client(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster
 
 
+def _stop_workers(cluster) -> None:
+    """SIGKILL the embedded cluster's worker processes (this process's children) so that closing it is immediate.
+
+    A graceful close waits for the running cells, which may take minutes; a killed cell leaves
+    whole files (atomic writes) and a manifest that reads ``interrupted``, and reruns on resume.
+    """
+    for w in list(getattr(cluster, "workers", {}).values()):
+        pid = getattr(getattr(getattr(w, "process", None), "process", None), "pid", None)
+        if isinstance(pid, int) and pid > 0:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)  # a worker process the embedded cluster spawned, by its id
+
+
 def run_campaign(camp: Campaign, out: Path, *, workers: int | None = None, scheduler: str | None = None,
                  cancel: CancelToken | None = None, progress: Reporter | None = None,
                  on_outcome: Callable[[CellOutcome], None] | None = None) -> CampaignRun:
@@ -764,7 +779,11 @@ def _run_cells(todo: list[Cell], out: Path, state: CampaignState, ran: list[str]
     """Submit ``todo`` and collect the outcomes; return whether the campaign was cancelled."""
     from distributed import CancelledError  # lazy: start-up time, as in _client
 
-    client, cluster = _client(workers, scheduler)
+    # start-up takes seconds (spawning workers): on a thread, so a signal is honoured at once; an abandoned
+    # embedded cluster's worker processes are daemonic children and end with this process
+    progress.line(f"dask: connecting to {scheduler}" if scheduler else f"dask: starting an embedded LocalCluster "
+                  f"of {workers} worker(s)")
+    client, cluster = call_interruptible(_client, workers, scheduler, cancel=cancel)
     cancelled = False
     try:
         n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
@@ -821,6 +840,8 @@ def _run_cells(todo: list[Cell], out: Path, state: CampaignState, ran: list[str]
             if cancel is not None and cancel.requested:
                 cancelled = True
     finally:
+        if cluster is not None and cancel is not None and cancel.requested:
+            _stop_workers(cluster)
         client.close()
         if cluster is not None:
             cluster.close()
@@ -1482,6 +1503,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     except limits.LimitError as exc:
         raise CampaignError(str(exc)) from None
     check_campaign_dir(out)
+    print(f"reading campaign {args.config or 'built-in default campaign'} (every cell is validated)")
     camp = load_campaign(args.config, cancel=cancel)
     if args.scheduler is not None:
         check_scheduler(args.scheduler, cancel=cancel)
