@@ -15,7 +15,7 @@ from harness import campaign
 from harness.cancel import signals_cancel
 from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
 from harness.io.codec import CodecError
-from harness.io.rundir import CONFIG, RunDirError
+from harness.io.rundir import CONFIG, RunDirError, as_disk_full
 from harness.io.record import recover_main
 from harness.io.view import replay_main
 from harness.run import run_experiment, simulate_from_run
@@ -152,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # harness.cancel.Cancelled included
         print("harness: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except OSError as exc:
+        if (full := as_disk_full(exc, getattr(args, "out", None) or ".")) is None:
+            raise
+        print(f"harness: error: {full}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
 from harness.parallel import default_workers
 from harness.progress import Reporter
-from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, abandon, discard_replaced, new_run_dir, read_manifest,
+from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, RunLock, abandon, as_disk_full,
+                               discard_replaced, new_run_dir, read_manifest, release_space, reserve_space,
                                write_manifest, write_text)
 from harness.report import plots
 from harness.report.markdown import report_markdown
@@ -69,20 +70,42 @@ class _Progress:
 
     @contextlib.contextmanager
     def finalizing(self) -> Iterator[None]:
-        """Status ``incomplete`` on an interrupt, ``failed`` on an exception (re-raised), else ``complete``."""
+        """Status ``incomplete`` on an interrupt, ``failed`` on an exception (re-raised), else ``complete``.
+
+        The run holds back ``RESERVE_BYTES`` while it runs and releases them just before its final
+        manifest, so that a full disk still gets a manifest saying what failed.
+        """
+        reserve = reserve_space(self.run.root)
         self.manifest("running")
         try:
             yield
         except KeyboardInterrupt:
+            release_space(reserve)
             self.manifest("incomplete", error="interrupted")
             self.progress.line(f"interrupted: {self.run.root} is incomplete; missing stages: "
                      f"{', '.join(s for s in self.stages if s not in self.done)}")
             raise
         except Exception as exc:
-            self.manifest("failed", error=f"{type(exc).__name__}: {exc}")
+            release_space(reserve)
+            full = as_disk_full(exc, _newest_partial(self.run.root))
+            err = full or exc
+            try:  # should the manifest not fit even so, it reads "interrupted" once this process ends
+                self.manifest("failed", error=f"{type(err).__name__}: {err}")
+            except (OSError, RunDirError):
+                self.progress.line(f"could not update {self.run.root / MANIFEST} (the disk is full); "
+                                   "it reads 'interrupted' once this process ends")
+            if full is not None and full is not exc:
+                raise full from exc
             raise
+        release_space(reserve)
         self.timings_s["total"] = sum(self.timings_s.values())
         self.manifest("complete")
+
+
+def _newest_partial(root: Path) -> Path:
+    """The most recently written temporary file under ``root`` (the file a full disk cut short), else ``root``."""
+    partial = [p for p in root.rglob(f"*{PARTIAL}*") if p.is_file()]
+    return max(partial, key=lambda p: p.stat().st_mtime_ns) if partial else root
 
 
 def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,

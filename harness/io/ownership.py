@@ -39,8 +39,10 @@ PARTIAL = ".partial"
 SIMULATIONS = "simulations"
 #: Status a manifest left at ``running`` by a process that no longer holds the lock reads as.
 INTERRUPTED = "interrupted"
+#: Space a run holds back for its last manifest while it runs (``harness.io.rundir.reserve_space``).
+RESERVE = ".reserve"
 #: Files of the run's own bookkeeping, always its own.
-BOOKKEEPING = (MANIFEST, LOCK, JOURNAL)
+BOOKKEEPING = (MANIFEST, LOCK, JOURNAL, RESERVE)
 
 
 def lock_is_held(root: Path) -> bool:

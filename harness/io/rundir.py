@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import fcntl
 import json
 import os
 import platform
+import shutil
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from harness import limits
-from harness.io.ownership import (INTERRUPTED, JOURNAL, LOCK, MANIFEST, MANIFEST_FORMAT, PARTIAL,  # noqa: F401
+from harness.io.ownership import (INTERRUPTED, JOURNAL, LOCK, MANIFEST, MANIFEST_FORMAT, PARTIAL, RESERVE,  # noqa: F401
                                   foreign_files, foreign_runs, held_locks, journal_names, lock_is_held,
                                   read_manifest, remove_owned)
 
@@ -50,6 +52,57 @@ CONFIG = "config.toml"
 
 class RunDirError(ValueError):
     """The output directory cannot be used (exists, is a file, cannot be created, is locked)."""
+
+
+class DiskFullError(RunDirError):
+    """A write failed because the disk, a quota or the file size limit is full (one line, exit 2)."""
+
+
+def disk_full_message(path: str | Path, exc: OSError) -> str:
+    """``"no space left on device while writing PATH; the run is incomplete, N MB free"``.
+
+    Parameters
+    ----------
+    path : the file that was being written.
+    exc : the error (ENOSPC, EDQUOT or EFBIG).
+    """
+    kind = {errno.EDQUOT: "disk quota exceeded", errno.EFBIG: "file size limit reached"}.get(
+        exc.errno, "no space left on device")
+    q = Path(path).absolute()
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    try:
+        free = f"{shutil.disk_usage(q).free / 1e6:.1f} MB free"
+    except OSError:
+        free = "free space unknown"
+    return f"{kind} while writing {path}; the run is incomplete, {free}"
+
+
+def _disk_full_path(exc: BaseException, default: str | Path) -> str | Path:
+    """The file name an OSError of the chain carries, else ``default``."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.filename:
+            return exc.filename
+        exc = exc.__cause__ or exc.__context__
+    return default
+
+
+def as_disk_full(exc: BaseException, default_path: str | Path) -> DiskFullError | None:
+    """A ``DiskFullError`` with the one-line message for ``exc`` if it is a full disk, else ``None``.
+
+    Parameters
+    ----------
+    exc : any exception (its chain is searched).
+    default_path : the file or directory to name when the error does not carry one.
+    """
+    if isinstance(exc, DiskFullError):
+        return exc
+    if not limits.is_disk_full(exc):
+        return None
+    cause = exc
+    while not (isinstance(cause, OSError) and cause.errno in limits.DISK_FULL_ERRNOS):
+        cause = cause.__cause__ or cause.__context__
+    return DiskFullError(disk_full_message(_disk_full_path(exc, default_path), cause))
 
 
 #: Sibling name of a run that ``--force`` moved aside until the new run is complete.
@@ -74,8 +127,10 @@ def save_npz(path: Path, **arrays: object) -> None:
     tmp = path.with_name(path.name + PARTIAL + ".npz")
     try:
         np.savez(tmp, **arrays)
-    except BaseException:  # KeyboardInterrupt included: never leave the temporary behind
+    except BaseException as exc:  # KeyboardInterrupt included: never leave the temporary behind
         tmp.unlink(missing_ok=True)  # safe: the temporary this call was writing
+        if (full := as_disk_full(exc, path)) is not None:
+            raise full from exc
         raise
     os.replace(tmp, path)
 
@@ -91,8 +146,10 @@ def write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + PARTIAL)
     try:
         tmp.write_bytes(data)
-    except BaseException:  # as in save_npz
+    except BaseException as exc:  # as in save_npz
         tmp.unlink(missing_ok=True)  # safe: the temporary this call was writing
+        if (full := as_disk_full(exc, path)) is not None:
+            raise full from exc
         raise
     os.replace(tmp, path)
 
@@ -356,6 +413,50 @@ def discard_replaced(replaced: Path | None) -> list[str]:
     if read_manifest(replaced) is None or held_locks(replaced):
         return sorted(str(p.relative_to(replaced)) for p in replaced.rglob("*"))
     return remove_owned(replaced)
+
+
+#: Bytes a run holds back (``RESERVE``) so that its final manifest can be written on a full disk
+#: (a full run's manifest is ~3 kB; temporary and final copy both need blocks).
+RESERVE_BYTES = 64 * 1024
+
+
+def reserve_space(root: Path) -> Path:
+    """Create ``root/.reserve`` (``RESERVE_BYTES``), to be released just before the final manifest.
+
+    Parameters
+    ----------
+    root : the run directory (locked by this process).
+
+    Returns
+    -------
+    Its path.
+    """
+    p = root / RESERVE
+    with contextlib.suppress(FileNotFoundError):
+        p.unlink()  # safe: the reserve of a dead earlier run of this directory (ours: the lock is held)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        os.write(fd, bytes(RESERVE_BYTES))
+        os.fsync(fd)  # allocate the blocks now
+    except OSError as exc:
+        os.close(fd)
+        p.unlink()  # safe: created by the exclusive open above
+        if (full := as_disk_full(exc, p)) is not None:
+            raise full from exc
+        raise
+    os.close(fd)
+    return p
+
+
+def release_space(reserve: Path | None) -> None:
+    """Delete the reserve file (missing is fine).
+
+    Parameters
+    ----------
+    reserve : what ``reserve_space`` returned.
+    """
+    if reserve is not None:
+        reserve.unlink(missing_ok=True)  # safe: created by reserve_space (O_EXCL) in this run's locked directory
 
 
 def write_manifest(run: RunDir, *, status: str, seed: int, stages: Sequence[str], done: Sequence[str],
