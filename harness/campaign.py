@@ -84,7 +84,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from harness import limits
+from harness import errors, limits
 from harness.cancel import CancelToken, call_interruptible, signals_cancel
 from harness.config import MAX_SEED, STAGES, Config, ConfigError, config_from_dict, to_toml
 from harness.io.artifacts import load_result
@@ -1528,12 +1528,13 @@ def main(argv: list[str] | None = None) -> int:
         with signals_cancel() as token:
             args.cancel = token
             return args.func(args)
-    except (ConfigError, RunDirError) as exc:
-        print(f"harness: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("harness: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 (one line, as harness.cli.main)
+        line = errors.expected_line(exc, path=args.out or DEFAULT_OUT)
+        print(line or errors.unexpected(exc, argv=sys.argv), file=sys.stderr)
+        return 2 if line else 1
 
 
 if __name__ == "__main__":

@@ -1,21 +1,24 @@
 """The ``harness`` command: run the experiment, regenerate models, simulate, replay, recover, run campaigns.
 
-Expected errors (bad config, existing output, bad MCAP file) print one line
-``harness: error: ...`` and exit with code 2; an interrupted run exits 130.
+Expected errors (bad config, existing output, bad MCAP file, a full disk, the environment
+refusing) print one line ``harness: error: ...`` and exit with code 2; an interrupted run
+exits 130; an unexpected error prints one line naming the log file that holds its
+traceback (``harness.errors``) and exits 1. No traceback reaches the terminal.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
+import typing
 from pathlib import Path
 
-from harness import campaign
+from harness import campaign, errors, limits
 from harness.cancel import signals_cancel
 from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
-from harness.io.codec import CodecError
-from harness.io.rundir import CONFIG, RunDirError, as_disk_full
+from harness.io.rundir import CONFIG, write_text
 from harness.io.record import recover_main
 from harness.io.view import replay_main
 from harness.run import run_experiment, simulate_from_run
@@ -23,8 +26,10 @@ from harness.sim import truss
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-#: Expected errors: one line and exit 2, no traceback.
-EXPECTED_ERRORS = (ConfigError, RunDirError, CodecError)
+#: An unexpected error (a defect): one line naming the log file with its traceback.
+EXIT_INTERNAL = 1
+#: Expected errors: one line and exit 2, no traceback (``harness.errors`` adds the environment's).
+EXPECTED_ERRORS = errors.EXPECTED_ERRORS
 #: What ``harness simulate`` needs in the run it starts from.
 SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 
@@ -38,21 +43,33 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _generated_here(p: Path) -> bool:
+    try:
+        with open(p, errors="replace") as f:
+            return p.is_file() and truss.GENERATED_MARK in f.read(4096)
+    except OSError:
+        return False
+
+
 def cmd_generate_models(args: argparse.Namespace) -> int:
     """``harness generate-models``: write (or ``--check``) the committed MJCF files."""
     root = Path(args.dir)
+    limits.check_path(root, what="--dir")
     if not root.is_dir():
         raise ConfigError(f"--dir {str(root)!r} is not a directory; run from the repository root (where models/ is) "
                           "or pass --dir")
-    stale = []
-    for name, spec in truss.MODEL_FILES.items():
-        text = truss.to_mjcf(truss.build_truss(spec), model_name=name.removesuffix(".xml"))
-        p = root / name
-        if args.check:
-            if not p.is_file() or p.read_text() != text:
-                stale.append(str(p))
-        else:
-            p.write_text(text)
+    texts = {root / name: truss.to_mjcf(truss.build_truss(spec), model_name=name.removesuffix(".xml"))
+             for name, spec in truss.MODEL_FILES.items()}
+    if args.check:
+        stale = [str(p) for p, text in texts.items() if not p.is_file() or p.read_text(errors="replace") != text]
+    else:
+        stale = []
+        foreign = [p.name for p in texts if p.exists() and not _generated_here(p)]
+        if foreign:  # checked for every file before any is written
+            raise ConfigError(f"--dir {str(root)!r}: {', '.join(foreign)} there was not written by harness "
+                              f"generate-models (no {truss.GENERATED_MARK!r} line); nothing was written")
+        for p, text in texts.items():
+            write_text(p, text)
             print(f"wrote {p}")
     if stale:
         print(f"harness: error: out of date: {', '.join(stale)} (run 'harness generate-models')", file=sys.stderr)
@@ -63,6 +80,7 @@ def cmd_generate_models(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``harness simulate``: closed-loop cases against the MuJoCo truss from the identified model of a run."""
     run = Path(args.run)
+    limits.check_path(run, what="--run")
     for need in SIMULATE_NEEDS:
         if not (run / need).is_file():
             raise ConfigError(f"--run {str(run)!r}: no {need} there; give a run directory that finished the "
@@ -84,17 +102,36 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """``harness replay``: rebuild the Rerun view of a recorded MCAP file."""
+    limits.input_file(args.file, what="recording", max_bytes=None)  # a FIFO or device would block in open()
+    if args.save is not None:
+        save = Path(args.save)
+        limits.check_path(save, what="--save")
+        parent = save.parent
+        if not parent.is_dir():
+            raise ConfigError(f"--save {args.save!r}: the directory {str(parent)!r} does not exist")
+        if not os.access(parent, os.W_OK | os.X_OK):  # EROFS too: Rerun would fail inside its writer thread
+            raise ConfigError(f"--save {args.save!r}: the directory {str(parent)!r} is not writable "
+                              "(permissions or a read-only file system)")
     return replay_main(args.file, save=args.save, spawn=args.spawn, serve=args.serve, cancel=args.cancel)
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
     """``harness recover``: a valid MCAP from the complete chunks of a partial one (a killed run)."""
+    limits.input_file(args.partial, what="partial recording", max_bytes=None)
+    limits.check_path(Path(args.out), what="recover OUT")
     return recover_main(args.partial, args.out)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (``harness: error: ...``), exit 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(EXIT_USAGE, f"harness: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command."""
-    p = argparse.ArgumentParser(prog="harness", description=__doc__.splitlines()[0])
+    p = _Parser(prog="harness", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run the whole experiment (default config unless --config)")
     r.add_argument("--config", help="TOML file overriding any default")
@@ -146,18 +183,16 @@ def main(argv: list[str] | None = None) -> int:
         with signals_cancel() as token:
             args.cancel = token
             return args.func(args)
-    except EXPECTED_ERRORS as exc:
-        print(f"harness: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
     except KeyboardInterrupt:  # harness.cancel.Cancelled included
         print("harness: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except OSError as exc:
-        if (full := as_disk_full(exc, getattr(args, "out", None) or ".")) is None:
-            raise
-        print(f"harness: error: {full}", file=sys.stderr)
-        return EXIT_USAGE
-
+    except Exception as exc:  # noqa: BLE001 (every error becomes one line: expected ones exit 2, others name a log)
+        line = errors.expected_line(exc, path=getattr(args, "out", None) or ".")
+        if line is not None:
+            print(line, file=sys.stderr)
+            return EXIT_USAGE
+        print(errors.unexpected(exc, argv=sys.argv[1:] if argv is None else argv), file=sys.stderr)
+        return EXIT_INTERNAL
 
 if __name__ == "__main__":
     sys.exit(main())

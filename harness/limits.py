@@ -50,8 +50,8 @@ class LimitError(ValueError):
     """An input exceeds a limit of this machine or of the harness (one line, exit 2)."""
 
 
-def input_file(path: str | Path, *, what: str) -> Path:
-    """Refuse anything but a regular file of at most ``MAX_INPUT_FILE_BYTES``, without opening it.
+def input_file(path: str | Path, *, what: str, max_bytes: int | None = MAX_INPUT_FILE_BYTES) -> Path:
+    """Refuse anything but a regular file of at most ``max_bytes``, without opening it.
 
     A FIFO, socket or device would block or never end in ``open()``/``read()``; ``stat``
     tells them apart without opening.
@@ -60,6 +60,7 @@ def input_file(path: str | Path, *, what: str) -> Path:
     ----------
     path : the file named on the command line.
     what : how the message names it, e.g. ``"config file"``.
+    max_bytes : largest size (``None``: any, e.g. a recording).
 
     Returns
     -------
@@ -74,14 +75,13 @@ def input_file(path: str | Path, *, what: str) -> Path:
     except OSError as exc:
         raise LimitError(f"{what} {str(p)!r} cannot be read ({exc.strerror})") from None
     if stat.S_ISDIR(st.st_mode):
-        raise LimitError(f"{what} {str(p)!r} is a directory; give a TOML file")
+        raise LimitError(f"{what} {str(p)!r} is a directory; give a file")
     if not stat.S_ISREG(st.st_mode):
         kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
                 else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file")
-        raise LimitError(f"{what} {str(p)!r} is {kind}; give a regular TOML file")
-    if st.st_size > MAX_INPUT_FILE_BYTES:
-        raise LimitError(f"{what} {str(p)!r} has {st.st_size} bytes; at most {MAX_INPUT_FILE_BYTES} "
-                         "(a config is a few kB)")
+        raise LimitError(f"{what} {str(p)!r} is {kind}; give a regular file")
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise LimitError(f"{what} {str(p)!r} has {st.st_size} bytes; at most {max_bytes} (a config is a few kB)")
     return p
 
 
