@@ -426,6 +426,11 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>", cancel: CancelToken
             for k in range(g.n_seeds):
                 if cancel is not None:
                     cancel.check()
+                cid = _cell_id(values, k)
+                if len(cid.encode()) > MAX_CELL_ID_BYTES:
+                    raise CampaignError(f"campaign group {g.name!r}: the cell id {cid[:40]!r}... has {len(cid.encode())} "
+                                        f"bytes; at most {MAX_CELL_ID_BYTES} (a directory name, with room for "
+                                        "'.log' and the names --force adds); use shorter grid values")
                 d = copy.deepcopy(base)
                 for key, v in values:
                     _set_dotted(d, key, v)
@@ -439,11 +444,6 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>", cancel: CancelToken
                     where = ", ".join(f"{key} = {_fmt_value(v)}" for key, v in values) or "the base"
                     raise CampaignError(f"campaign group {g.name!r} ({where}): {exc}") from None
                 ident = json.dumps({**_flatten(d), "stages": None}, sort_keys=True, default=str)
-                cid = _cell_id(values, k)
-                if len(cid.encode()) > MAX_CELL_ID_BYTES:
-                    raise CampaignError(f"campaign group {g.name!r}: the cell id {cid[:40]!r}... has {len(cid.encode())} "
-                                        f"bytes; at most {MAX_CELL_ID_BYTES} (a directory name, with room for "
-                                        "'.log' and the names --force adds); use shorter grid values")
                 if ident in by_key:  # same run as an earlier group's cell: keep the longer stage list
                     prev = cells[by_key[ident]]
                     if len(cfg.stages) > len(prev.config.stages):
