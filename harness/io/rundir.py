@@ -431,9 +431,7 @@ def reserve_space(root: Path) -> Path:
     -------
     Its path.
     """
-    p = root / RESERVE
-    with contextlib.suppress(FileNotFoundError):
-        p.unlink()  # safe: the reserve of a dead earlier run of this directory (ours: the lock is held)
+    p = root / RESERVE  # a new run directory (or one cleared of its proven files): it cannot exist yet
     fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
         os.write(fd, bytes(RESERVE_BYTES))
