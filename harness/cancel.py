@@ -81,6 +81,7 @@ class CancelToken:
 
     def __init__(self) -> None:
         self._signum: int | None = None
+        self._immediate = 0
 
     def __repr__(self) -> str:
         state = f"requested by {signal_name(self._signum)}" if self.requested else "not requested"
@@ -112,6 +113,26 @@ class CancelToken:
                              "e.g. signal.SIGINT or signal.SIGTERM")
         if self._signum is None:
             self._signum = int(signum)
+
+    @contextlib.contextmanager
+    def immediate(self) -> Iterator[None]:
+        """Within the block, a signal raises ``Cancelled`` at once (``signals_cancel``'s handler).
+
+        For work whose every write is atomic with its own cleanup (``harness.io.rundir.write_text``,
+        the figures' temporary-and-rename): an exception anywhere in it leaves no file half
+        written, so there is no block boundary to wait for. Checks once on entry.
+        """
+        self.check()
+        self._immediate += 1
+        try:
+            yield
+        finally:
+            self._immediate -= 1
+
+    @property
+    def in_immediate(self) -> bool:
+        """Whether a signal now raises at once (inside ``immediate()``)."""
+        return self._immediate > 0
 
     def check(self) -> None:
         """Return if no cancellation was requested, else raise ``Cancelled``.
@@ -165,6 +186,8 @@ def signals_cancel(token: CancelToken | None = None) -> Iterator[CancelToken]:
             raise KeyboardInterrupt(f"signal {signal_name(signum)} after cancelling: aborted")
         token.cancel(signum)
         _say(CANCEL_MESSAGE.format(name=signal_name(signum)))
+        if token.in_immediate:
+            token.check()
 
     previous = {}
     try:

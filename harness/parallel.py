@@ -17,6 +17,7 @@ leaving its partial files (``harness recover``) rather than writing on after its
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import queue as queue_mod
@@ -98,6 +99,17 @@ def _drain(messages: Any, on_message: Callable[[object], None]) -> None:
         on_message(m)
 
 
+def _end_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGKILL the pool's worker processes (this process's children; they ignore SIGINT and SIGTERM).
+
+    For jobs that only compute (no ``JobContext``, so no files): a cancelled map then returns
+    at once instead of after its running jobs (an LQG sweep takes seconds).
+    """
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            proc.kill()  # a worker process this pool spawned, by its handle
+
+
 def process_map(fn: Callable[..., R], items: Sequence[T], *, workers: int, cancel: CancelToken | None = None,
                 done: Callable[[int], None] | None = None,
                 on_result: Callable[[int, R], None] | None = None,
@@ -161,6 +173,8 @@ def process_map(fn: Callable[..., R], items: Sequence[T], *, workers: int, cance
             except BaseException:
                 if event is not None:
                     event.set()  # running jobs stop at their next check and close their files
+                else:
+                    _end_workers(pool)  # jobs without a context write nothing: end them rather than wait for them
                 pool.shutdown(wait=True, cancel_futures=True)
                 if messages is not None:
                     _drain(messages, on_message)

@@ -102,6 +102,11 @@ class _Progress:
         self.manifest("complete")
 
 
+def _immediate(cancel: CancelToken | None) -> contextlib.AbstractContextManager:
+    """``cancel.immediate()``, or nothing without a token."""
+    return contextlib.nullcontext() if cancel is None else cancel.immediate()
+
+
 def _newest_partial(root: Path) -> Path:
     """The most recently written temporary file under ``root`` (the file a full disk cut short), else ``root``."""
     partial = [p for p in root.rglob(f"*{PARTIAL}*") if p.is_file()]
@@ -151,7 +156,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
             say(f"{p.truss.n_dof} DOF, {len(p.truss.bars)} bars; MuJoCo K vs hand assembly: rel. err "
                 f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
             artifacts.write_plant(run, p)
-            plots.plot_plant(run, p)
+            with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                plots.plot_plant(run, p)
             prog.summary["plant"] = p.summary()
         if "impulse" in wanted:
             with prog.stage("impulse"):
@@ -161,7 +167,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                               progress=inner, threads=cfg.workers or None)
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
-                plots.plot_impulse(run, imp)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_impulse(run, imp)
                 recording.record_impulse(run, imp, p.truss)
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
@@ -177,14 +184,16 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                     f"{s['static_completeness_percent_norm_difference']:.4f} % / "
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
-                plots.plot_identify(run, ident, p, imp)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_identify(run, ident, p, imp)
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
                 ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
                               progress=inner)
                 artifacts.write_control(run, ctl)
-                plots.plot_control(run, ctl, p, cfg)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
@@ -223,7 +232,8 @@ def run_closed_loop(run: RunDir, cfg: Config, ident: IdentifyResult, p: PlantRes
                      on_case=on_case, cancel=cancel, progress=progress,
                      workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)
-    plots.plot_closed_loop(run, cl)
+    with _immediate(cancel):
+        plots.plot_closed_loop(run, cl)
     return cl
 
 

@@ -333,3 +333,16 @@ def test_real_sigterm_stops_simulate_impulses_within_one_check_interval(plant):
         elapsed = time.monotonic() - t0
     per_check_s = impulse.CANCEL_CHECK_SAMPLES * 0.75e-3
     assert 0.3 <= elapsed < 0.3 + 4 * per_check_s + HANDLER_LATENCY_S
+
+
+def test_immediate_block_raises_at_the_signal():
+    """Inside ``immediate()`` (atomic writes only: figures) the first signal raises at once, not at a check."""
+    with signals_cancel() as token:
+        t0 = time.monotonic()
+        with pytest.raises(Cancelled):
+            with token.immediate():
+                os.kill(os.getpid(), signal.SIGTERM)
+                while time.monotonic() - t0 < 5.0:  # a long step with no check() in it
+                    pass
+        assert time.monotonic() - t0 < 1.0
+        assert token.requested and not token.in_immediate

@@ -88,3 +88,20 @@ def test_cancel_reaches_running_jobs():
     with pytest.raises(Cancelled):
         process_map(wait_for_cancel, [1, 2], workers=2, cancel=token, on_message=on_message)
     assert len(started) == 2 and time.monotonic() - t0 < 20
+
+
+def sleep_long(x: int) -> int:
+    time.sleep(30.0)  # stands for one long C call (an LQG sweep), which no check can interrupt
+    return x
+
+
+def test_cancel_ends_running_pure_jobs_at_once():
+    """Jobs without a context write nothing: a cancellation kills them instead of waiting 30 s for them."""
+    import threading
+
+    token = CancelToken()
+    fired: list[float] = []
+    threading.Timer(1.0, lambda: (fired.append(time.monotonic()), token.cancel())).start()
+    with pytest.raises(Cancelled):
+        process_map(sleep_long, [1, 2, 3], workers=2, cancel=token)
+    assert time.monotonic() - fired[0] < 2.0
