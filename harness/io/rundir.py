@@ -199,6 +199,8 @@ class RunLock:
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
+            if (full := as_disk_full(exc, self.path)) is not None:
+                raise full from None
             raise RunDirError(f"run directory {str(self.path.parent)!r}: cannot create its lock file "
                               f"({exc.strerror})") from None
         try:
@@ -214,8 +216,10 @@ class RunLock:
             try:
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            except OSError:
+            except OSError as exc:
                 self.release()
+                if (full := as_disk_full(exc, self.path)) is not None:
+                    raise full from None
                 raise
 
     def release(self) -> None:
@@ -307,6 +311,8 @@ def new_run_dir(out: Path | None, *, force: bool, seed: int) -> tuple[RunDir, Ru
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         _restore(replaced, out)
+        if (full := as_disk_full(exc, out)) is not None:
+            raise full from None
         raise RunDirError(f"{what} {str(out)!r}: cannot create the run directory ({exc.strerror})") from None
     lock = RunLock(out)
     try:
