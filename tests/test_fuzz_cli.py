@@ -40,7 +40,9 @@ pytestmark = [pytest.mark.mujoco]
 
 #: Examples per fuzz test (3 tests); derandomized, so the same inputs each run.
 FUZZ_EXAMPLES = int(os.environ.get("HARNESS_FUZZ_EXAMPLES", "60"))
-FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize=True, database=None,
+#: CI: derandomized (the same inputs every run); with HARNESS_FUZZ_EXAMPLES set, random (``--hypothesis-seed``).
+FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize="HARNESS_FUZZ_EXAMPLES" not in os.environ,
+                database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 #: An address nothing listens on: a valid campaign is refused at the reachability check.
 DEAD_SCHEDULER = "tcp://127.0.0.1:1"
