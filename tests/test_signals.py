@@ -140,7 +140,6 @@ def test_sigterm_in_a_fine_step_impulse_stage(tmp_path):
     assert_whole(out)
 
 
-@pytest.mark.slow
 def test_sigterm_in_a_high_order_identify_stage(tmp_path):
     """The issue: `identification.order = 2000` ignored SIGTERM for 30 s (now refused: > 600); at order 600 each
     realization is one ~0.4 s LAPACK call, and the stage runs on a thread the signal abandons."""
@@ -186,7 +185,6 @@ def test_sigterm_while_parsing_a_large_campaign(tmp_path):
     assert not (tmp_path / "camp").exists()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("phase", ["cluster start-up", "waiting for cells"])
 def test_sigterm_in_a_campaign(tmp_path, phase):
     pytest.importorskip("distributed")
