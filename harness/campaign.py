@@ -555,7 +555,8 @@ def reset_cell_dir(d: Path) -> None:
                           "wait for it")
     if read_manifest(d) is None and not any(d.iterdir()):
         return
-    left = remove_owned(d) if read_manifest(d) is not None else sorted(str(p.relative_to(d)) for p in d.rglob("*"))
+    # no manifest yet (killed before its first one): the journal, whose header it checks, is the proof
+    left = remove_owned(d, trust_journal=True)
     if left:
         raise RunDirError(f"cell directory {str(d)!r} holds files this harness did not write "
                           f"({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); move them away and resume")

@@ -248,3 +248,24 @@ def test_resume_keeps_the_users_file_in_an_unfinished_cell(tmp_path):
     (cell / "notes.txt").unlink()
     o = cp.run_cell("s000", cfg, str(cell), str(tmp_path / "camp" / cp.LOGS / "s000.log"))
     assert o.status == cp.COMPLETE, o.error
+
+
+def test_a_cell_killed_before_its_first_manifest_is_cleared_by_its_journal(tmp_path):
+    """Only a journal with this harness's header proves anything: a user's `.owned` proves nothing."""
+    from harness.io.rundir import RunDir, RunLock, write_text
+
+    cell = tmp_path / "cells" / "s000"
+    cell.mkdir(parents=True)
+    run = RunDir(cell)
+    lock = RunLock(cell)
+    lock.acquire()
+    write_text(run.path("config.toml"), "seed = 1\n")
+    lock.release()  # as if killed here: config.toml, .owned, .lock and no manifest
+    cp.reset_cell_dir(cell)
+    assert not cell.exists()
+    cell.mkdir()
+    (cell / ".owned").write_text("notes.txt\n")  # no header: not this harness's journal
+    (cell / "notes.txt").write_text("the user's")
+    with pytest.raises(cp.RunDirError, match="notes.txt"):
+        cp.reset_cell_dir(cell)
+    assert (cell / "notes.txt").read_text() == "the user's"

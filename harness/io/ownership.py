@@ -31,6 +31,8 @@ MANIFEST = "manifest.json"
 LOCK = ".lock"
 #: The journal of the files a run is about to create (one relative name per line).
 JOURNAL = ".owned"
+#: The first line of ``.owned``: how this harness recognizes its own journal.
+JOURNAL_HEADER = "# moms-harness-journal/1"
 #: ``manifest.json``'s ``format``: how this harness recognizes its own run directories.
 MANIFEST_FORMAT = "moms-harness-run/1"
 #: Infix of temporary files (never listed as artifacts).
@@ -100,7 +102,10 @@ def journal_names(root: Path) -> set[str]:
         text = (root / JOURNAL).read_text(errors="replace")
     except OSError:
         return set()
-    return {line for line in text.splitlines() if line and not line.startswith("/") and ".." not in Path(line).parts}
+    lines = text.splitlines()
+    if not lines or lines[0] != JOURNAL_HEADER:
+        return set()  # not a journal of this harness
+    return {line for line in lines[1:] if line and not line.startswith(("/", "#")) and ".." not in Path(line).parts}
 
 
 def temporaries(name: str) -> tuple[str, ...]:
@@ -152,8 +157,9 @@ def owned_files(root: Path, *, trust_journal: bool = False) -> set[Path]:
     Parameters
     ----------
     root : a run directory (no manifest of this harness: nothing is proven).
-    trust_journal : accept the journal alone as proof when there is no manifest; only for the
-        process that created ``root`` and is abandoning it before it could write a manifest.
+    trust_journal : accept the journal alone (its header checked) as proof when there is no
+        manifest: a run killed before its first manifest (a campaign cell), or one abandoned by
+        the process that created it.
     """
     m = read_manifest(root)
     if m is None:

@@ -38,9 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from harness import limits
-from harness.io.ownership import (INTERRUPTED, JOURNAL, LOCK, MANIFEST, MANIFEST_FORMAT, PARTIAL, RESERVE,  # noqa: F401
-                                  foreign_files, foreign_runs, held_locks, journal_names, lock_is_held,
-                                  read_manifest, remove_owned)
+from harness.io.ownership import (INTERRUPTED, JOURNAL, JOURNAL_HEADER, LOCK, MANIFEST, MANIFEST_FORMAT,  # noqa: F401
+                                  PARTIAL, RESERVE, foreign_files, foreign_runs, held_locks, journal_names,
+                                  lock_is_held, read_manifest, remove_owned)
 
 #: Packages whose versions go into every manifest and recording.
 VERSIONED_PACKAGES = ("numpy", "scipy", "mujoco", "control", "slycot", "mcap", "mcap-protobuf-support",
@@ -172,7 +172,7 @@ class RunDir:
         p.parent.mkdir(parents=True, exist_ok=True)
         if name not in self._journaled:
             with open(self.root / JOURNAL, "a") as f:  # one short line per write: O_APPEND keeps workers' lines whole
-                f.write(name + "\n")
+                f.write((JOURNAL_HEADER + "\n" if f.tell() == 0 else "") + name + "\n")
             self._journaled.add(name)
         return p
 
