@@ -4,8 +4,9 @@ A run directory proves its files in two records of this harness:
 
 * ``manifest.json`` (format ``MANIFEST_FORMAT``) lists the artifacts that were there when it was
   last written;
-* ``.owned``, the journal: ``RunDir.path`` appends an artifact's relative name *before* the
-  file is created, so the files of a stage that was killed half-way are proven too.
+* ``.owned``, the journal (first line ``JOURNAL_HEADER``): ``RunDir.path`` appends an artifact's
+  relative name *before* the file is created, so the files of a stage that was killed half-way
+  are proven too.
 
 A file is the run's own if it is the manifest, the lock, the journal, a listed or journaled
 artifact, or the temporary of one (``<name>.partial``, ``<name>.partial.npz``,
