@@ -20,8 +20,8 @@ from harness.parallel import default_workers
 MAX_INPUT_FILE_BYTES = 1 << 20
 #: Worker processes per core at most (cells and sweeps are CPU-bound: more only queue).
 WORKERS_PER_CORE = 4
-#: Open file descriptors a worker process costs its parent at most (Dask nanny and worker:
-#: pipes, sockets, log files; ~10 measured), with headroom.
+#: Open file descriptors a worker process costs its parent (Dask nanny and worker: pipes,
+#: sockets, log files): an estimate with headroom, not a measurement.
 FDS_PER_WORKER = 16
 #: Descriptors the parent keeps for itself (run files, MCAP, logs).
 FDS_RESERVED = 64
