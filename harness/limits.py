@@ -21,7 +21,7 @@ MAX_INPUT_FILE_BYTES = 1 << 20
 #: Worker processes per core at most (cells and sweeps are CPU-bound: more only queue).
 WORKERS_PER_CORE = 4
 #: Open file descriptors a worker process costs its parent (Dask nanny and worker: pipes,
-#: sockets, log files): an estimate with headroom, not a measurement.
+#: sockets): 11.5 measured here per LocalCluster worker (30 -> 53 for 1 -> 3 workers), with headroom.
 FDS_PER_WORKER = 16
 #: Descriptors the parent keeps for itself (run files, MCAP, logs).
 FDS_RESERVED = 64
