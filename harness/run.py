@@ -17,12 +17,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from harness.cancel import CancelToken
+from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
+from harness.io.ownership import SIMULATIONS
 from harness.parallel import default_workers
 from harness.progress import Reporter
-from harness.io.rundir import (CONFIG, RunDir, RunDirError, RunLock, discard_replaced, new_run_dir, read_manifest,
+from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, RunLock, abandon, as_disk_full,
+                               discard_replaced, new_run_dir, read_manifest, release_space, reserve_space,
                                write_manifest, write_text)
 from harness.report import plots
 from harness.report.markdown import report_markdown
@@ -37,7 +39,6 @@ from harness.stages.verdicts import FAMILY_ALPHA
 REPORT = "report.md"
 #: The manifest summary's key of the validation verdict (``checks_summary``; the CLI's exit status reads it).
 CHECKS = "checks"
-SIMULATIONS = "simulations"
 #: What ``harness simulate`` (and ``harness sil``) needs in the run it starts from.
 SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
@@ -75,20 +76,47 @@ class _Progress:
 
     @contextlib.contextmanager
     def finalizing(self) -> Iterator[None]:
-        """Status ``incomplete`` on an interrupt, ``failed`` on an exception (re-raised), else ``complete``."""
+        """Status ``incomplete`` on an interrupt, ``failed`` on an exception (re-raised), else ``complete``.
+
+        The run holds back ``RESERVE_BYTES`` while it runs and releases them just before its final
+        manifest, so that a full disk still gets a manifest saying what failed.
+        """
+        reserve = reserve_space(self.run.root)
         self.manifest("running")
         try:
             yield
         except KeyboardInterrupt:
+            release_space(reserve)
             self.manifest("incomplete", error="interrupted")
             self.progress.line(f"interrupted: {self.run.root} is incomplete; missing stages: "
                      f"{', '.join(s for s in self.stages if s not in self.done)}")
             raise
         except Exception as exc:
-            self.manifest("failed", error=f"{type(exc).__name__}: {exc}")
+            release_space(reserve)
+            full = as_disk_full(exc, _newest_partial(self.run.root))
+            err = full or exc
+            try:  # should the manifest not fit even so, it reads "interrupted" once this process ends
+                self.manifest("failed", error=f"{type(err).__name__}: {err}")
+            except (OSError, RunDirError):
+                self.progress.line(f"could not update {self.run.root / MANIFEST} (the disk is full); "
+                                   "it reads 'interrupted' once this process ends")
+            if full is not None and full is not exc:
+                raise full from exc
             raise
+        release_space(reserve)
         self.timings_s["total"] = sum(self.timings_s.values())
         self.manifest("complete")
+
+
+def _immediate(cancel: CancelToken | None) -> contextlib.AbstractContextManager:
+    """``cancel.immediate()``, or nothing without a token."""
+    return contextlib.nullcontext() if cancel is None else cancel.immediate()
+
+
+def _newest_partial(root: Path) -> Path:
+    """The most recently written temporary file under ``root`` (the file a full disk cut short), else ``root``."""
+    partial = [p for p in root.rglob(f"*{PARTIAL}*") if p.is_file()]
+    return max(partial, key=lambda p: p.stat().st_mtime_ns) if partial else root
 
 
 def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
@@ -108,18 +136,22 @@ def run_experiment(cfg: Config, *, out: Path | None = None, force: bool = False,
     try:
         _run_stages(run, cfg, progress=progress, cancel=cancel)
     except BaseException:
+        if run.created and read_manifest(run.root) is None:  # nothing recorded (e.g. a full disk): no orphan directory
+            abandon(run.root)
         if replaced is not None:
             progress.line(f"the run that --force was to replace is kept at {replaced}")
         raise
     finally:
         lock.release()
-    discard_replaced(replaced)
+    if left := discard_replaced(replaced):
+        progress.line(f"the replaced run is kept at {replaced}: it holds what this harness cannot prove it wrote "
+                      f"({', '.join(left[:3])}{', ...' if len(left) > 3 else ''})")
     return run.root
 
 
 def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelToken | None) -> None:
     """The stages of ``cfg`` into ``run`` (locked by the caller), manifest after each."""
-    write_text(run.root / CONFIG, to_toml(cfg))
+    write_text(run.path(CONFIG), to_toml(cfg))
     prog = _Progress(run=run, seed=cfg.seed, stages=cfg.stages, progress=progress, cancel=cancel)
     inner = progress.indented()
     say = inner.line
@@ -130,7 +162,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
             say(f"{p.truss.n_dof} DOF, {len(p.truss.bars)} bars; MuJoCo K vs hand assembly: rel. err "
                 f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
             artifacts.write_plant(run, p)
-            plots.plot_plant(run, p)
+            with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                plots.plot_plant(run, p)
             prog.summary["plant"] = p.summary()
         if "impulse" in wanted:
             with prog.stage("impulse"):
@@ -140,13 +173,16 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                               progress=inner, threads=cfg.workers or None)
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
-                plots.plot_impulse(run, imp)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_impulse(run, imp)
                 recording.record_impulse(run, imp, p.truss)
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
             with prog.stage("identify"):
                 need = required_modes(cfg.control, len(cfg.truss.actuators)) if "control" in wanted else 1
-                ident = identify(imp, p, cfg.identification, min_modes=need, cancel=cancel, progress=inner)
+                # pure numpy for seconds inside single LAPACK calls: on a thread, so a signal is honoured at once
+                ident = call_interruptible(identify, imp, p, cfg.identification, min_modes=need, cancel=cancel,
+                                           progress=inner)
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
@@ -154,14 +190,16 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                     f"{s['static_completeness_percent_norm_difference']:.4f} % / "
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
-                plots.plot_identify(run, ident, p, imp)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_identify(run, ident, p, imp)
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
                 ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
                               progress=inner)
                 artifacts.write_control(run, ctl)
-                plots.plot_control(run, ctl, p, cfg)
+                with _immediate(cancel):  # figures are written atomically: a signal stops them at once
+                    plots.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
@@ -202,7 +240,8 @@ def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantRe
                      on_case=on_case, cancel=cancel, progress=progress,
                      workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)
-    plots.plot_closed_loop(run, cl)
+    with _immediate(cancel):
+        plots.plot_closed_loop(run, cl)
     return cl
 
 
@@ -264,31 +303,48 @@ def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = 
     -------
     The new directory ``<source>/simulations/<time>``.
     """
-    p, ident = load_identified(source, cfg)
-    out = new_stamped_dir(source / SIMULATIONS)
-    run = RunDir(out)
-    lock = RunLock(out)
-    lock.acquire()
-    try:
-        simulate_cases(run, cfg, p, ident.model, progress=progress or Reporter(), cancel=cancel)
-    finally:
-        lock.release()
+    with reading_run(source):
+        p, ident = load_identified(source, cfg)
+        out = new_stamped_dir(source / SIMULATIONS)
+        run = RunDir(out, created=True)
+        lock = RunLock(out)
+        lock.acquire()
+        try:
+            simulate_cases(run, cfg, p, ident.model, progress=progress or Reporter(), cancel=cancel)
+        finally:
+            lock.release()
     return out
 
 
-def load_identified(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]:
-    """Plant and identify result of a finished run, its closed-loop cases checked against the model.
+@contextlib.contextmanager
+def reading_run(source: Path) -> Iterator[None]:
+    """Hold a finished run of this harness with a shared lock, so that no ``--force`` replaces it meanwhile.
 
     Parameters
     ----------
-    source : a run directory that finished ``identify`` (not still being written).
-    cfg : its configuration with the closed-loop overrides applied (validated).
+    source : the run directory; refused (``RunDirError``) if it is not one or is still being written.
     """
     m = read_manifest(source)
     if m is None:
         raise RunDirError(f"--run {str(source)!r} is not a run directory of this harness (no manifest of it)")
     if m["status"] == "running":
         raise RunDirError(f"--run {str(source)!r} is still being written (PID {m.get('pid')}); wait for it")
+    reader = RunLock(source, shared=True)
+    reader.acquire()
+    try:
+        yield
+    finally:
+        reader.release()
+
+
+def load_identified(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]:
+    """Plant and identify result of a finished run (held by ``reading_run``), its closed-loop cases checked.
+
+    Parameters
+    ----------
+    source : a run directory that finished ``identify`` (not still being written).
+    cfg : its configuration with the closed-loop overrides applied (validated).
+    """
     p = artifacts.load_plant(source, cfg)
     ident = artifacts.load_result(source, "identify")
     check_cases(cfg, ident)
@@ -326,7 +382,7 @@ def simulate_cases(run: RunDir, cfg: Config, p: PlantResult, model: IdentifiedMo
     cancel : cancellation token.
     faults : injected faults (``harness.sim.faults``; the fault tests), none by default.
     """
-    write_text(run.root / CONFIG, to_toml(cfg))
+    write_text(run.path(CONFIG), to_toml(cfg))
     prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), progress=progress, cancel=cancel)
     with prog.finalizing(), prog.stage("closed_loop"):
         cl = run_closed_loop(run, cfg, model, p, progress=progress.indented(), cancel=cancel, faults=faults)

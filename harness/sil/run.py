@@ -35,11 +35,12 @@ import numpy as np
 from harness.cancel import CancelToken
 from harness.config import STAGES, Config, ConfigError, load_config, parse_case, rng_for, to_toml, validate
 from harness.io import artifacts, record, recording, view
+from harness.io import ownership
 from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
 from harness.progress import Reporter
 from harness.report import figures
 from harness.report.sil import sil_markdown
-from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir
+from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir, reading_run
 from harness.sil import export, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
 from harness.stages.closed_loop import (INITIAL_STATE_STREAM, LONG_TWIN_STREAM, CasePlan, CaseResult, ClosedLoopResult,
@@ -49,7 +50,7 @@ from harness.stages.plant import PlantResult
 from moms import lqg
 
 #: Where SIL runs go inside the source run.
-SIL_DIR = "sil"
+SIL_DIR = ownership.SIL_RUNS
 SIL_JSON = "sil.json"
 #: The case's covariance rows with the session's mode, delay, misses and latency percentiles on each.
 SIL_CSV = "closed_loop/sil.csv"
@@ -147,7 +148,8 @@ def load_source(source: Path, cfg: Config) -> tuple[PlantResult, IdentifyResult]
         if not (source / need).is_file():
             raise ConfigError(f"--run {str(source)!r}: no {need} there; give a run directory that finished the "
                               "'identify' stage (harness run)")
-    return load_identified(source, cfg)
+    with reading_run(source):
+        return load_identified(source, cfg)
 
 
 def case_config(source: Path, case: str, **closed_loop: object) -> Config:
@@ -326,9 +328,10 @@ def sil_from_run(source: Path, cfg: Config, request: SilRequest, *, progress: Re
     check_request(request)
     p, ident = load_source(source, cfg)
     plan = plan_one(cfg, p, ident)
-    with _listening(request.address) as listener:  # a socket that cannot be bound is refused before the output exists
+    # a socket that cannot be bound is refused before the output exists; the source run is held (shared) meanwhile
+    with reading_run(source), _listening(request.address) as listener:
         out = new_stamped_dir(source / SIL_DIR)
-        run = RunDir(out)
+        run = RunDir(out, created=True)
         lock = RunLock(out)
         lock.acquire()
         try:
@@ -349,7 +352,7 @@ def _welcome(plan: CasePlan, p: PlantResult, settings: server.SessionSettings, x
 
 def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest, listener: server.Listener,
          *, progress: Reporter, cancel: CancelToken | None) -> None:
-    write_text(run.root / CONFIG, to_toml(cfg))
+    write_text(run.path(CONFIG), to_toml(cfg))
     settings = request.settings
     mode = "realtime" if settings.realtime else "lockstep"
     stream = f"closed-loop/{plan.case.name}"
