@@ -364,7 +364,6 @@ def _pump(stream, q: queue.Queue) -> None:
     q.put(None)
 
 
-@pytest.mark.slow
 def _start_simulate(run: Path, *args: str) -> tuple[subprocess.Popen, queue.Queue]:
     """``harness simulate --run RUN ARGS`` as a child process, its stdout lines pumped into a queue.
 
@@ -392,6 +391,7 @@ def _reap(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+@pytest.mark.slow
 def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
     """SIGINT during ``harness simulate``: exit 130, manifest incomplete, MCAP and .rrd finalized with
     every tick simulated up to the signal (at least as far as the last progress line reported)."""
