@@ -124,40 +124,34 @@ def test_fifo_config_is_refused_without_opening_it(tmp_path, capsys):
 def test_sigterm_in_a_fine_step_impulse_stage(tmp_path):
     """The issue: `physics.timestep_s = 1e-7` ignored SIGTERM for 214 s; the finest step allowed now is checked
     every CANCEL_CHECK_STEPS physics steps (1800 steps per sample here)."""
-    (tmp_path / "c.toml").write_text("[physics]\ntimestep_s = 5.555555555555556e-07\n[impulse]\nduration_s = 2.0\n"
-                                     "[identification]\nhankel_block_rows = 100\nhankel_block_cols = 600\n")
+    _sigterm_run_in_stage(tmp_path, "[physics]\ntimestep_s = 5.555555555555556e-07\n[impulse]\nduration_s = 2.0\n"
+                          "[identification]\nhankel_block_rows = 100\nhankel_block_cols = 600\n",
+                          stage="impulse", done=["plant"])
+
+
+def _sigterm_run_in_stage(tmp_path: Path, toml: str, *, stage: str, done: list[str]) -> None:
+    """`harness run` of ``toml``, SIGTERM 0.5 s into ``stage``: exit 130 within the bound, whole files, ``done``."""
+    (tmp_path / "c.toml").write_text(toml)
     out = tmp_path / "r"
     c = Child("run", "--config", str(tmp_path / "c.toml"), "--out", str(out), cwd=tmp_path)
     try:
-        c.wait_for("[impulse] ...")
+        c.wait_for(f"[{stage}] ...")
         time.sleep(0.5)
         rc, err, dt = c.term()
     finally:
         c.close()
     assert_interrupted(rc, err, dt)
     m = read_manifest(out)
-    assert m["status"] == "incomplete" and m["stages_done"] == ["plant"]
+    assert m["status"] == "incomplete" and m["stages_done"] == done
     assert_whole(out)
 
 
 def test_sigterm_in_a_high_order_identify_stage(tmp_path):
     """The issue: `identification.order = 2000` ignored SIGTERM for 30 s (now refused: > 600); at order 600 each
     realization is one ~0.4 s LAPACK call, and the stage runs on a thread the signal abandons."""
-    (tmp_path / "c.toml").write_text("[impulse]\nduration_s = 2.0\n[identification]\norder = 600\n"
-                                     "hankel_block_rows = 150\nhankel_block_cols = 250\n"
-                                     "order_sweep_min = 560\norder_sweep_max = 600\n")
-    out = tmp_path / "r"
-    c = Child("run", "--config", str(tmp_path / "c.toml"), "--out", str(out), cwd=tmp_path)
-    try:
-        c.wait_for("[identify] ...")
-        time.sleep(0.5)
-        rc, err, dt = c.term()
-    finally:
-        c.close()
-    assert_interrupted(rc, err, dt)
-    m = read_manifest(out)
-    assert m["status"] == "incomplete" and m["stages_done"] == ["plant", "impulse"]
-    assert_whole(out)
+    _sigterm_run_in_stage(tmp_path, "[impulse]\nduration_s = 2.0\n[identification]\norder = 600\n"
+                          "hankel_block_rows = 150\nhankel_block_cols = 250\n"
+                          "order_sweep_min = 560\norder_sweep_max = 600\n", stage="identify", done=["plant", "impulse"])
 
 
 CAMPAIGN = """
