@@ -95,6 +95,8 @@ class Connection:
 
 
 def main():
+    if len(sys.argv) < 2 or (len(sys.argv) < 3 and "MOMS_SIL_ADDRESS" not in os.environ):
+        sys.exit("usage: sil_client.py CONTROLLER.json [ADDRESS] (ADDRESS or $MOMS_SIL_ADDRESS)")
     doc = json.load(open(sys.argv[1]))
     address = sys.argv[2] if len(sys.argv) > 2 else os.environ["MOMS_SIL_ADDRESS"]
     A, B, C, D = (np.array(doc[k], dtype=float) for k in "ABCD")
