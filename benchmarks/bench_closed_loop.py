@@ -16,10 +16,10 @@ repeats of each case's time over the bare run of the same repeat ("paired"):
 * ``loop``: ``harness.sim.closed_loop.simulate`` (damping, mj_forward per tick,
   controller, noise, ``mj_step(nstep=10)``), blocks discarded.
 * ``loop + record``: the same with the stage's recording per block
-  (``harness.io.recording.record_block``) as the default run records
+  (``harness.io.stage_recordings.record_block``) as the default run records
   (``closed_loop.rerun = "none"``): the MCAP (``McapRecorder``: six signal topics +
   the decimated truss frames), and the Rerun view (``RunView``) on a disabled
-  stream (it only collects the view metadata), as ``harness.io.recording.case_sinks``
+  stream (it only collects the view metadata), as ``harness.io.stage_recordings.case_sinks``
   does (without its attachments and metadata).
 * ``loop + record + rrd``: the same with the Rerun view saved to an .rrd
   (``closed_loop.rerun = "save"``; by default the .rrd is written on demand by
@@ -92,10 +92,13 @@ def main(argv=None) -> int:
     import numpy as np
 
     from harness.config import Config, parse_case
-    from harness.io import record, view
-    from harness.io.recording import SIGNAL_TOPICS, record_block, signal_names
+    from harness.io import view
+    from harness.io.mcap_writer import McapRecorder
+    from harness.io.stage_recordings import SIGNAL_TOPICS, record_block, signal_names
+    from harness.io.viewer import open_viewer
     from harness.sim import closed_loop
     from harness.sim.plant import modal_damping
+    from harness.sim.truss import TrussGeometry
     from harness.stages.closed_loop import CaseResult, plan_case
     from harness.stages.identify import IdentifiedModel
     from harness.stages.plant import plant as plant_stage
@@ -120,7 +123,7 @@ def main(argv=None) -> int:
     n_sub = round(period / plant.timestep_s)
     n_ticks = round(args.seconds / period)
     n_steps = n_ticks * n_sub
-    geometry = record.TrussGeometry.from_truss(truss)
+    geometry = TrussGeometry.from_truss(truss)
     names = signal_names(truss, plan.feedback_rows, ctrl.a.shape[0])
     tmp = Path(tempfile.mkdtemp(prefix="bench_closed_loop_"))
 
@@ -148,10 +151,9 @@ def main(argv=None) -> int:
     def loop_record(rep, mode="none"):
         stem = tmp / f"rep{rep}-{mode}"
         t0 = time.perf_counter()
-        viewer = view.open_viewer(mode, rrd_path=stem.with_suffix(".rrd") if mode == "save" else None,
-                                  recording_id=stem.name,
-                                  blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
-        with record.McapRecorder(stem.with_suffix(".mcap"), geometry=geometry) as rec, \
+        viewer = open_viewer(mode, rrd_path=stem.with_suffix(".rrd") if mode == "save" else None,
+                             recording_id=stem.name, blueprint=view.default_blueprint(geometry, list(SIGNAL_TOPICS)))
+        with McapRecorder(stem.with_suffix(".mcap"), geometry=geometry) as rec, \
                 view.RunView(viewer.rec, geometry) as rv:
             closed_loop.simulate(plant, ctrl, noise(rep), n_ticks=n_ticks,
                                  on_block=lambda b: record_block(rec, rv, b, names))

@@ -15,15 +15,18 @@ import argparse
 import dataclasses
 import os
 import sys
+import time
 import typing
 from pathlib import Path
 
 from harness import campaign, errors, limits
-from harness.cancel import signals_cancel
+from harness.cancel import CancelToken, signals_cancel
 from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
+from harness.io import view
+from harness.io.mcap_recovery import recover_mcap
+from harness.io.mcap_schema import RecordingError
 from harness.io.rundir import CONFIG, write_text
-from harness.io.record import recover_main
-from harness.io.view import replay_main
+from harness.io.viewer import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, ViewerError
 from harness.run import SIMULATE_NEEDS, failed_checks, run_experiment, simulate_from_run
 from harness.sil import run as sil_run
 from harness.sil import server as sil_server
@@ -40,6 +43,9 @@ EXIT_CONTROLLER_FAULT = 4
 EXIT_INTERNAL = 1
 #: Expected errors: one line and exit 2, no traceback (``harness.errors`` adds the environment's).
 EXPECTED_ERRORS = errors.EXPECTED_ERRORS
+#: ``replay_main --serve``: how often to check that the server is still running and
+#: whether Ctrl-C/SIGTERM asked to stop, s.
+SERVE_POLL_S = 0.5
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -187,6 +193,67 @@ def cmd_recover(args: argparse.Namespace) -> int:
     limits.input_file(args.partial, what="partial recording", max_bytes=None)
     limits.check_path(Path(args.out), what="recover OUT")
     return recover_main(args.partial, args.out)
+
+
+def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool = False,
+                serve: bool = False, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
+                cancel: CancelToken | None = None) -> int:
+    """``harness replay FILE.mcap [--save OUT.rrd | --spawn | --serve]``: returns the exit code.
+
+    Exactly one of ``save``, ``spawn``, ``serve`` must be given. Expected errors
+    print one line to stderr and return 2. ``--serve`` keeps serving until SIGINT
+    (Ctrl-C) or SIGTERM (through ``signals_cancel``), or until the server exits,
+    then stops the server and returns 0.
+
+    Parameters
+    ----------
+    path : the MCAP recording.
+    save : write the view to this .rrd file.
+    spawn : open a native viewer.
+    serve : serve the view on localhost (``grpc_port``, ``web_port``) until stopped.
+    grpc_port, web_port : as ``harness.io.viewer.open_viewer``.
+    cancel : the token that stops ``serve`` (the CLI's); default a new one.
+    """
+    chosen = [m for m, on in (("save", save is not None), ("spawn", spawn), ("serve", serve)) if on]
+    if len(chosen) != 1:
+        print("harness: error: replay: choose exactly one of --save OUT.rrd, --spawn, --serve", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        viewer = view.replay(path, mode=chosen[0], rrd_path=save, grpc_port=grpc_port, web_port=web_port)
+    except (RecordingError, ViewerError, OSError) as e:
+        print(f"harness: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if chosen[0] == "save":
+        print(f"wrote {viewer.rrd_path}")
+    elif chosen[0] == "serve":
+        print("serving; press Ctrl-C to stop", flush=True)
+        try:
+            with signals_cancel(cancel) as token:
+                while viewer.server.poll() is None and not token.requested:
+                    time.sleep(SERVE_POLL_S)
+        finally:
+            viewer.close()
+    return 0
+
+
+def recover_main(partial: str | Path, out: str | Path) -> int:
+    """``harness recover PARTIAL OUT.mcap``: recover, print the report, return the exit code.
+
+    Expected errors (missing or foreign file, nothing to recover, ``out`` exists)
+    print one line to stderr and return 2.
+
+    Parameters
+    ----------
+    partial : the unfinished recording (``<stem>.partial.mcap``).
+    out : the recovered recording to create.
+    """
+    try:
+        report = recover_mcap(partial, out)
+    except (RecordingError, OSError) as e:
+        print(f"harness: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(report.describe())
+    return 0
 
 
 class _Parser(argparse.ArgumentParser):

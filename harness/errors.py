@@ -16,9 +16,9 @@ from pathlib import Path
 
 from harness.config import ConfigError
 from harness.io.codec import CodecError
-from harness.io.record import RecordingError
+from harness.io.mcap_schema import RecordingError
 from harness.io.rundir import RunDirError, as_disk_full
-from harness.io.view import ViewerError
+from harness.io.viewer import ViewerError
 from harness.limits import LimitError
 
 #: Errors whose message is the whole story (each names the value and what is valid).

@@ -3,7 +3,7 @@
     plant -> impulse -> identify -> control -> closed_loop
 
 Each stage is a function from typed results to a typed result (``harness.stages``);
-after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.recording``)
+after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.stage_recordings``)
 and figures (``harness.report.plots``) are written, then the manifest. ``report.md``
 is written after ``control`` and again after ``closed_loop``.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 
 from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
-from harness.io import artifacts, recording
+from harness.io import artifacts, stage_recordings
 from harness.io.ownership import SIMULATIONS
 from harness.parallel import default_workers
 from harness.progress import Reporter
@@ -175,7 +175,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 artifacts.write_impulse(run, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
                     plots.plot_impulse(run, imp)
-                recording.record_impulse(run, imp, p.truss)
+                stage_recordings.record_impulse(run, imp, p.truss)
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
             with prog.stage("identify"):
@@ -236,7 +236,7 @@ def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantRe
     # a live viewer is one stream for the run: its cases then run here, one after the other
     live = cfg.closed_loop.rerun in LIVE_VIEWERS
     cl = closed_loop(model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s), faults=faults,
-                     sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
+                     sinks=stage_recordings.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
                      on_case=on_case, cancel=cancel, progress=progress,
                      workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)

@@ -39,9 +39,10 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry
+from harness.io.mcap_schema import TOPIC_U, TOPIC_W, TOPIC_Y
+from harness.io.mcap_writer import McapRecorder
+from harness.io.viewer import APPLICATION_ID, open_viewer
 from harness.io.view import (
-    APPLICATION_ID,
     ENTITY_TRUSS,
     LEGEND_OFFSET_BAYS,
     STRAIN_COLORMAP_RGB,
@@ -50,11 +51,10 @@ from harness.io.view import (
     RunView,
     covariance_entity,
     default_blueprint,
-    open_viewer,
     replay,
     truss_bounds,
 )
-from harness.sim.truss import build_truss, normal_modes
+from harness.sim.truss import TrussGeometry, build_truss, normal_modes
 
 pytestmark = pytest.mark.slow
 
@@ -99,7 +99,7 @@ EXPECTED_VIEWS = {("2D", ENTITY_TRUSS), ("TimeSeries", TOPIC_Y), ("TimeSeries", 
 
 SERVE_CHILD = textwrap.dedent("""
     import sys
-    from harness.io.view import replay_main
+    from harness.cli import replay_main
     sys.exit(replay_main(sys.argv[1], serve=True, grpc_port=int(sys.argv[2]), web_port=int(sys.argv[3])))
 """)
 

@@ -32,7 +32,7 @@ import moms
 EXTRA_MODULES: tuple[str, ...] = (
     "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
     "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
-    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.stages.verdicts",
+    "harness.io.artifacts", "harness.io.stage_recordings", "harness.run", "harness.sim.impulse", "harness.stages.verdicts",
     "harness.sim.faults", "harness.sim.long_twin", "harness.report.readme", "harness.sil.protocol",
     "harness.sil.server", "harness.sil.export", "harness.sil.run")
 

@@ -78,7 +78,7 @@ def test_graph_is_built_from_the_source():
     g = edges(modules())
     assert "harness.stages.identify" in g["harness.run"]
     assert "moms.lqg" in g["harness.stages.control"]
-    assert "harness.io.record" in g["harness.io.view"]
+    assert "harness.io.mcap_reader" in g["harness.io.view"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
 

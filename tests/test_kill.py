@@ -27,7 +27,8 @@ import numpy as np
 import pytest
 
 from harness import cli
-from harness.io import record
+from harness.io import mcap_schema
+from harness.io.mcap_reader import read_recording
 from harness.io.rundir import INTERRUPTED, read_manifest
 
 pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
@@ -78,7 +79,7 @@ def killed(tmp_path_factory):
             if partial.is_file():
                 size = partial.stat().st_size
                 size0 = size if size0 is None else size0
-                if size > size0 + 3 * record.DEFAULT_CHUNK_SIZE_B // 4:  # a few chunks have been written
+                if size > size0 + 3 * mcap_schema.DEFAULT_CHUNK_SIZE_B // 4:  # a few chunks have been written
                     break
         else:
             pytest.fail("the closed-loop recording never grew")
@@ -105,7 +106,7 @@ def test_every_final_name_is_whole(killed):
                 for k in f.files:
                     f[k]  # every member decompresses
         elif p.suffix == ".mcap":
-            record.read_recording(p)  # summary and footer present, CRCs check
+            read_recording(p)  # summary and footer present, CRCs check
         elif p.suffix == ".json":
             json.loads(p.read_text())
         elif p.suffix == ".png":
@@ -125,13 +126,13 @@ def test_manifest_reads_as_interrupted(killed):
 
 def test_partial_mcap_is_recovered(killed, tmp_path, capsys):
     partial = killed["partial"]
-    with pytest.raises(record.RecordingError, match="harness recover"):
-        record.read_recording(partial)
+    with pytest.raises(mcap_schema.RecordingError, match="harness recover"):
+        read_recording(partial)
     out = tmp_path / "recovered.mcap"
     assert cli.main(["recover", str(partial), str(out)]) == 0
     report = capsys.readouterr().out
-    rec = record.read_recording(out)
-    y = rec.signals[record.TOPIC_Y]
+    rec = read_recording(out)
+    y = rec.signals[mcap_schema.TOPIC_Y]
     assert y.t_s.size > 1000  # > 1 s of 1 kHz ticks (several 1 MiB chunks were written)
     np.testing.assert_allclose(np.diff(y.t_s), 1e-3, rtol=0, atol=1e-9)  # contiguous from the start
     assert y.t_s[0] == 0.0

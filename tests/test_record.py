@@ -26,7 +26,9 @@ from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from harness.cancel import Cancelled, CancelToken, signals_cancel
-from harness.io.record import (
+from harness.io.mcap_reader import read_recording
+from harness.io.mcap_recovery import recover_mcap
+from harness.io.mcap_schema import (
     FORMAT_METADATA,
     TOPIC_FRAMES_Q,
     TOPIC_GEOMETRY,
@@ -36,17 +38,12 @@ from harness.io.record import (
     TOPIC_XHAT,
     TOPIC_Y,
     FrameDecimator,
-    McapRecorder,
     RecordingError,
     RecordingExistsError,
-    TrussGeometry,
-    final_path,
-    is_partial_path,
-    partial_path,
-    read_recording,
-    recover_mcap,
 )
-from harness.sim.truss import build_truss
+from harness.io.mcap_writer import McapRecorder
+from harness.io.partial_files import final_path, is_partial_path, partial_path
+from harness.sim.truss import TrussGeometry, build_truss
 
 DT_S = 1e-3
 FRAME_RATE_HZ = 30.0
@@ -431,7 +428,9 @@ def test_flipped_byte_is_detected(run, tmp_path, where):
 CHILD = textwrap.dedent("""
     import sys, numpy as np
     from harness.cancel import Cancelled, signals_cancel
-    from harness.io.record import McapRecorder, TrussGeometry, TOPIC_Y
+    from harness.io.mcap_schema import TOPIC_Y
+    from harness.io.mcap_writer import McapRecorder
+    from harness.sim.truss import TrussGeometry
     from harness.sim.truss import build_truss
     truss = build_truss()
     path, n_block = sys.argv[1], int(sys.argv[2])

@@ -27,7 +27,10 @@ from mcap.reader import make_reader
 from mcap.records import MessageIndex
 from mcap.writer import Writer
 
-from harness.io.record import (
+from harness.cli import recover_main
+from harness.io.mcap_reader import read_recording
+from harness.io.mcap_recovery import recover_mcap
+from harness.io.mcap_schema import (
     RECOVERY_METADATA,
     TOPIC_FRAMES_Q,
     TOPIC_GEOMETRY,
@@ -35,17 +38,13 @@ from harness.io.record import (
     TOPIC_SCENE,
     TOPIC_U,
     TOPIC_Y,
-    McapRecorder,
     RecordingError,
     RecordingExistsError,
-    TrussGeometry,
-    partial_path,
-    read_recording,
-    recover_main,
-    recover_mcap,
 )
-from harness.io.view import rerun_binary
-from harness.sim.truss import build_truss
+from harness.io.mcap_writer import McapRecorder
+from harness.io.partial_files import partial_path
+from harness.io.viewer import rerun_binary
+from harness.sim.truss import TrussGeometry, build_truss
 
 REPO = Path(__file__).resolve().parents[1]
 #: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
@@ -59,7 +58,9 @@ KILL_AFTER = 30
 
 CHILD = textwrap.dedent("""
     import sys, numpy as np
-    from harness.io.record import McapRecorder, TrussGeometry, TOPIC_U, TOPIC_Y
+    from harness.io.mcap_schema import TOPIC_U, TOPIC_Y
+    from harness.io.mcap_writer import McapRecorder
+    from harness.sim.truss import TrussGeometry
     from harness.sim.truss import build_truss
     truss = build_truss()
     path, n_block, chunk_b, limit = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
@@ -117,7 +118,7 @@ def expected_recovery(reference: Path, cut_b: int) -> tuple[list, int, int]:
     complete = [counts for end, counts in layout if end <= cut_b]
     n = sum(sum(c.values()) for c in complete)
     msgs = messages_in_file_order(reference)[:n]
-    from harness.io.record import SignalBlockMsg  # the q block's frame count (protobuf decoding only)
+    from harness.io.mcap_schema import SignalBlockMsg  # the q block's frame count (protobuf decoding only)
 
     n_q = sum(len(SignalBlockMsg.FromString(m[3]).t_s) for m in msgs if m[0] == TOPIC_FRAMES_Q)
     n_nodes = sum(m[0] == TOPIC_NODES for m in msgs)

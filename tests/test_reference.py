@@ -48,7 +48,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent / "data"))
 from capture_reference import REFERENCE_TOML, artifacts, run_reference  # noqa: E402
 
-from harness.io.record import read_recording  # noqa: E402
+from harness.io.mcap_reader import read_recording  # noqa: E402
 
 pytestmark = [pytest.mark.numerics, pytest.mark.mujoco, pytest.mark.slow]
 REFERENCE = Path(__file__).parent / "data" / "reference_short.npz"

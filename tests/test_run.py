@@ -245,7 +245,7 @@ def test_noise_is_five_percent_of_each_channel_rms(short):
 
 @pytest.mark.mujoco
 def test_impulse_mcap_reads_back_the_markov_data(short):
-    from harness.io.record import read_recording
+    from harness.io.mcap_reader import read_recording
 
     mk = npz(short.out / "markov.npz")
     rec = read_recording(short.out / "impulse.mcap")

@@ -35,7 +35,7 @@ import numpy as np
 import pytest
 
 from harness import cli
-from harness.io.record import read_recording
+from harness.io.mcap_reader import read_recording
 from harness.sil import protocol as pb
 from harness.sil import run as sil_run
 from test_bad_inputs import IDENTIFY_TOML  # the same small identified run

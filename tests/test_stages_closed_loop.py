@@ -1,4 +1,4 @@
-"""Tests of the closed-loop stage (``harness.stages.closed_loop``, recorded by ``harness.io.recording``) and of interrupting it.
+"""Tests of the closed-loop stage (``harness.stages.closed_loop``, recorded by ``harness.io.stage_recordings``) and of interrupting it.
 
 Oracles:
 * covariance.csv: its numbers are recomputed independently from the MCAP
@@ -46,13 +46,14 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from harness.io import artifacts
-from harness.io.view import rerun_binary
-from harness.io import recording as io_recording
+from harness.io.viewer import rerun_binary
+from harness.io import stage_recordings as io_recording
 from harness.io.rundir import RunDir
 from harness.stages import closed_loop as closed_loop_stage
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import plant as plant_stage
-from harness.io import record, view
+from harness.io import mcap_schema, view
+from harness.io.mcap_reader import read_recording
 from harness.config import config_from_dict, to_toml
 from harness.config import rng_for
 from harness.parallel import default_workers
@@ -67,7 +68,7 @@ pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 RERUN = rerun_binary()
 PERIOD_S = 1e-3
 BLOCK_TICKS = sim_loop.DEFAULT_BLOCK_TICKS
-FRAME_RATE_HZ = record.DEFAULT_FRAME_RATE_HZ
+FRAME_RATE_HZ = mcap_schema.DEFAULT_FRAME_RATE_HZ
 COV_RATE_HZ = view.DEFAULT_COVARIANCE_RATE_HZ
 #: Stage settings: start from rest with a burn-in of 0.45 s, not a multiple of the 0.5 s block,
 #: so the burn-in boundary splits a block (the counts below must account for it). (From a
@@ -78,7 +79,7 @@ DURATION_S = 2.0
 N_BATCHES = 10
 STABLE_CASE = "MOMS:12:hybrid"
 UNSTABLE_CASE = "MT-MSM:2:noncollocated"
-SIGNAL_TOPICS = (record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT)
+SIGNAL_TOPICS = (mcap_schema.TOPIC_Y, mcap_schema.TOPIC_U, mcap_schema.TOPIC_W, mcap_schema.TOPIC_V, mcap_schema.TOPIC_Z, mcap_schema.TOPIC_XHAT)
 #: Small identification run for ``harness simulate`` (plant, 4 s impulse tests, ERA):
 #: ~13 s. The Hankel size is explicit because the automatic one needs a longer record.
 IDENTIFY_TOML = """\
@@ -159,7 +160,7 @@ def stage_run(tmp_path_factory):
         reader = csv.DictReader(f)
         header, rows = reader.fieldnames, list(reader)
     name = "MOMS_nc12_hybrid"
-    recording = record.read_recording(out / "closed_loop" / f"{name}.mcap")
+    recording = read_recording(out / "closed_loop" / f"{name}.mcap")
     # from rest the stage extends the burn-in to 3 slowest closed-loop time constants when that is longer
     burn_s = float(recording.metadata["case"]["burn_in_s"])
     tau = -1.0 / lqg.evaluate_sampled_loop(lqg.to_modal_coordinates(truth_ss), design).max_real_pole
@@ -229,15 +230,15 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
     loop = lqg.assemble_sampled_loop(truth_m, design)
     e = np.diag(np.r_[np.full(3, PAPER_WEIGHTS.w_intensity), np.full(6, PAPER_WEIGHTS.v_intensity)]) / PERIOD_S
     per_batch = n // N_BATCHES
-    noise = np.hstack([rec.signals[record.TOPIC_W].values, rec.signals[record.TOPIC_V].values])
+    noise = np.hstack([rec.signals[mcap_schema.TOPIC_W].values, rec.signals[mcap_schema.TOPIC_V].values])
     _, twin_out, _ = scipy.signal.dlsim((loop.a, loop.b, loop.c, loop.d, PERIOD_S), noise)
     twin_out = twin_out[burn:]
     names = stage_run["truss"].sensor_names[0], stage_run["truss"].actuator_names[0]
-    quantities = (("sigma_y", record.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6), slice(None)),
-                  ("sigma_u", record.TOPIC_U, cont.sigma_u, samp.sigma_u, slice(6, None), slice(None)),
+    quantities = (("sigma_y", mcap_schema.TOPIC_Y, cont.sigma_y, samp.sigma_y, slice(0, 6), slice(None)),
+                  ("sigma_u", mcap_schema.TOPIC_U, cont.sigma_u, samp.sigma_u, slice(6, None), slice(None)),
                   # one sensor's and one actuator's variance: the same columns, with S = e_i e_i^T
-                  (names[0], record.TOPIC_Y, cont.y_var[0], samp.y_var[0], slice(0, 1), slice(0, 1)),
-                  (names[1], record.TOPIC_U, cont.u_var[0], samp.u_var[0], slice(6, 7), slice(0, 1)))
+                  (names[0], mcap_schema.TOPIC_Y, cont.y_var[0], samp.y_var[0], slice(0, 1), slice(0, 1)),
+                  (names[1], mcap_schema.TOPIC_U, cont.u_var[0], samp.u_var[0], slice(6, 7), slice(0, 1)))
     for q, topic, analytic_c, analytic_s, sl, cols in quantities:
         x = rec.signals[topic].values[burn:, cols]
         assert x.shape[0] == n
@@ -274,7 +275,7 @@ def test_csv_numbers_recomputed_from_mcap(stage_run):
     truss = stage_run["truss"]
     for i, ch in enumerate(truss.sensor_names):
         np.testing.assert_allclose(float(rows[ch]["simulated"]),
-                                   np.mean(rec.signals[record.TOPIC_Y].values[burn:, i] ** 2), rtol=1e-12)
+                                   np.mean(rec.signals[mcap_schema.TOPIC_Y].values[burn:, i] ** 2), rtol=1e-12)
         np.testing.assert_allclose(float(rows[ch]["analytic_sampled"]), samp.y_var[i], rtol=1e-12)
         np.testing.assert_allclose(float(rows[ch]["twin_simulated"]), np.mean(twin_out[:, i] ** 2), rtol=1e-9)
 
@@ -293,8 +294,8 @@ def test_mcap_structure_and_message_counts(stage_run, rerun_cli):
         summary = make_reader(f).get_summary()
     counts = {summary.channels[cid].topic: c for cid, c in summary.statistics.channel_message_counts.items()}
     expected = {topic: len(blocks) for topic in SIGNAL_TOPICS}
-    expected.update({record.TOPIC_GEOMETRY: 1, record.TOPIC_FRAMES_Q: blocks_with_frames,
-                     record.TOPIC_NODES: len(frames), record.TOPIC_SCENE: len(frames)})
+    expected.update({mcap_schema.TOPIC_GEOMETRY: 1, mcap_schema.TOPIC_FRAMES_Q: blocks_with_frames,
+                     mcap_schema.TOPIC_NODES: len(frames), mcap_schema.TOPIC_SCENE: len(frames)})
     assert counts == expected
     rec = stage_run["recording"]
     for topic in SIGNAL_TOPICS:
@@ -333,8 +334,8 @@ def test_rrd_verifies_and_replay_matches_live(stage_run, rerun_cli, tmp_path):
     expected = {**{(topic, False): burn + n for topic in SIGNAL_TOPICS},
                 (view.ENTITY_BARS, False): n_frames, (view.ENTITY_NODES, False): n_frames,
                 (view.ENTITY_FORCES, False): n_frames,
-                (view.covariance_entity(record.TOPIC_Y), False): n_cov,
-                (view.covariance_entity(record.TOPIC_U), False): n_cov}
+                (view.covariance_entity(mcap_schema.TOPIC_Y), False): n_cov,
+                (view.covariance_entity(mcap_schema.TOPIC_U), False): n_cov}
     assert {k: rows.get(k) for k in expected} == expected
     replayed = tmp_path / "replay.rrd"
     view.replay(stage_run["mcap"], mode="save", rrd_path=replayed, recording_id=stage_run["mcap"].stem)
@@ -432,8 +433,8 @@ def test_sigint_finalizes_recording_and_manifest(identified_run, rerun_cli):
     assert not (sim_dir / "closed_loop" / "covariance.csv").exists()  # the case did not finish
     check = run_cli("mcap", "check", str(mcap))
     assert check.returncode == 0, check.stdout + check.stderr
-    rec = record.read_recording(mcap)
-    t = rec.signals[record.TOPIC_Y].t_s
+    rec = read_recording(mcap)
+    t = rec.signals[mcap_schema.TOPIC_Y].t_s
     np.testing.assert_allclose(t, np.arange(t.size) * PERIOD_S, rtol=0, atol=1e-9)  # contiguous from 0
     for topic in SIGNAL_TOPICS:
         np.testing.assert_array_equal(rec.signals[topic].t_s, t)
@@ -479,8 +480,8 @@ def test_parallel_cases_equal_serial_bitwise(tmp_path):
         assert a.status == b.status == closed_loop_stage.SIMULATED
         assert a.rows == b.rows  # frozen dataclasses of floats: bitwise-equal fields
         np.testing.assert_array_equal(a.trace_estimate_sigma_y, b.trace_estimate_sigma_y)
-        ra = record.read_recording(tmp_path / "serial" / "closed_loop" / f"{a.name}.mcap")
-        rb = record.read_recording(tmp_path / "parallel" / "closed_loop" / f"{b.name}.mcap")
+        ra = read_recording(tmp_path / "serial" / "closed_loop" / f"{a.name}.mcap")
+        rb = read_recording(tmp_path / "parallel" / "closed_loop" / f"{b.name}.mcap")
         for topic in io_recording.SIGNAL_TOPICS:
             np.testing.assert_array_equal(ra.signals[topic].values, rb.signals[topic].values)
     assert any("worker processes" in line for line in log)
@@ -522,5 +523,5 @@ def test_sigint_with_cases_in_workers_finalizes_every_recording(identified_run):
     assert manifest["status"] == "incomplete" and manifest["error"] == "interrupted"
     assert not list((sim_dir / "closed_loop").glob("*.partial.*"))
     for n in names:
-        rec = record.read_recording(sim_dir / "closed_loop" / f"{n}.mcap")
-        assert 0 < rec.signals[record.TOPIC_Y].t_s[-1] < 60
+        rec = read_recording(sim_dir / "closed_loop" / f"{n}.mcap")
+        assert 0 < rec.signals[mcap_schema.TOPIC_Y].t_s[-1] < 60

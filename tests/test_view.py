@@ -26,11 +26,15 @@ from rerun.chunk import RrdReader
 
 from harness.cancel import CancelToken
 from harness.io import view as view_module
-from harness.io.record import TOPIC_U, TOPIC_W, TOPIC_Y, McapRecorder, TrussGeometry, partial_path, read_recording
-from harness.sim.truss import build_truss
+from harness.cli import replay_main
+from harness.io.mcap_reader import read_recording
+from harness.io.mcap_schema import TOPIC_U, TOPIC_W, TOPIC_Y
+from harness.io.mcap_writer import McapRecorder
+from harness.io.partial_files import partial_path
+from harness.io.viewer import ViewerError, open_viewer, rerun_binary
+from harness.sim.truss import TrussGeometry, build_truss
 from harness.io.view import (
     AUTO_DISPLAY_FRACTION,
-    rerun_binary,
     DEFAULT_FLUSH_EVERY_S,
     ENTITY_BARS,
     ENTITY_FORCES,
@@ -39,11 +43,8 @@ from harness.io.view import (
     VIEW_METADATA,
     RunningMeanSquare,
     RunView,
-    ViewerError,
     default_blueprint,
-    open_viewer,
     replay,
-    replay_main,
     strain_colors,
 )
 
@@ -412,7 +413,7 @@ def test_serve_refuses_a_busy_port():
 
 SERVE_CHILD = textwrap.dedent("""
     import sys
-    from harness.io.view import replay_main
+    from harness.cli import replay_main
     sys.exit(replay_main(sys.argv[1], serve=True, grpc_port=int(sys.argv[2]), web_port=int(sys.argv[3])))
 """)
 
@@ -497,7 +498,7 @@ def test_serve_waits_until_a_real_signal_then_closes(monkeypatch, capsys, signum
     wait within one poll, the server is stopped, the exit code is 0 and the handlers are restored."""
     fake = FakeServeViewer()
     monkeypatch.setattr(view_module, "replay", lambda *a, **k: fake)
-    monkeypatch.setattr(view_module, "SERVE_POLL_S", 0.01)
+    monkeypatch.setattr("harness.cli.SERVE_POLL_S", 0.01)
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     signal.signal(signal.SIGINT, signal.default_int_handler)  # known handlers (SIGINT may be inherited ignored)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)

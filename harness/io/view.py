@@ -1,7 +1,7 @@
 """Rerun view of a harness run, live or replayed from its MCAP record.
 
 MCAP is the record, Rerun is a view: ``replay`` rebuilds from the MCAP file
-alone (via ``harness.io.record.read_recording``) the same entities, with the same
+alone (via ``harness.io.mcap_reader.read_recording``) the same entities, with the same
 row counts, as live logging of the same data through ``RunView``; both go
 through the one ``RunView`` class, which is the only place entity paths are
 decided. Every logging concern is one small ``log_xxx()`` function that sends a
@@ -34,12 +34,8 @@ block of zeros draws the same whatever the scale). Record
 replay uses the same scales; without it ``replay`` chooses them from all
 recorded frames (same entities and rows, other scales).
 
-In ``"save"`` mode the .rrd is written as ``<stem>.partial.rrd``
-(``harness.io.record.partial_path``) and renamed to its final name only by
-``Viewer.close``, after the stream is flushed and disconnected (which writes the
-RRD footer and closes the file): a killed run leaves only the partial file. It
-is not recovered; the view is rebuilt from the MCAP record (recovered with
-``harness recover`` if need be) by ``harness replay --save``. Live use::
+Where the stream goes (a .rrd file, a native viewer, a served web viewer) is
+``harness.io.viewer.open_viewer``'s choice. Live use::
 
     viewer = open_viewer("save", rrd_path=rrd, blueprint=default_blueprint(geometry, topics))
     with McapRecorder(mcap, geometry=geometry) as rec, \
@@ -58,14 +54,6 @@ is not recovered; the view is rebuilt from the MCAP record (recovered with
 
 from __future__ import annotations
 
-import os
-import shutil
-import socket
-import subprocess
-import sys
-import tempfile
-import time
-import urllib.parse
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,36 +62,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from harness.cancel import CancelToken, signals_cancel
-from harness.io.record import (
-    DEFAULT_FRAME_RATE_HZ,
-    DEFAULT_TIMELINE,
-    TOPIC_U,
-    TOPIC_Y,
-    FrameDecimator,
-    Recording,
-    RecordingError,
-    TrussGeometry,
-    partial_path,
-    read_recording,
-    rename_finished,
-)
+from harness.io.mcap_reader import Recording, read_recording
+from harness.io.mcap_schema import DEFAULT_FRAME_RATE_HZ, DEFAULT_TIMELINE, TOPIC_U, TOPIC_Y, FrameDecimator, RecordingError
+from harness.io.viewer import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, Viewer, open_viewer
+from harness.sim.truss import TrussGeometry
 
-APPLICATION_ID = "moms_harness"
-VIEWER_MODES = ("save", "spawn", "serve", "none")
-#: Rerun's default ports (gRPC log server, web viewer over HTTP).
-DEFAULT_GRPC_PORT = 9876
-DEFAULT_WEB_PORT = 9090
-#: ``serve`` binds here only: the run's data is not exposed to the network.
-LOCALHOST = "127.0.0.1"
-#: ``serve``: memory the server keeps for viewers that connect late (Rerun's default).
-DEFAULT_SERVER_MEMORY_LIMIT = "1GiB"
-#: ``serve``: seconds to wait for the server to listen, and for it to stop.
-SERVER_START_TIMEOUT_S = 20.0
-SERVER_STOP_TIMEOUT_S = 5.0
-#: ``replay_main --serve``: how often to check that the server is still running and
-#: whether Ctrl-C/SIGTERM asked to stop, s.
-SERVE_POLL_S = 0.5
 #: Name of the MCAP metadata record holding the view's scales and analytic values.
 VIEW_METADATA = "view"
 
@@ -170,9 +133,6 @@ ANALYTIC_RMS_RGB, ANALYTIC_RMS_COLOUR_NAME = (128, 128, 128), "grey"
 RUNNING_RMS_WIDTH_PX = 2.5
 ANALYTIC_RMS_WIDTH_PX = 1.5
 
-
-class ViewerError(RuntimeError):
-    """A viewer cannot be opened (no display, file exists, ...); the message says why."""
 
 
 # --------------------------------------------------------------------------- style
@@ -702,196 +662,6 @@ class _SignalBuffer:
     v: list[np.ndarray] = field(default_factory=list)
 
 
-# --------------------------------------------------------------------------- viewer
-
-
-@dataclass(frozen=True, eq=False)
-class Viewer:
-    """An open Rerun stream and where it goes.
-
-    Attributes
-    ----------
-    rec : the stream to log to; ``None`` in mode ``"none"``.
-    mode : one of ``VIEWER_MODES``.
-    url : ``"serve"``: the web-viewer URL to open; ``"spawn"``: the viewer's gRPC URL; else ``None``.
-    rrd_path : ``"save"``: the .rrd file (its final name); else ``None``.
-    server : ``"serve"``: the ``rerun`` server process (ended by ``close``); else ``None``.
-    partial_path : ``"save"``: where the .rrd is written until ``close`` renames it
-        to ``rrd_path`` (``harness.io.record.partial_path``); else ``None``.
-    """
-
-    rec: rr.RecordingStream | None
-    mode: str
-    url: str | None
-    rrd_path: Path | None
-    server: subprocess.Popen | None = None
-    partial_path: Path | None = None
-
-    def close(self, *, publish: bool = True) -> None:
-        """Flush and disconnect (finalizes a .rrd footer); ends a ``serve`` server.
-
-        In ``"save"`` mode the stream's file sink is flushed and closed by
-        ``disconnect``; only then is the finished file renamed from ``partial_path``
-        to ``rrd_path`` (fsync, rename, fsync of the directory). If flushing fails the
-        file stays at ``partial_path``. Closing again does nothing more.
-
-        Parameters
-        ----------
-        publish : ``False`` deletes the partial .rrd instead of renaming it (a view
-            that failed half-way, e.g. a replay that raised).
-        """
-        try:
-            if self.mode != "none":  # a disabled stream has nothing to flush (Rerun warns on disconnect)
-                self.rec.flush()
-                self.rec.disconnect()  # ends the file sink: footer written, file closed
-            if self.partial_path is not None and self.partial_path.exists():
-                if publish:
-                    rename_finished(self.partial_path, self.rrd_path)
-                else:
-                    self.partial_path.unlink()  # safe: this viewer's .partial.rrd (open_viewer refused an existing one)
-        finally:
-            if self.server is not None and self.server.poll() is None:
-                self.server.terminate()
-                try:
-                    self.server.wait(timeout=SERVER_STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    self.server.kill()
-                    self.server.wait()
-
-
-def _has_display() -> bool:
-    if sys.platform != "linux":
-        return True
-    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
-
-
-def rerun_binary() -> str:
-    """The ``rerun`` executable shipped with rerun-sdk (the ``rerun`` on PATH is a Python wrapper, and on PATH
-    only in an activated environment); the tests use this lookup too."""
-    if os.environ.get("RERUN_CLI_PATH"):
-        return os.environ["RERUN_CLI_PATH"]
-    try:
-        import rerun_cli  # lazy: an optional module of rerun-sdk, only needed to serve
-
-        bundled = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform == "win32" else "rerun")
-        if bundled.is_file():
-            return str(bundled)
-    except ImportError:
-        pass
-    found = shutil.which("rerun")
-    if found is None:
-        raise ViewerError("cannot serve: the rerun executable was not found (is rerun-sdk installed?)")
-    return found
-
-
-def _check_port_free(port: int, what: str) -> None:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        # as servers bind: connections of a server that just stopped (TIME_WAIT) do not hold the port
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((LOCALHOST, port))
-        except OSError as e:
-            raise ViewerError(f"cannot serve: {what} port {port} on {LOCALHOST} is in use ({e.strerror})") from None
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.settimeout(0.5)
-        return s.connect_ex((LOCALHOST, port)) == 0
-
-
-def _start_server(grpc_port: int, web_port: int, server_memory_limit: str) -> subprocess.Popen:
-    """``rerun --serve-web`` bound to localhost; waits until both ports accept connections."""
-    _check_port_free(grpc_port, "gRPC")
-    _check_port_free(web_port, "web viewer")
-    log = tempfile.TemporaryFile()
-    cmd = [rerun_binary(), "--serve-web", "--bind", LOCALHOST, "--port", str(grpc_port),
-           "--web-viewer-port", str(web_port), "--server-memory-limit", server_memory_limit]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "RERUN_APP_ONLY": "true"})
-    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-    while not (_port_open(grpc_port) and _port_open(web_port)):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            log.seek(0)
-            tail = log.read().decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
-            log.close()
-            raise ViewerError(f"cannot serve: rerun server did not start on ports {grpc_port}/{web_port} "
-                              f"({tail[0]})")
-        time.sleep(0.1)
-    log.close()  # the server keeps its own descriptor
-    return proc
-
-
-def open_viewer(mode: str, *, rrd_path: str | Path | None = None, application_id: str = APPLICATION_ID,
-                recording_id: str | None = None, blueprint: rrb.Blueprint | None = None,
-                grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
-                server_memory_limit: str = DEFAULT_SERVER_MEMORY_LIMIT) -> Viewer:
-    """Open a Rerun stream.
-
-    Parameters
-    ----------
-    mode : ``"save"`` (write ``rrd_path``, as ``partial_path(rrd_path)`` until
-        ``Viewer.close``; never overwrites), ``"spawn"`` (start a
-        native viewer; needs a display), ``"serve"`` (start ``rerun --serve-web``
-        bound to 127.0.0.1: a gRPC server on ``grpc_port`` and the web viewer over
-        HTTP on ``web_port``; prints the URL to open), ``"none"`` (logging disabled).
-    rrd_path : the .rrd file for ``"save"``.
-    application_id, recording_id : Rerun store identity (same id: the viewer merges).
-    blueprint : default layout (``default_blueprint``).
-    grpc_port, web_port : ports for ``"spawn"`` (``grpc_port`` only) and ``"serve"``.
-    server_memory_limit : ``"serve"``: the server keeps this much for late viewers.
-
-    Raises
-    ------
-    ValueError : unknown mode, or ``"save"`` without ``rrd_path``.
-    ViewerError : ``rrd_path`` or its partial name exists, ``"spawn"`` without a
-        display, ``"serve"`` ports in use or server not starting.
-    """
-    if mode not in VIEWER_MODES:
-        raise ValueError(f"viewer mode {mode!r}: must be one of {VIEWER_MODES}")
-    if mode == "save" and rrd_path is None:
-        raise ValueError("viewer mode 'save' needs rrd_path")
-    if mode == "spawn" and not _has_display():
-        raise ViewerError("cannot spawn a Rerun viewer: no display (DISPLAY/WAYLAND_DISPLAY unset); "
-                          "use --save FILE.rrd and open it elsewhere, or --serve and a browser")
-    path: Path | None = None
-    tmp: Path | None = None
-    if mode == "save":
-        path = Path(rrd_path)
-        tmp = partial_path(path)
-        if path.exists():
-            raise ViewerError(f"{path}: file exists; choose a new .rrd path or delete it")
-        if tmp.exists():
-            raise ViewerError(f"{path}: {tmp.name} exists, an unfinished .rrd of this path (was a run killed?); "
-                              "delete it (the view can be rebuilt from the MCAP record with harness replay)")
-        if not path.parent.is_dir():
-            raise ViewerError(f"{path}: directory {path.parent} does not exist")
-    server = _start_server(grpc_port, web_port, server_memory_limit) if mode == "serve" else None
-    # mode "none": no stream at all. A disabled one warns ("Recording disabled - call to flush ignored")
-    # when Rerun drops it, in every process that ran a case, and logs nothing anyway.
-    rec = rr.RecordingStream(application_id, recording_id=recording_id) if mode != "none" else None
-    viewer = Viewer(rec=rec, mode=mode, url=None, rrd_path=path, server=server, partial_path=tmp)
-    try:
-        if mode == "save":
-            rec.save(tmp, default_blueprint=blueprint)
-        elif mode == "spawn":
-            rec.spawn(port=grpc_port, default_blueprint=blueprint)
-            viewer = Viewer(rec=rec, mode=mode, url=f"rerun+http://{LOCALHOST}:{grpc_port}/proxy", rrd_path=None)
-        elif mode == "serve":
-            grpc_url = f"rerun+http://{LOCALHOST}:{grpc_port}/proxy"
-            rec.connect_grpc(grpc_url, default_blueprint=blueprint)
-            url = f"http://{LOCALHOST}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
-            viewer = Viewer(rec=rec, mode=mode, url=url, rrd_path=None, server=server)
-            print(f"Rerun web viewer: {url}", flush=True)
-    except BaseException:
-        viewer.close(publish=False)
-        raise
-    return viewer
-
-
 # --------------------------------------------------------------------------- replay
 
 
@@ -980,7 +750,7 @@ def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = No
 
     Parameters
     ----------
-    mcap_path : a recording written by ``harness.io.record.McapRecorder``.
+    mcap_path : a recording written by ``harness.io.mcap_writer.McapRecorder``.
     mode, rrd_path, grpc_port, web_port : as ``open_viewer``.
     recording_id : Rerun recording id; default the file's stem.
 
@@ -1009,44 +779,3 @@ def replay(mcap_path: str | Path, *, mode: str, rrd_path: str | Path | None = No
     if mode != "serve":
         viewer.close()
     return viewer
-
-
-def replay_main(path: str | Path, *, save: str | Path | None = None, spawn: bool = False,
-                serve: bool = False, grpc_port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT,
-                cancel: CancelToken | None = None) -> int:
-    """``harness replay FILE.mcap [--save OUT.rrd | --spawn | --serve]``: returns the exit code.
-
-    Exactly one of ``save``, ``spawn``, ``serve`` must be given. Expected errors
-    print one line to stderr and return 2. ``--serve`` keeps serving until SIGINT
-    (Ctrl-C) or SIGTERM (through ``signals_cancel``), or until the server exits,
-    then stops the server and returns 0.
-
-    Parameters
-    ----------
-    path : the MCAP recording.
-    save : write the view to this .rrd file.
-    spawn : open a native viewer.
-    serve : serve the view on localhost (``grpc_port``, ``web_port``) until stopped.
-    grpc_port, web_port : as ``open_viewer``.
-    cancel : the token that stops ``serve`` (the CLI's); default a new one.
-    """
-    chosen = [m for m, on in (("save", save is not None), ("spawn", spawn), ("serve", serve)) if on]
-    if len(chosen) != 1:
-        print("harness: error: replay: choose exactly one of --save OUT.rrd, --spawn, --serve", file=sys.stderr)
-        return 2
-    try:
-        viewer = replay(path, mode=chosen[0], rrd_path=save, grpc_port=grpc_port, web_port=web_port)
-    except (RecordingError, ViewerError, OSError) as e:
-        print(f"harness: error: {e}", file=sys.stderr)
-        return 2
-    if chosen[0] == "save":
-        print(f"wrote {viewer.rrd_path}")
-    elif chosen[0] == "serve":
-        print("serving; press Ctrl-C to stop", flush=True)
-        try:
-            with signals_cancel(cancel) as token:
-                while viewer.server.poll() is None and not token.requested:
-                    time.sleep(SERVE_POLL_S)
-        finally:
-            viewer.close()
-    return 0

@@ -44,7 +44,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
-from harness.io.record import protobuf_messages
+from harness.io.mcap_schema import protobuf_messages
 
 #: Version of the protocol above; a client of another version is refused.
 PROTOCOL_VERSION = 1

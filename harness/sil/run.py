@@ -34,7 +34,9 @@ import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import STAGES, Config, ConfigError, load_config, parse_case, rng_for, to_toml, validate
-from harness.io import artifacts, record, recording, view
+from harness.io import artifacts, stage_recordings, view
+from harness.io.mcap_schema import MESSAGES_PREFIX
+from harness.io.mcap_writer import McapRecorder
 from harness.io import ownership
 from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
 from harness.progress import Reporter
@@ -69,8 +71,8 @@ TIMING_COLUMNS = ("tick_interval_s", "round_trip_s", "compute_s")
 TOPIC_MISSED = "/sil/missed"
 #: The wire messages, as sent and received (the protocol's own protobuf schemas): log time = the
 #: simulated time of the tick they belong to, publish time = the plant's monotonic send / receive time.
-TOPIC_SENSOR = record.MESSAGES_PREFIX + "sil/sensor"
-TOPIC_ACTUATOR = record.MESSAGES_PREFIX + "sil/actuator"
+TOPIC_SENSOR = MESSAGES_PREFIX + "sil/sensor"
+TOPIC_ACTUATOR = MESSAGES_PREFIX + "sil/actuator"
 #: Environment variable giving a ``--controller-cmd`` child the server's address (``unix:PATH`` or
 #: ``tcp:HOST:PORT``); ``{address}`` in the command is replaced by it too.
 ADDRESS_ENV = "MOMS_SIL_ADDRESS"
@@ -238,7 +240,7 @@ class TimingHook:
     session: server.SilSession
     period_s: float
 
-    def __call__(self, rec: record.McapRecorder, rv: view.RunView, b: LoopBlock) -> None:
+    def __call__(self, rec: McapRecorder, rv: view.RunView, b: LoopBlock) -> None:
         log = self.session.log
         k = np.rint(b.t_s / self.period_s).astype(np.int64)
         ok = log.recv_ns[k] > 0
@@ -389,7 +391,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
                                     n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
                                     held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
-        sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
+        sinks = stage_recordings.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
                                     metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
                                                       "client": name, "protocol_version":
                                                           str(pb.PROTOCOL_VERSION)}},

@@ -119,44 +119,114 @@ class TrussSpec:
 
 
 @dataclass(frozen=True, eq=False)
-class Truss:
-    """Assembled truss.
+class TrussLayout:
+    """Nodes, bars and DOF of a planar truss, and its small-displacement kinematics.
+
+    The one place the truss's layout and kinematics are written: ``Truss`` (the assembled
+    model) and ``TrussGeometry`` (what a recording stores) are both layouts.
 
     Attributes
     ----------
-    spec : the generating ``TrussSpec``.
     node_names : (n_nodes,) names.
-    node_xy : (n_nodes, 2) array, m; columns are world x and z.
+    node_xy : (n_nodes, 2) float array, m; columns are world x and z.
     bars : (n_bars, 2) int array of node indices.
-    dof_names : (n_dof,) free DOF names ``<node>_<x|z>``, in MuJoCo joint order.
-    dof_node : (n_dof,) node index of each DOF; dof_dir : (n_dof,) 0 for x, 1 for z.
-    M : (n_dof, n_dof) lumped (diagonal) mass matrix, kg.
-    K : (n_dof, n_dof) stiffness matrix, N/m, assembled from EA/L e e^T.
-    actuator_names, sensor_names : names of inputs and velocity outputs.
-    node_mass_kg : (n_nodes,) lumped mass of each node (node mass + half of each attached bar), kg.
-    B_force : (n_dof, n_u) force influence matrix (unit force at the DOF).
-    C_vel : (n_y, n_dof) velocity selection matrix (collocated sensors first).
+    dof_names : (n_dof,) free DOF names ``<node>_<x|z>``, in MuJoCo joint order; the columns of q.
+    dof_node : (n_dof,) int array, node index of each DOF.
+    dof_dir : (n_dof,) int array, 0 for x, 1 for z.
+    actuator_names, sensor_names : (n_u,) names of the force inputs, (n_y,) of the velocity outputs.
     """
 
-    spec: TrussSpec
     node_names: tuple[str, ...]
     node_xy: np.ndarray
     bars: np.ndarray
     dof_names: tuple[str, ...]
     dof_node: np.ndarray
     dof_dir: np.ndarray
-    M: np.ndarray
-    K: np.ndarray
     actuator_names: tuple[str, ...]
     sensor_names: tuple[str, ...]
-    B_force: np.ndarray
-    C_vel: np.ndarray
-    bar_stiffness_n_m: np.ndarray = field(repr=False)
-    node_mass_kg: np.ndarray = field(repr=False)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_names)
+
+    @property
+    def n_bars(self) -> int:
+        return self.bars.shape[0]
 
     @property
     def n_dof(self) -> int:
         return len(self.dof_names)
+
+    @property
+    def bar_length_m(self) -> np.ndarray:
+        """(n_bars,) undeformed bar lengths, m."""
+        d = self.node_xy[self.bars[:, 1]] - self.node_xy[self.bars[:, 0]]
+        return np.hypot(d[:, 0], d[:, 1])
+
+    def nodal_displacement(self, q: np.ndarray) -> np.ndarray:
+        """Displacement of every node (zero at fixed nodes).
+
+        Parameters
+        ----------
+        q : (n, n_dof) array of DOF displacements, m.
+
+        Returns
+        -------
+        (n, n_nodes, 2) array, m; last axis is world x, z.
+        """
+        d = np.zeros((q.shape[0], self.n_nodes, 2))
+        d[:, self.dof_node, self.dof_dir] = q
+        return d
+
+    def node_positions(self, q: np.ndarray, *, magnification: float = 1.0) -> np.ndarray:
+        """Node positions x0 + magnification * d, (n, n_nodes, 2) array, m (world x, z)."""
+        return self.node_xy[None, :, :] + magnification * self.nodal_displacement(q)
+
+    def bar_strain(self, q: np.ndarray) -> np.ndarray:
+        """Axial bar strain (elongation / length), linearized in q.
+
+        eps_b = e_b . (d_j - d_i) / L_b with e_b the unit vector from node i to j, the
+        same small-displacement kinematics as the stiffness matrix K.
+
+        Parameters
+        ----------
+        q : (n, n_dof) array of DOF displacements, m.
+
+        Returns
+        -------
+        (n, n_bars) array, dimensionless; positive is tension.
+        """
+        d = self.nodal_displacement(q)
+        length = self.bar_length_m
+        e = (self.node_xy[self.bars[:, 1]] - self.node_xy[self.bars[:, 0]]) / length[:, None]
+        rel = d[:, self.bars[:, 1], :] - d[:, self.bars[:, 0], :]
+        return np.einsum("nbk,bk->nb", rel, e) / length
+
+
+@dataclass(frozen=True, eq=False)
+class Truss(TrussLayout):
+    """Assembled truss: its layout (``TrussLayout``) with mass, stiffness and I/O matrices.
+
+    Attributes
+    ----------
+    node_names, node_xy, bars, dof_names, dof_node, dof_dir, actuator_names, sensor_names :
+        as ``TrussLayout``.
+    spec : the generating ``TrussSpec``.
+    M : (n_dof, n_dof) lumped (diagonal) mass matrix, kg.
+    K : (n_dof, n_dof) stiffness matrix, N/m, assembled from EA/L e e^T.
+    B_force : (n_dof, n_u) force influence matrix (unit force at the DOF).
+    C_vel : (n_y, n_dof) velocity selection matrix (collocated sensors first).
+    bar_stiffness_n_m : (n_bars,) axial stiffness EA/L of each bar, N/m.
+    node_mass_kg : (n_nodes,) lumped mass of each node (node mass + half of each attached bar), kg.
+    """
+
+    spec: TrussSpec
+    M: np.ndarray
+    K: np.ndarray
+    B_force: np.ndarray
+    C_vel: np.ndarray
+    bar_stiffness_n_m: np.ndarray = field(repr=False)
+    node_mass_kg: np.ndarray = field(repr=False)
 
     @property
     def actuator_dof(self) -> np.ndarray:
@@ -180,6 +250,66 @@ class Truss:
 
     def dof_index(self, node: str, direction: str) -> int:
         return self.dof_names.index(f"{node}_{direction}")
+
+
+
+@dataclass(frozen=True, eq=False)
+class TrussGeometry(TrussLayout):
+    """What a view needs to draw the truss: its layout, the DOF of actuators and sensors, the bay length.
+
+    Derived from a ``Truss`` by ``from_truss``; a recording stores it
+    (``harness.io.mcap_schema``) and reads it back without the model.
+
+    Attributes
+    ----------
+    node_names, node_xy, bars, dof_names, dof_node, dof_dir, actuator_names, sensor_names :
+        as ``TrussLayout``.
+    actuator_dof : (n_u,) int array, DOF of each force.
+    sensor_dof : (n_y,) int array, DOF of each velocity sensor.
+    bay_length_m : bay length, m (the length scale of the drawing).
+    """
+
+    actuator_dof: np.ndarray
+    sensor_dof: np.ndarray
+    bay_length_m: float
+
+    @classmethod
+    def from_truss(cls, truss: Truss) -> TrussGeometry:
+        """Geometry of a ``Truss`` (DOF of inputs and sensors from its B and C)."""
+        geometry = cls(
+            node_names=tuple(truss.node_names), node_xy=np.array(truss.node_xy, dtype=float),
+            bars=np.array(truss.bars, dtype=np.int64), dof_names=tuple(truss.dof_names),
+            dof_node=np.array(truss.dof_node, dtype=np.int64), dof_dir=np.array(truss.dof_dir, dtype=np.int64),
+            actuator_names=tuple(truss.actuator_names), actuator_dof=np.asarray(truss.actuator_dof, dtype=np.int64),
+            sensor_names=tuple(truss.sensor_names), sensor_dof=np.asarray(truss.sensor_dof, dtype=np.int64),
+            bay_length_m=float(truss.spec.bay_length_m))
+        geometry.validate()
+        return geometry
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent field."""
+        n_nodes, n_dof = self.n_nodes, self.n_dof
+        if self.node_xy.shape != (n_nodes, 2) or not np.all(np.isfinite(self.node_xy)):
+            raise ValueError(f"geometry.node_xy has shape {self.node_xy.shape}: must be finite ({n_nodes}, 2)")
+        if self.bars.ndim != 2 or self.bars.shape[1] != 2 or self.bars.size == 0:
+            raise ValueError(f"geometry.bars has shape {self.bars.shape}: must be (n_bars >= 1, 2)")
+        for key, arr, upper in (("bars", self.bars, n_nodes), ("dof_node", self.dof_node, n_nodes),
+                                ("dof_dir", self.dof_dir, 2), ("actuator_dof", self.actuator_dof, n_dof),
+                                ("sensor_dof", self.sensor_dof, n_dof)):
+            if arr.size and (arr.min() < 0 or arr.max() >= upper):
+                raise ValueError(f"geometry.{key} has values in [{arr.min()}, {arr.max()}]: must be in [0, {upper})")
+        for key, arr, names in (("dof_node", self.dof_node, self.dof_names),
+                                ("dof_dir", self.dof_dir, self.dof_names),
+                                ("actuator_dof", self.actuator_dof, self.actuator_names),
+                                ("sensor_dof", self.sensor_dof, self.sensor_names)):
+            if arr.shape != (len(names),):
+                raise ValueError(f"geometry.{key} has shape {arr.shape}: must be ({len(names)},), one per name")
+        if len(set(zip(self.dof_node.tolist(), self.dof_dir.tolist()))) != n_dof:
+            raise ValueError("geometry.dof_node/dof_dir: two DOF are the same node and direction")
+        if np.any(self.bar_length_m <= 0):
+            raise ValueError("geometry.bars: a bar has zero length")
+        if not np.isfinite(self.bay_length_m) or self.bay_length_m <= 0:
+            raise ValueError(f"geometry.bay_length_m = {self.bay_length_m!r}: must be a finite number > 0")
 
 
 def _bar_list(spec: TrussSpec) -> list[tuple[int, int]]:

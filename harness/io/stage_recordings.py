@@ -1,4 +1,4 @@
-"""MCAP records (and the Rerun view) of the impulse tests and of each closed-loop case.
+"""What a run's stages record: the MCAP (and the Rerun view) of the impulse tests and of each closed-loop case.
 
 MCAP is the record, Rerun a view of the same blocks: ``case_sink`` hands every block of
 the closed loop to both, and ``harness replay`` rebuilds the view from the MCAP alone.
@@ -13,16 +13,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.io import record, view
+from harness.io import view
+from harness.io.mcap_schema import TOPIC_U, TOPIC_V, TOPIC_W, TOPIC_XHAT, TOPIC_Y, TOPIC_Z
+from harness.io.mcap_writer import McapRecorder
+from harness.io.viewer import open_viewer
 from harness.io.rundir import CONFIG, RunDir, versions
 from harness.sim.closed_loop import LoopBlock
-from harness.sim.truss import Truss
+from harness.sim.truss import Truss, TrussGeometry
 from harness.stages.closed_loop import CasePlan
 from harness.stages.impulse import ImpulseResult
 
 IMPULSE_MCAP = "impulse.mcap"
 #: Signal topics of a closed-loop record, in logging order.
-SIGNAL_TOPICS = (record.TOPIC_Y, record.TOPIC_U, record.TOPIC_W, record.TOPIC_V, record.TOPIC_Z, record.TOPIC_XHAT)
+SIGNAL_TOPICS = (TOPIC_Y, TOPIC_U, TOPIC_W, TOPIC_V, TOPIC_Z, TOPIC_XHAT)
 
 
 def record_impulse(run: RunDir, impulse: ImpulseResult, truss: Truss) -> None:
@@ -38,8 +41,8 @@ def record_impulse(run: RunDir, impulse: ImpulseResult, truss: Truss) -> None:
     meta = {"seed": str(impulse.seed), "dt_s": repr(float(t[1] - t[0])),
             "noise_rms_fraction": repr(impulse.noise_rms_fraction),
             "convention": "unit-sample ZOH force pulse, 1 N over [0, dt) on one input; outputs sampled at k dt"}
-    with record.McapRecorder(run.path(IMPULSE_MCAP), metadata={"run": meta, "versions": versions()},
-                             geometry=record.TrussGeometry.from_truss(truss)) as rec:
+    with McapRecorder(run.path(IMPULSE_MCAP), metadata={"run": meta, "versions": versions()},
+                             geometry=TrussGeometry.from_truss(truss)) as rec:
         rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
         for j, a in enumerate(truss.actuator_names):
             for kind, data in (("y_noisy", Yn), ("y_clean", Y)):
@@ -57,13 +60,13 @@ def signal_names(truss: Truss, feedback_rows: tuple[int, ...], n_c: int) -> dict
     n_c : controller states (the xhat columns).
     """
     z_names = [truss.sensor_names[i] for i in feedback_rows]
-    return {record.TOPIC_Y: (list(truss.sensor_names), "m/s"), record.TOPIC_U: (list(truss.actuator_names), "N"),
-            record.TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
-            record.TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), record.TOPIC_Z: (z_names, "m/s"),
-            record.TOPIC_XHAT: ([f"xi{i}" for i in range(n_c)], "1")}
+    return {TOPIC_Y: (list(truss.sensor_names), "m/s"), TOPIC_U: (list(truss.actuator_names), "N"),
+            TOPIC_W: ([f"w_{a[2:]}" for a in truss.actuator_names], "N"),
+            TOPIC_V: ([f"noise_{s}" for s in z_names], "m/s"), TOPIC_Z: (z_names, "m/s"),
+            TOPIC_XHAT: ([f"xi{i}" for i in range(n_c)], "1")}
 
 
-def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
+def record_block(rec: McapRecorder, rv: view.RunView, b: LoopBlock,
                  names: dict[str, tuple[list[str], str]]) -> None:
     """One block of the loop into the MCAP record and the Rerun view (the same data to both).
 
@@ -73,7 +76,7 @@ def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
 
     Parameters
     ----------
-    rec : harness.io.record.McapRecorder
+    rec : harness.io.mcap_writer.McapRecorder
         The open MCAP recorder of the case.
     rv : harness.io.view.RunView
         The Rerun view of the case.
@@ -84,8 +87,8 @@ def record_block(rec: record.McapRecorder, rv: view.RunView, b: LoopBlock,
     names : dict of str to (list of str, str)
         Per signal topic its column names and unit, as made by ``signal_names``.
     """
-    for topic, data in ((record.TOPIC_Y, b.y), (record.TOPIC_U, b.u), (record.TOPIC_W, b.w),
-                        (record.TOPIC_V, b.v), (record.TOPIC_Z, b.z), (record.TOPIC_XHAT, b.xhat)):
+    for topic, data in ((TOPIC_Y, b.y), (TOPIC_U, b.u), (TOPIC_W, b.w),
+                        (TOPIC_V, b.v), (TOPIC_Z, b.z), (TOPIC_XHAT, b.xhat)):
         if data.shape[1] == 0:  # xhat of an external controller (harness.sil): its state is its own
             continue
         n, unit = names[topic]
@@ -180,7 +183,7 @@ class CaseSinks:
     run : the run directory (config.toml is attached to every record).
     truss : geometry and names.
     seed : the run's seed (metadata).
-    rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
+    rerun : viewer mode, one of ``harness.io.viewer.VIEWER_MODES`` (``"save"`` writes the .rrd).
     metadata : further MCAP metadata records (e.g. ``harness.sil``'s ``sil`` record).
     block_hook : called after each block is recorded, with the open recorder, the Rerun view and
         the block (``harness.sil`` adds its wire messages and timing); must be picklable for workers.
@@ -192,7 +195,7 @@ class CaseSinks:
     seed: int
     rerun: str
     metadata: dict[str, dict[str, str]] | None = None
-    block_hook: Callable[[record.McapRecorder, view.RunView, LoopBlock], None] | None = None
+    block_hook: Callable[[McapRecorder, view.RunView, LoopBlock], None] | None = None
     extra_signal_topics: tuple[str, ...] = ()
 
     @contextlib.contextmanager
@@ -205,11 +208,11 @@ class CaseSinks:
             The planned case (names the files; metadata and attachments).
         """
         run, truss, rerun = self.run, self.truss, self.rerun
-        geometry = record.TrussGeometry.from_truss(truss)
+        geometry = TrussGeometry.from_truss(truss)
         mcap_rel, rrd_rel = case_paths(plan)
-        analytic_rms = {record.TOPIC_Y: float(np.sqrt(plan.sampled.sigma_y)),
-                        record.TOPIC_U: float(np.sqrt(plan.sampled.sigma_u))}
-        viewer = view.open_viewer(rerun, rrd_path=run.path(rrd_rel) if rerun == "save" else None,
+        analytic_rms = {TOPIC_Y: float(np.sqrt(plan.sampled.sigma_y)),
+                        TOPIC_U: float(np.sqrt(plan.sampled.sigma_u))}
+        viewer = open_viewer(rerun, rrd_path=run.path(rrd_rel) if rerun == "save" else None,
                                   recording_id=plan.case.name,
                                   blueprint=view.default_blueprint(geometry,
                                                                    [*SIGNAL_TOPICS, *self.extra_signal_topics]))
@@ -222,7 +225,7 @@ class CaseSinks:
             if hook is not None:
                 hook(rec, rv, b)
 
-        with record.McapRecorder(run.path(mcap_rel), geometry=geometry, metadata=meta) as rec, \
+        with McapRecorder(run.path(mcap_rel), geometry=geometry, metadata=meta) as rec, \
                 view.RunView(viewer.rec, geometry, analytic_rms=analytic_rms) as rv:
             rec.add_attachment("controller.npz", controller_npz(plan), "application/x-npz")
             rec.add_attachment("config.toml", (run.root / CONFIG).read_bytes(), "application/toml")
@@ -242,7 +245,7 @@ def case_sinks(run: RunDir, truss: Truss, *, seed: int, rerun: str) -> CaseSinks
     run : the run directory (config.toml is attached to every record).
     truss : geometry and names.
     seed : the run's seed (metadata).
-    rerun : viewer mode, one of ``harness.io.view.VIEWER_MODES`` (``"save"`` writes the .rrd).
+    rerun : viewer mode, one of ``harness.io.viewer.VIEWER_MODES`` (``"save"`` writes the .rrd).
 
     Returns
     -------
