@@ -26,7 +26,7 @@ import numpy as np
 import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is imported)
 from harness.config import load_config, parse_case, rng_for
 from harness.io import artifacts
-from harness.report import figures
+from harness.report import charts
 from harness.stages import closed_loop as stage
 from moms import lqg
 
@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{c}: sigma_y delay cost {100 * (sy[1] / sy[0] - 1):+.3f} % (delay-free design), "
               f"{100 * (sy[2] / sy[0] - 1):+.3f} % (delay-aware design)")
     if args.figure:
-        figures.plot_delay_study(cases, grid("sigma_y"), grid("estimate_sigma_y"), grid("estimate_se_sigma_y"),
-                                 [v[0] for v in VARIANTS], Path(args.figure))
+        charts.plot_delay_study(cases, grid("sigma_y"), grid("estimate_sigma_y"), grid("estimate_se_sigma_y"),
+                                [v[0] for v in VARIANTS], Path(args.figure))
     if args.json:
         Path(args.json).write_text(json.dumps({"run": str(run), "duration_s": args.duration_s, "rows": rows},
                                               indent=2) + "\n")

@@ -4,7 +4,7 @@
 
 Each stage is a function from typed results to a typed result (``harness.stages``);
 after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.stage_recordings``)
-and figures (``harness.report.plots``) are written, then the manifest. ``report.md``
+and figures (``harness.report.stage_figures``) are written, then the manifest. ``report.md``
 is written after ``control`` and again after ``closed_loop``.
 """
 
@@ -26,7 +26,8 @@ from harness.progress import Reporter
 from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, RunLock, abandon, as_disk_full,
                                discard_replaced, new_run_dir, read_manifest, release_space, reserve_space,
                                write_manifest, write_text)
-from harness.report import plots
+from harness.report import stage_figures
+from harness.report.tables import write_tables_markdown
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
@@ -163,7 +164,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
             artifacts.write_plant(run, p)
             with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                plots.plot_plant(run, p)
+                stage_figures.plot_plant(run, p)
             prog.summary["plant"] = p.summary()
         if "impulse" in wanted:
             with prog.stage("impulse"):
@@ -174,7 +175,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_impulse(run, imp)
+                    stage_figures.plot_impulse(run, imp)
                 stage_recordings.record_impulse(run, imp, p.truss)
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
@@ -191,15 +192,16 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_identify(run, ident, p, imp)
+                    stage_figures.plot_identify(run, ident, p, imp)
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
                 ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
                               progress=inner)
                 artifacts.write_control(run, ctl)
+                write_tables_markdown(run, ctl)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_control(run, ctl, p, cfg)
+                    stage_figures.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
@@ -241,7 +243,7 @@ def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantRe
                      workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)
     with _immediate(cancel):
-        plots.plot_closed_loop(run, cl)
+        stage_figures.plot_closed_loop(run, cl)
     return cl
 
 

@@ -13,7 +13,8 @@ import io
 import numpy as np
 import pytest
 
-from harness.report.tables import NOT_APPLICABLE, TABLE_DIGITS, table_to_csv, table_to_markdown
+from harness.io.artifacts import table_to_csv
+from harness.report.tables import NOT_APPLICABLE, TABLE_DIGITS, table_to_markdown
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.mass_stiffness import build_moms
 from moms.reduction import Table1Row, Table2Row, table1_rows, table2_rows

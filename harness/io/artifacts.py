@@ -10,6 +10,10 @@ the identify, control and closed-loop results are in ``results/<stage>.npz``.
 
 from __future__ import annotations
 
+import csv
+import io
+from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +21,13 @@ import numpy as np
 from harness.config import Config, load_config
 from harness.io import codec
 from harness.io.rundir import CONFIG, RunDir, save_npz, write_text
-from harness.report.tables import table_to_csv, table_to_markdown
 from harness.sim.plant import TruthModel
 from harness.stages.closed_loop import COVARIANCE_COLUMNS, ClosedLoopResult, CovarianceRow
 from harness.stages.control import ControlResult
 from harness.stages.identify import IdentifyResult, rejected_reason
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import PlantResult, model_for, plant_from_mjcf, plant_result
+from moms.reduction import Table1Row, Table2Row
 from moms.rigid import RIGID_MAX_HZ
 
 TRUTH = "truth.npz"
@@ -253,21 +257,45 @@ def _csv_text(text: str) -> str:
 # --------------------------------------------------------------------------- control
 
 
+def table_to_csv(rows: Sequence[Table1Row] | Sequence[Table2Row]) -> str:
+    """CSV text of table rows: header = field names, floats at full precision (``repr``), ``None`` empty.
+
+    Parameters
+    ----------
+    rows : sequence of Table1Row or Table2Row
+        Non-empty, all of one type.
+
+    Returns
+    -------
+    str
+        CSV with ``"\\n"`` line endings; ``float(cell)`` gives back every float exactly.
+    """
+    if not rows:
+        raise ValueError("rows is empty: nothing to format")
+    names = [f.name for f in fields(rows[0])]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    for row in rows:
+        w.writerow(["" if (v := getattr(row, n)) is None else (repr(v) if isinstance(v, float) else v)
+                    for n in names])
+    return buf.getvalue()
+
+
 def write_control(run: RunDir, res: ControlResult) -> None:
-    """table1/table2 (.csv, .md), lqg.csv and results/control.npz.
+    """table1.csv, table2.csv, lqg.csv and results/control.npz (the Markdown tables are the report's).
 
     Parameters
     ----------
     run : harness.io.rundir.RunDir
         The run directory written into (parent folders are created).
     res : harness.stages.control.ControlResult
-        The control stage's result: Table 1 and Table 2 rows (CSV and Markdown), the
+        The control stage's result: Table 1 and Table 2 rows (CSV, ``table_to_csv``), the
         LQG sweep rows (``lqg.csv``, columns ``LQG_COLUMNS``; sigma_y in (m/s)^2,
         sigma_u in N^2) and the whole result in ``results/control.npz``.
     """
     for name, rows in (("table1", res.table1), ("table2", res.table2)):
         write_text(run.path(f"{name}.csv"), table_to_csv(rows))
-        write_text(run.path(f"{name}.md"), table_to_markdown(rows))
     write_text(run.path("lqg.csv"), _csv(LQG_COLUMNS, list(res.sweep)))
     codec.save(result_path(run, "control"), res)
 

@@ -22,29 +22,10 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import SchemaEncoding
 
 from harness.io.mcap_schema import (
-    DEFAULT_TIMELINE,
-    FOOTER_BODY_B,
-    FOOTER_CRC_AND_MAGIC_B,
-    FORMAT_METADATA,
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    MCAP_MAGIC,
-    MESSAGES_PREFIX,
-    RECORD_HEAD_B,
-    RESERVED_PREFIX,
-    SCHEMA_GEOMETRY,
-    SCHEMA_POINT_CLOUD,
-    SCHEMA_SCENE_UPDATE,
-    SCHEMA_SIGNAL_BLOCK,
-    TOPIC_FRAMES_Q,
-    TOPIC_GEOMETRY,
-    TOPIC_NODES,
-    TOPIC_SCENE,
-    RecordingError,
-    SignalBlockMsg,
-    TrussGeometryMsg,
-    geometry_from_message,
-)
+    DEFAULT_TIMELINE, FOOTER_BODY_B, FOOTER_CRC_AND_MAGIC_B, FORMAT_METADATA, FORMAT_NAME, FORMAT_VERSION,
+    MCAP_MAGIC, MESSAGES_PREFIX, RECORD_HEAD_B, RESERVED_PREFIX, SCHEMA_GEOMETRY, SCHEMA_POINT_CLOUD,
+    SCHEMA_SCENE_UPDATE, SCHEMA_SIGNAL_BLOCK, TOPIC_FRAMES_Q, TOPIC_GEOMETRY, TOPIC_NODES, TOPIC_SCENE,
+    RecordingError, SignalBlockMsg, TrussGeometryMsg, geometry_from_message)
 from harness.io.partial_files import final_path, is_partial_path
 from harness.sim.truss import TrussGeometry
 

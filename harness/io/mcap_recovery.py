@@ -52,21 +52,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from harness.io.mcap_reader import read_path
 from harness.io.mcap_schema import (
-    DATA_OPCODES,
-    DEFAULT_CHUNK_SIZE_B,
-    FORMAT_METADATA,
-    FORMAT_NAME,
-    MCAP_MAGIC,
-    RECORD_HEAD_B,
-    RECOVERY_METADATA,
-    TOPIC_FRAMES_Q,
-    TOPIC_GEOMETRY,
-    TOPIC_NODES,
-    TOPIC_SCENE,
-    RecordingError,
-    RecordingExistsError,
-    SignalBlockMsg,
-)
+    DATA_OPCODES, DEFAULT_CHUNK_SIZE_B, FORMAT_METADATA, FORMAT_NAME, MCAP_MAGIC, RECORD_HEAD_B, RECOVERY_METADATA,
+    TOPIC_FRAMES_Q, TOPIC_GEOMETRY, TOPIC_NODES, TOPIC_SCENE, RecordingError, RecordingExistsError, SignalBlockMsg)
 from harness.io.mcap_writer import start_writer
 from harness.io.partial_files import PARTIAL_INFIX, is_partial_path, partial_exists_error, partial_path, rename_finished
 

@@ -37,34 +37,11 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from harness.io.mcap_schema import (
-    DEFAULT_CHUNK_SIZE_B,
-    DEFAULT_FRAME_RATE_HZ,
-    DEFAULT_LIBRARY,
-    DEFAULT_TIMELINE,
-    FORMAT_METADATA,
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    MESSAGES_PREFIX,
-    NS_PER_S,
-    RESERVED_PREFIX,
-    SCENE_BAR_RGBA,
-    SCENE_BAR_THICKNESS_M,
-    SCENE_ENTITY_ID,
-    SCHEMA_GEOMETRY,
-    SCHEMA_POINT_CLOUD,
-    SCHEMA_SCENE_UPDATE,
-    SCHEMA_SIGNAL_BLOCK,
-    TOPIC_FRAMES_Q,
-    TOPIC_GEOMETRY,
-    TOPIC_NODES,
-    TOPIC_SCENE,
-    WORLD_FRAME,
-    FrameDecimator,
-    RecordingError,
-    SignalBlockMsg,
-    TrussGeometryMsg,
-    geometry_message,
-)
+    DEFAULT_CHUNK_SIZE_B, DEFAULT_FRAME_RATE_HZ, DEFAULT_LIBRARY, DEFAULT_TIMELINE, FORMAT_METADATA, FORMAT_NAME,
+    FORMAT_VERSION, MESSAGES_PREFIX, NS_PER_S, RESERVED_PREFIX, SCENE_BAR_RGBA, SCENE_BAR_THICKNESS_M,
+    SCENE_ENTITY_ID, SCHEMA_GEOMETRY, SCHEMA_POINT_CLOUD, SCHEMA_SCENE_UPDATE, SCHEMA_SIGNAL_BLOCK, TOPIC_FRAMES_Q,
+    TOPIC_GEOMETRY, TOPIC_NODES, TOPIC_SCENE, WORLD_FRAME, FrameDecimator, RecordingError, SignalBlockMsg,
+    TrussGeometryMsg, geometry_message)
 from harness.io.partial_files import create_partial, partial_path, rename_finished
 from harness.sim.truss import TrussGeometry
 

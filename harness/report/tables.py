@@ -1,16 +1,16 @@
-"""Text of the seed's Tables 1-2 (Markdown for the report, CSV for the data): pure functions, no file I/O.
+"""Markdown of the seed's Tables 1-2: ``table1.md``, ``table2.md`` and the tables of ``report.md``.
 
 The rows come from ``moms.reduction.table1_rows`` / ``table2_rows``; this module only
-formats them and never recomputes a number.
+formats them and never recomputes a number. Their CSV (the data) is
+``harness.io.artifacts``' (``table_to_csv``, ``write_control``).
 """
 
 from __future__ import annotations
 
-import csv
-import io
-from dataclasses import fields
 from typing import Sequence
 
+from harness.io.rundir import RunDir, write_text
+from harness.stages.control import ControlResult
 from moms.reduction import Table1Row, Table2Row
 
 #: Decimals printed in the Markdown tables (the seed prints 4).
@@ -53,26 +53,15 @@ def table_to_markdown(rows: Sequence[Table1Row] | Sequence[Table2Row], *, digits
     return "\n".join(lines) + "\n"
 
 
-def table_to_csv(rows: Sequence[Table1Row] | Sequence[Table2Row]) -> str:
-    """CSV text of table rows: header = field names, floats at full precision (``repr``), ``None`` empty.
+def write_tables_markdown(run: RunDir, res: ControlResult) -> None:
+    """``table1.md`` and ``table2.md`` of a run (beside the CSV that ``harness.io.artifacts.write_control`` writes).
 
     Parameters
     ----------
-    rows : sequence of Table1Row or Table2Row
-        Non-empty, all of one type.
-
-    Returns
-    -------
-    str
-        CSV with ``"\\n"`` line endings; ``float(cell)`` gives back every float exactly.
+    run : harness.io.rundir.RunDir
+        The run directory written into.
+    res : harness.stages.control.ControlResult
+        The control stage's result: its Table 1 and Table 2 rows.
     """
-    if not rows:
-        raise ValueError("rows is empty: nothing to format")
-    names = [f.name for f in fields(rows[0])]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    for row in rows:
-        w.writerow(["" if (v := getattr(row, n)) is None else (repr(v) if isinstance(v, float) else v)
-                    for n in names])
-    return buf.getvalue()
+    for name, rows in (("table1", res.table1), ("table2", res.table2)):
+        write_text(run.path(f"{name}.md"), table_to_markdown(rows))

@@ -1,7 +1,7 @@
 """The software-in-the-loop wire protocol: messages, framing, and what a client did wrong.
 
 One definition of the messages (protobuf, proto3, package ``moms_harness.sil``, built at
-runtime like ``harness.io.record``'s) is used on the wire and in the MCAP record. Every
+runtime like ``harness.io.mcap_schema``'s) is used on the wire and in the MCAP record. Every
 field is a scalar or a packed repeated double / a repeated string, so a client in any language
 can encode and decode the messages by hand (``examples/sil_client.c`` does, with libc only).
 

@@ -40,7 +40,7 @@ from harness.io.mcap_writer import McapRecorder
 from harness.io import ownership
 from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
 from harness.progress import Reporter
-from harness.report import figures
+from harness.report import charts
 from harness.report.sil import sil_markdown
 from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir, reading_run
 from harness.sil import export, protocol as pb, server
@@ -435,10 +435,10 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     write_text(run.path(SIL_CSV), sil_csv(summary["sil"], res))
     log, n = session.log, session.log.ticks
     ok = log.recv_ns[:n] > 0
-    figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
-                                   deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
-                                   misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
-                                   f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
+    charts.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
+                                  deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
+                                  misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
+                                  f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
     t = timing
     progress.line(f"SIL {mode}: {t.ticks} ticks, round trip p50 / p99 / max {t.round_trip_p50_us:.1f} / "
                   f"{t.round_trip_p99_us:.1f} / {t.round_trip_max_us:.1f} us, client compute p50 "

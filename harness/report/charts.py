@@ -1,4 +1,4 @@
-"""Matplotlib figures (PNG) for the run directory and the README."""
+"""Matplotlib charts (PNG) drawn from arrays: one function per kind of chart; ``stage_figures`` feeds them results."""
 
 from __future__ import annotations
 
@@ -86,7 +86,7 @@ def draw_truss(truss: Truss, path: Path) -> None:
     _save(fig, path)
 
 
-def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sensor_names: tuple[str, ...],
+def plot_impulse_responses(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sensor_names: tuple[str, ...],
                  actuator_names: tuple[str, ...], path: Path, *, window_s: float = 0.5) -> None:
     """Impulse responses (noisy over clean) of every channel over the first ``window_s`` s."""
     n_t, n_y, n_u = Y_clean.shape
@@ -107,14 +107,6 @@ def plot_impulse(t_s: np.ndarray, Y_clean: np.ndarray, Y_noisy: np.ndarray, sens
     fig.suptitle("Impulse responses (unit-sample 1 N pulse): noise-free (blue) and with noise (grey)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
-
-
-def freq_response(a: np.ndarray, b: np.ndarray, c: np.ndarray, omega_rad_s: np.ndarray) -> np.ndarray:
-    """G(i w) = C (i w I - A)^-1 B at each frequency: (n_w, n_y, n_u) complex, via an eigendecomposition."""
-    lam, v = np.linalg.eig(a)
-    cb = c @ v
-    bb = np.linalg.solve(v, b)
-    return np.einsum("yk,wk,ku->wyu", cb, 1.0 / (1j * omega_rad_s[:, None] - lam[None, :]), bb)
 
 
 def plot_order_convergence(orders: np.ndarray, kbar_norm: np.ndarray, kbar_true_norm: float, chosen: int,
