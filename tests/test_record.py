@@ -8,6 +8,7 @@ construction; statistics and CRCs are read with mcap's own seeking reader.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import io
 import json
@@ -43,7 +44,7 @@ from harness.io.mcap_schema import (
 )
 from harness.io.mcap_writer import McapRecorder
 from harness.io.partial_files import final_path, is_partial_path, partial_path
-from harness.sim.truss import TrussGeometry, build_truss
+from harness.sim.truss import TrussGeometry, TrussLayout, TrussSpec, build_truss
 
 DT_S = 1e-3
 FRAME_RATE_HZ = 30.0
@@ -58,6 +59,31 @@ def truss():
 @pytest.fixture(scope="module")
 def geometry(truss):
     return TrussGeometry.from_truss(truss)
+
+
+@pytest.mark.parametrize("spec", [TrussSpec(), TrussSpec(n_bays=3, pattern="x-braced", fixed_nodes=(), actuators=(("t3", "z"),),
+                                                   extra_sensors=(("b1", "x"),))],
+                         ids=["truss36", "x-braced free-free"])
+def test_geometry_is_the_truss_layout_with_the_stiffness_kinematics(spec):
+    """``TrussGeometry.from_truss`` copies the ``Truss``'s layout (one definition, ``TrussLayout``), and the
+    kinematics there are the ones K is assembled from: EA/L gives back the bar lengths, and the bars'
+    strain energy sum_b k_b (L_b eps_b)^2 / 2 equals q^T K q / 2 for any q (Eq. of ``build_truss``)."""
+    truss = build_truss(spec)
+    g = TrussGeometry.from_truss(truss)
+    for f in dataclasses.fields(TrussLayout):
+        assert np.array_equal(getattr(g, f.name), getattr(truss, f.name)), f.name
+    np.testing.assert_array_equal(g.actuator_dof, truss.actuator_dof)
+    np.testing.assert_array_equal(g.sensor_dof, truss.sensor_dof)
+    np.testing.assert_allclose(truss.bar_length_m, spec.ea_n / truss.bar_stiffness_n_m, rtol=1e-14)
+    q = np.random.default_rng(7).standard_normal((4, truss.n_dof))
+    elongation = truss.bar_length_m * g.bar_strain(q)
+    energy_bars = 0.5 * (truss.bar_stiffness_n_m * elongation ** 2).sum(axis=1)
+    energy_k = 0.5 * np.einsum("ni,ij,nj->n", q, truss.K, q)
+    np.testing.assert_allclose(energy_bars, energy_k, rtol=1e-12)
+    stretch = np.zeros((1, truss.n_dof))
+    stretch[0, truss.dof_index("b1", "x")] = 1e-3  # pulls b1 away from b0 along the bottom chord (bar 0)
+    assert tuple(truss.bars[0]) == (0, 1)
+    assert g.bar_strain(stretch)[0, 0] == pytest.approx(1e-3 / spec.bay_length_m, rel=1e-12)  # tension is positive
 
 
 def expected_frames(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
