@@ -3,8 +3,8 @@
     plant -> impulse -> identify -> control -> closed_loop
 
 Each stage is a function from typed results to a typed result (``harness.stages``);
-after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.recording``)
-and figures (``harness.report.plots``) are written, then the manifest. ``report.md``
+after it, its artifacts (``harness.io.artifacts``), recordings (``harness.io.stage_recordings``)
+and figures (``harness.report.stage_figures``) are written, then the manifest. ``report.md``
 is written after ``control`` and again after ``closed_loop``.
 """
 
@@ -19,14 +19,15 @@ from pathlib import Path
 
 from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
-from harness.io import artifacts, recording
+from harness.io import artifacts, stage_recordings
 from harness.io.ownership import SIMULATIONS
 from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, RunLock, abandon, as_disk_full,
                                discard_replaced, new_run_dir, read_manifest, release_space, reserve_space,
                                write_manifest, write_text)
-from harness.report import plots
+from harness.report import stage_figures
+from harness.report.tables import write_tables_markdown
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
@@ -163,7 +164,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
             artifacts.write_plant(run, p)
             with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                plots.plot_plant(run, p)
+                stage_figures.plot_plant(run, p)
             prog.summary["plant"] = p.summary()
         if "impulse" in wanted:
             with prog.stage("impulse"):
@@ -174,8 +175,8 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 say(f"MuJoCo vs exact ZOH: max per-channel rms error {100 * imp.rel_rms_err.max():.3f} % of channel rms")
                 artifacts.write_impulse(run, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_impulse(run, imp)
-                recording.record_impulse(run, imp, p.truss)
+                    stage_figures.plot_impulse(run, imp)
+                stage_recordings.record_impulse(run, imp, p.truss)
                 prog.summary["impulse"] = imp.summary()
         if "identify" in wanted:
             with prog.stage("identify"):
@@ -191,15 +192,16 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_identify(run, ident, p, imp)
+                    stage_figures.plot_identify(run, ident, p, imp)
                 prog.summary["identify"] = s
         if "control" in wanted:
             with prog.stage("control"):
                 ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
                               progress=inner)
                 artifacts.write_control(run, ctl)
+                write_tables_markdown(run, ctl)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
-                    plots.plot_control(run, ctl, p, cfg)
+                    stage_figures.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
                 prog.summary["control"] = ctl.summary()
         if "closed_loop" in wanted:
@@ -236,12 +238,12 @@ def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantRe
     # a live viewer is one stream for the run: its cases then run here, one after the other
     live = cfg.closed_loop.rerun in LIVE_VIEWERS
     cl = closed_loop(model, p, cfg.closed_loop, cfg.control, rngs=lambda s: rng_for(cfg, s), faults=faults,
-                     sinks=recording.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
+                     sinks=stage_recordings.case_sinks(run, p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun),
                      on_case=on_case, cancel=cancel, progress=progress,
                      workers=1 if live else cfg.workers or default_workers())
     artifacts.write_closed_loop(run, cl)
     with _immediate(cancel):
-        plots.plot_closed_loop(run, cl)
+        stage_figures.plot_closed_loop(run, cl)
     return cl
 
 

@@ -1,7 +1,7 @@
 """The software-in-the-loop wire protocol: messages, framing, and what a client did wrong.
 
 One definition of the messages (protobuf, proto3, package ``moms_harness.sil``, built at
-runtime like ``harness.io.record``'s) is used on the wire and in the MCAP record. Every
+runtime like ``harness.io.mcap_schema``'s) is used on the wire and in the MCAP record. Every
 field is a scalar or a packed repeated double / a repeated string, so a client in any language
 can encode and decode the messages by hand (``examples/sil_client.c`` does, with libc only).
 
@@ -44,7 +44,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
-from harness.io.record import protobuf_messages
+from harness.io.mcap_schema import protobuf_messages
 
 #: Version of the protocol above; a client of another version is refused.
 PROTOCOL_VERSION = 1

@@ -34,11 +34,13 @@ import numpy as np
 
 from harness.cancel import CancelToken
 from harness.config import STAGES, Config, ConfigError, load_config, parse_case, rng_for, to_toml, validate
-from harness.io import artifacts, record, recording, view
+from harness.io import artifacts, stage_recordings, view
+from harness.io.mcap_schema import MESSAGES_PREFIX
+from harness.io.mcap_writer import McapRecorder
 from harness.io import ownership
 from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
 from harness.progress import Reporter
-from harness.report import figures
+from harness.report import charts
 from harness.report.sil import sil_markdown
 from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir, reading_run
 from harness.sil import export, protocol as pb, server
@@ -69,8 +71,8 @@ TIMING_COLUMNS = ("tick_interval_s", "round_trip_s", "compute_s")
 TOPIC_MISSED = "/sil/missed"
 #: The wire messages, as sent and received (the protocol's own protobuf schemas): log time = the
 #: simulated time of the tick they belong to, publish time = the plant's monotonic send / receive time.
-TOPIC_SENSOR = record.MESSAGES_PREFIX + "sil/sensor"
-TOPIC_ACTUATOR = record.MESSAGES_PREFIX + "sil/actuator"
+TOPIC_SENSOR = MESSAGES_PREFIX + "sil/sensor"
+TOPIC_ACTUATOR = MESSAGES_PREFIX + "sil/actuator"
 #: Environment variable giving a ``--controller-cmd`` child the server's address (``unix:PATH`` or
 #: ``tcp:HOST:PORT``); ``{address}`` in the command is replaced by it too.
 ADDRESS_ENV = "MOMS_SIL_ADDRESS"
@@ -238,7 +240,7 @@ class TimingHook:
     session: server.SilSession
     period_s: float
 
-    def __call__(self, rec: record.McapRecorder, rv: view.RunView, b: LoopBlock) -> None:
+    def __call__(self, rec: McapRecorder, rv: view.RunView, b: LoopBlock) -> None:
         log = self.session.log
         k = np.rint(b.t_s / self.period_s).astype(np.int64)
         ok = log.recv_ns[k] > 0
@@ -389,7 +391,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
                                     n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
                                     held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
-        sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
+        sinks = stage_recordings.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
                                     metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
                                                       "client": name, "protocol_version":
                                                           str(pb.PROTOCOL_VERSION)}},
@@ -433,10 +435,10 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     write_text(run.path(SIL_CSV), sil_csv(summary["sil"], res))
     log, n = session.log, session.log.ticks
     ok = log.recv_ns[:n] > 0
-    figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
-                                   deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
-                                   misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
-                                   f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
+    charts.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
+                                  deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
+                                  misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
+                                  f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
     t = timing
     progress.line(f"SIL {mode}: {t.ticks} ticks, round trip p50 / p99 / max {t.round_trip_p50_us:.1f} / "
                   f"{t.round_trip_p99_us:.1f} / {t.round_trip_max_us:.1f} us, client compute p50 "
