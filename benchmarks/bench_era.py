@@ -82,7 +82,7 @@ def main(argv=None) -> int:
 
     from harness.sim.truss import build_truss, modal_damping_matrix, normal_modes
     from moms.era import era
-    from moms.sampling import discretize_zoh, markov_parameters
+    from moms.discretize import discretize_zoh, markov_parameters
     from moms.types import StateSpace
 
     truss = build_truss()

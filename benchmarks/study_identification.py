@@ -38,7 +38,7 @@ from harness.stages.identify import identify
 from harness.stages.impulse import ImpulseResult
 from harness.stages.plant import plant
 from moms.cbsi import normalize_modes
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.era import ModeTable
 from moms.scoring import found_truth_modes, match_frequencies
 from moms.selection import SelectionCriteria, select_modes

@@ -16,7 +16,7 @@ dropped) and MOMS and scored against the truth with the identify stage's
 * ``oracle``: ``als`` at the TRUE poles of the modes ERA found (a bound, not an
   identification: what the best residue fit of this record gives with perfect poles).
 
-Data: the plant stage's truth gives exact ZOH Markov parameters (``moms.sampling``; MuJoCo's
+Data: the plant stage's truth gives exact ZOH Markov parameters (``moms.discretize``; MuJoCo's
 impulse responses agree with them to <= 0.1 % rms), with noise from
 ``harness.sim.impulse.add_noise`` drawn from the ``impulse-noise`` stream of the config
 with seed ``base + i`` (so seed 0 is the default run's noise). ``--mujoco-seeds K`` also
@@ -56,7 +56,7 @@ from moms import cbsi, era, refit, selection
 from moms import reduction
 from moms.mass_stiffness import build_moms, guyan_stiffness
 from moms.scoring import match_modes
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 
 del harness
 

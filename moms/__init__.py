@@ -5,7 +5,7 @@ seed paper ("Consistent Model Reduction of Experimental Modal Parameters for
 Reduced-Order Control"):
 
 ========================  ==============================================================
-``moms.sampling``         ZOH discretization and Markov parameters (the pulse convention)
+``moms.discretize``        ZOH discretization and Markov parameters (the pulse convention)
 ``moms.era``              ERA: Markov parameters -> ``Realization`` (Sec. II, Eq. 1)
 ``moms.cbsi``             CBSI: realization -> mass-normalized ``NormalModes`` (Sec. II)
 ``moms.selection``        which identified modes are physical (persistence, EMAC, MPC, complexity)
@@ -29,10 +29,11 @@ those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); consta
 are reached through their modules.
 """
 
-from moms import (cbsi, delay, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, sampling, scoring,
+from moms import (cbsi, delay, discretize, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, scoring,
                   selection, statistics, types, verdicts)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.delay import delay_aware_design, delayed_controller, with_delay
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
     continuous_subset, era_orders, factor_hankel, hankel_size, realize, signal_order, stabilization_diagram,
@@ -52,7 +53,6 @@ from moms.reduction import (
 from moms.refit import ResidueFit, design_matrix, modal_state_space, pole_powers, refit_realization, refit_residues
 from moms.rigid import (RigidCluster, RigidModes, merge_modes, planar_rigid_shapes, rigid_cluster, rigid_modes,
                         unreached_rigid_motion)
-from moms.sampling import discretize_zoh, markov_parameters
 from moms.scoring import FrequencyMatch, ModeMatch, found_truth_modes, match_frequencies, match_modes, modal_energy_share
 from moms.selection import ModeSelection, SelectionCriteria, persistence, select_modes
 from moms.statistics import (PairedBatchMeans, TraceEstimatorVariance, paired_batch_means, stationary_draw,
@@ -63,13 +63,13 @@ from moms.verdicts import (ScalingFit, critical_value, detectable_error, fit_amp
 
 __all__ = [
     # submodules
-    "cbsi", "delay", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "sampling", "scoring",
+    "cbsi", "delay", "discretize", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "scoring",
     "selection", "statistics", "types", "verdicts",
     # moms.delay
     "delay_aware_design", "delayed_controller", "with_delay",
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
-    # moms.sampling
+    # moms.discretize
     "discretize_zoh", "markov_parameters",
     # moms.era (the function ``era`` is ``moms.era.era``)
     "HankelFactorization", "ModeTable", "Realization", "RejectedPole", "StabilizationDiagram", "auto_order",

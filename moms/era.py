@@ -27,7 +27,7 @@ and load-dependent (0.5-1.8x) with two, the Gram eigendecomposition then dominat
 eigendecomposition by a randomized block Krylov range finder: faster again, with
 frequency differences of ~1e-6 (relative) in the modes near the noise floor.
 
-Continuous time (ZOH pulse convention of ``moms.sampling``):
+Continuous time (ZOH pulse convention of ``moms.discretize``):
 
     lambda_i = ln(z_i) / dt,   B_c = (A_d - I)^-1 A_c B_d,   C_c = C,   D_c = D
 

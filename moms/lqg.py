@@ -123,7 +123,7 @@ import numpy as np
 import scipy.linalg
 
 from moms.rigid import RIGID_MAX_HZ
-from moms.sampling import discretize_zoh
+from moms.discretize import discretize_zoh
 from moms.types import StateSpace
 
 #: Names of the paper's three feedback sets, the keys of ``feedback_sets``.

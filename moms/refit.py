@@ -5,7 +5,7 @@ alpha + beta samples (4.4 s of the default 10 s record). The lightly damped firs
 the truss (2.48 Hz, zeta = 0.1 %: a 64 s time constant) is still at 86 % of its initial
 amplitude after 10 s, so the samples ERA leaves out carry as much information about its
 residue as those it uses. With the poles fixed, the pulse response is *linear* in the
-residues (ZOH pulse convention of ``moms.sampling``; seed Eq. 1 in modal form):
+residues (ZOH pulse convention of ``moms.discretize``; seed Eq. 1 in modal form):
 
     Y_k = sum_i 2 Re(R_i z_i^(k-1)) + sum_j R_j z_j^(k-1),     k = 1 .. n_t - 1,
 
@@ -196,7 +196,7 @@ def refit_residues(z: np.ndarray, markov: np.ndarray, dt_s: float, *, method: st
     z : (N,) complex discrete poles (Im >= 0, |z| < 1, or 0 < z <= 1 for a real pole), e.g.
         ``Realization.modes.z``.
     markov : (n_t, n_y, n_u) Markov parameters, Y_0 = D, Y_k = C A^(k-1) B (unit-sample ZOH
-        pulse, ``moms.sampling``), outputs per N per sample.
+        pulse, ``moms.discretize``), outputs per N per sample.
     dt_s : sample period, s, > 0.
     method : ``"als"`` (rank-one, weighted alternating least squares; default) or
         ``"projection"`` (rank-one SVD projection of the unconstrained fit).

@@ -3,7 +3,7 @@
 For a force input and a velocity output a rigid-body mode (eta'' = phi_u^T u,
 y = phi_y eta') is one state, eta', with A_c = 0: its transfer function is
 phi_y phi_u^T / s, a pole at s = 0 with residue phi_y phi_u^T. In the ZOH pulse
-convention of ``moms.sampling`` its discrete pole is z = 1 and its pulse response is
+convention of ``moms.discretize`` its discrete pole is z = 1 and its pulse response is
 the constant phi_y phi_u^T dt per unit-sample force (the displacement eta is not seen
 by a velocity sensor, so ERA's minimal realization has no state for it).
 
@@ -121,7 +121,7 @@ def rigid_cluster(discrete: StateSpace, *, max_hz: float = RIGID_MAX_HZ) -> Rigi
     sort by |ln z| / (2 pi dt) < ``max_hz``), and T = [[T11, T12], [0, T22]] is block-
     diagonalized by the Sylvester solution X of T11 X - X T22 = -T12, so that the cluster
     subsystem is (A_r, B_r, C_r) = (T11, Z1^T B - X Z2^T B, C Z1). Its continuous form
-    (ZOH convention of ``moms.sampling``, as ``moms.era``) is A_c,r = logm(A_r) / dt and
+    (ZOH convention of ``moms.discretize``, as ``moms.era``) is A_c,r = logm(A_r) / dt and
     B_c,r = (A_r - I)^-1 A_c,r B_r, computed as log(I + E) E^-1 B_r / dt with E = A_r - I
     (a power series: the cluster poles are within 2 pi ``max_hz`` dt of 1), and the
     summed residue sum_i Res_{s = lambda_i} C (sI - A_c)^-1 B_c = C_r B_c,r does not depend

@@ -15,7 +15,7 @@ from conftest import ZETA, hand_state_space
 from harness.sim.truss import modal_damping_matrix, normal_modes
 from moms.cbsi import NO_COLLOCATED_SENSOR, POSITIVE_DRIVING_POINT_RTOL, _residues, cbsi, complexity, normalize_modes
 from moms.era import continuous_subset, era
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
 pytestmark = pytest.mark.numerics

@@ -40,7 +40,7 @@ import scipy.linalg
 from harness.cancel import Cancelled, signals_cancel
 from harness.sim import closed_loop
 from moms import lqg, mass_stiffness, reduction, statistics
-from moms.sampling import discretize_zoh
+from moms.discretize import discretize_zoh
 from moms.types import SecondOrderModel
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
 

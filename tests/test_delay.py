@@ -27,7 +27,7 @@ import scipy.linalg
 from conftest import PAPER_WEIGHTS, hand_state_space
 from harness.sim.truss import TrussSpec, build_truss
 from moms import delay, lqg, statistics
-from moms.sampling import discretize_zoh
+from moms.discretize import discretize_zoh
 from moms.types import StateSpace
 
 #: A small, 1 %-damped truss: slowest closed-loop time constant 0.42 s, so 200 s is ~480 of them.

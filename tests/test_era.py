@@ -1,7 +1,7 @@
 """ERA (moms.era) against the exact modes of the hand-assembled truss, a dense SVD, and python-control.
 
 Truth: ``harness.sim.truss`` (pure numpy) M, K with 0.1 % modal damping, velocity outputs,
-discretized with ``moms.sampling`` (unit-sample ZOH pulse, 10 s at 1 kHz). No MuJoCo.
+discretized with ``moms.discretize`` (unit-sample ZOH pulse, 10 s at 1 kHz). No MuJoCo.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from moms.era import (
     signal_order,
     stabilization_diagram,
 )
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
 pytestmark = pytest.mark.numerics

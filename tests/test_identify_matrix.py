@@ -44,7 +44,7 @@ from harness.sim.impulse import add_noise
 from harness.stages.identify import IdentificationError, identify, required_modes, sweep_orders
 from harness.stages.impulse import ImpulseResult, impulse
 from harness.stages.plant import plant
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.scoring import found_truth_modes
 
 pytestmark = pytest.mark.numerics

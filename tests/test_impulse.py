@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from harness.sim.impulse import add_noise, simulate_impulses, simulate_impulses_stepwise
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 
 pytestmark = pytest.mark.numerics
 

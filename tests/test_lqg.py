@@ -475,7 +475,7 @@ def test_sampled_covariance_matches_seeded_simulation(chain):
     cov = lqg.evaluate_sampled_loop(truth, sd)
     cont = lqg.evaluate_closed_loop(truth, sd.continuous)
     assert cov.stable
-    # Truth ZOH at T_c computed here, not by moms.sampling.
+    # Truth ZOH at T_c computed here, not by moms.discretize.
     n, nu = truth.n_states, truth.n_inputs
     blk = np.zeros((n + nu, n + nu))
     blk[:n, :n], blk[:n, n:] = truth.a, truth.b

@@ -1,7 +1,7 @@
 """Residue refit (moms.refit) against exact synthetic modal data, ERA, and least-squares theory.
 
 Truth: modal sums Y_k = sum_i 2 Re(R_i z_i^(k-1)) (+ real poles) built here directly, and the
-hand-assembled truss (``harness.sim.truss``, pure numpy) discretized with ``moms.sampling``
+hand-assembled truss (``harness.sim.truss``, pure numpy) discretized with ``moms.discretize``
 (unit-sample ZOH pulse). No MuJoCo.
 """
 
@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from conftest import hand_state_space
 from moms import era as era_mod
 from moms.refit import design_matrix, modal_state_space, pole_powers, refit_realization, refit_residues
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.types import StateSpace
 
 pytestmark = pytest.mark.numerics

@@ -24,7 +24,7 @@ import scipy.linalg
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms import era, lqg, reduction, rigid
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S, build_moms, guyan_stiffness
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
 pytestmark = pytest.mark.numerics

@@ -110,8 +110,8 @@ def test_bad_shapes_raise_value_error(truth):
 
 
 def test_modal_energy_share_equals_the_sum_over_the_zoh_markov_parameters(truth):
-    # Oracle: each mode's exact ZOH Markov parameters (moms.sampling), squared and summed.
-    from moms.sampling import discretize_zoh, markov_parameters
+    # Oracle: each mode's exact ZOH Markov parameters (moms.discretize), squared and summed.
+    from moms.discretize import discretize_zoh, markov_parameters
     from moms.types import StateSpace
 
     omega, zeta, phi_s, phi_u = truth

@@ -18,7 +18,7 @@ from harness.sim.impulse import add_noise
 from harness.sim.truss import normal_modes
 from moms import selection
 from moms.era import ModeTable, era_orders
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 from moms.selection import RIGID_REASON, SelectionCriteria, persistence, select_modes
 from moms.types import StateSpace
 

@@ -1,6 +1,6 @@
 """Impulse tests on the MuJoCo truss -> Markov parameters, plus seeded measurement noise.
 
-Convention (the same as ``moms.sampling``): on input j a *unit-sample pulse*,
+Convention (the same as ``moms.discretize``): on input j a *unit-sample pulse*,
 u_j = 1 N held over the first sample period [0, dt) and 0 after (ZOH), all
 other inputs 0, the structure at rest at t = 0. Every sensor is read at
 t_k = k dt, k = 0 .. n_t - 1, from the state after k n_sub physics steps

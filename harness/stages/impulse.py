@@ -12,7 +12,7 @@ from harness.config import ImpulseConfig
 from harness.progress import Reporter
 from harness.sim.impulse import add_noise, default_threads, n_samples, simulate_impulses
 from harness.stages.plant import PlantResult
-from moms.sampling import discretize_zoh, markov_parameters
+from moms.discretize import discretize_zoh, markov_parameters
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,6 +1,6 @@
-"""Sampling conventions: zero-order-hold discretization and Markov parameters.
+"""Zero-order-hold discretization and Markov parameters (the pulse convention of the impulse tests).
 
-Impulse convention used throughout (see ``harness.impulse``): a *unit-sample
+Impulse convention used throughout (see ``harness.sim.impulse``): a *unit-sample
 pulse* of force, 1 N held for one sample period dt, then 0 (a ZOH input); the
 outputs are sampled at t_k = k dt. For x' = A x + B u, y = C x + D u this gives
 the Markov parameters of the ZOH discretization (A_d, B_d):
