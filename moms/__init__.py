@@ -33,7 +33,7 @@ from moms import (cbsi, delay, discretize, era, lqg, mass_stiffness, ranking, re
                   selection, statistics, types, verdicts)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.delay import delay_aware_design, delayed_controller, with_delay
-from moms.discretize import discretize_zoh, markov_parameters
+from moms.discretize import checked_markov, discretize_zoh, markov_parameters
 from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
     continuous_subset, era_orders, factor_hankel, hankel_size, realize, signal_order, stabilization_diagram,
@@ -70,7 +70,7 @@ __all__ = [
     # moms.types
     "NormalModes", "SecondOrderModel", "StateSpace",
     # moms.discretize
-    "discretize_zoh", "markov_parameters",
+    "checked_markov", "discretize_zoh", "markov_parameters",
     # moms.era (the function ``era`` is ``moms.era.era``)
     "HankelFactorization", "ModeTable", "Realization", "RejectedPole", "StabilizationDiagram", "auto_order",
     "block_hankel", "continuous_subset", "era_orders", "factor_hankel", "hankel_size", "realize", "signal_order",

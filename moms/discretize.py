@@ -66,3 +66,30 @@ def markov_parameters(ss: StateSpace, n_t: int) -> np.ndarray:
         out[k] = ss.c @ x
         x = ss.a @ x
     return out
+
+
+def checked_markov(markov: np.ndarray, dt_s: float) -> np.ndarray:
+    """Markov parameters as a float array, checked: the input rule of ERA and of the residue refit.
+
+    Parameters
+    ----------
+    markov : (n_t, n_y, n_u) array_like
+        Y_0 = D, Y_k = C A^(k-1) B (unit-sample ZOH pulse convention of this module),
+        outputs per input unit.
+    dt_s : float
+        Sample period, s, > 0.
+
+    Returns
+    -------
+    (n_t, n_y, n_u) float array (``markov`` itself when it already is one).
+
+    Raises
+    ------
+    ValueError : ``markov`` is not 3-D, or ``dt_s`` is not > 0.
+    """
+    markov = np.asarray(markov, dtype=float)
+    if markov.ndim != 3:
+        raise ValueError(f"markov must be (n_t, n_y, n_u); got shape {markov.shape}")
+    if not dt_s > 0:
+        raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
+    return markov

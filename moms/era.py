@@ -55,6 +55,7 @@ import numpy as np
 import scipy.linalg
 from numpy.lib.stride_tricks import sliding_window_view
 
+from moms.discretize import checked_markov
 from moms.types import StateSpace
 
 #: Default Hankel size in block rows x block columns (0.2 s x 2 s at 1 kHz). Measured on
@@ -361,11 +362,7 @@ def factor_hankel(markov: np.ndarray, dt_s: float, *, max_order: int, n_block_ro
     -------
     ``HankelFactorization`` with k = min(max_order + ``SV_EXTRA``, min(alpha n_y, beta n_u)).
     """
-    markov = np.asarray(markov, dtype=float)
-    if markov.ndim != 3:
-        raise ValueError(f"markov must be (n_t, n_y, n_u); got shape {markov.shape}")
-    if not dt_s > 0:
-        raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
+    markov = checked_markov(markov, dt_s)
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {METHODS}")
     if not isinstance(max_order, (int, np.integer)) or max_order < 1:

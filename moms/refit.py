@@ -62,6 +62,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg
 
+from moms.discretize import checked_markov
 from moms.era import Realization
 from moms.era import _mpc  # the same MPC definition as the ERA table it replaces
 from moms.types import StateSpace
@@ -208,12 +209,8 @@ def refit_residues(z: np.ndarray, markov: np.ndarray, dt_s: float, *, method: st
     -------
     ``ResidueFit``.
     """
-    markov = np.asarray(markov, dtype=float)
+    markov = checked_markov(markov, dt_s)
     z = np.atleast_1d(np.asarray(z, dtype=complex))
-    if markov.ndim != 3:
-        raise ValueError(f"markov must be (n_t, n_y, n_u); got shape {markov.shape}")
-    if not dt_s > 0:
-        raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {METHODS}")
     if z.ndim != 1 or z.size == 0:
