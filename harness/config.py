@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from harness import limits
+from harness.sim import timing as timing_mod
 from harness.sim import truss as truss_mod
 from moms import era as era_mod
 from moms import rigid as rigid_mod
@@ -377,13 +378,12 @@ def _positive(key: str, v: float) -> None:
         raise ConfigError(f"{key} = {v!r}: must be > 0")
 
 
-def integer_ratio(key: str, numerator_s: float, denominator_s: float) -> int:
-    """n = numerator/denominator, which must be a positive integer (to 1e-9 relative)."""
-    n = round(numerator_s / denominator_s)
-    if n < 1 or abs(n * denominator_s - numerator_s) > 1e-9 * numerator_s:
-        raise ConfigError(f"{key}: the physics step {denominator_s:g} s must divide the period {numerator_s:g} s "
-                          f"an integer number of times (ratio is {numerator_s / denominator_s:.6g})")
-    return n
+def _steps_per_period(key: str, period_s: float, timestep_s: float) -> None:
+    """``harness.sim.timing.steps_per_period``, its ValueError as a ConfigError."""
+    try:
+        timing_mod.steps_per_period(key, period_s, timestep_s)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _check_free_free(cfg: Config, t: truss_mod.Truss) -> None:
@@ -512,7 +512,7 @@ def _validate(cfg: Config) -> None:
     if omega.max() * ph.timestep_s > 1.0:
         raise ConfigError(f"physics.timestep_s = {ph.timestep_s:g}: too large for the top mode ({f_max:.1f} Hz); "
                           f"need omega_max * h <= 1, i.e. h <= {1 / omega.max():.3g} s")
-    integer_ratio(f"physics.timestep_s = {ph.timestep_s:g} with impulse.sample_rate_hz = {imp.sample_rate_hz:g}",
+    _steps_per_period(f"physics.timestep_s = {ph.timestep_s:g} with impulse.sample_rate_hz = {imp.sample_rate_hz:g}",
                   1.0 / imp.sample_rate_hz, ph.timestep_s)
     n_t = imp.duration_s * imp.sample_rate_hz
     if n_t < 200:
@@ -609,7 +609,7 @@ def _validate(cfg: Config) -> None:
                               "plus one residual mode, Eq. 24)")
     _positive("closed_loop.rho", cl.rho)
     _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
-    integer_ratio("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
+    _steps_per_period("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)
     if cl.start not in ("stationary", "rest"):
         raise ConfigError(f"closed_loop.start = {cl.start!r}: must be 'stationary' or 'rest'")
     if cl.burn_in_s < 0:

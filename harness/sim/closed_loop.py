@@ -44,8 +44,8 @@ import mujoco
 import numpy as np
 
 from harness.cancel import CancelToken
-from harness.config import integer_ratio
 from harness.sim.plant import Plant, modal_damping
+from harness.sim.timing import steps_per_period
 from moms.types import StateSpace
 
 #: Ticks per recorded block (0.5 s at 1 kHz): one MCAP message per signal per block, so the recorder's
@@ -194,7 +194,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     """
     m = plant.model
     d = mujoco.MjData(m)
-    n_sub = integer_ratio("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
+    n_sub = steps_per_period("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
     rows = np.asarray(controller.feedback_rows)
     sens = plant.sensor_dof
     act = plant.actuator_ids

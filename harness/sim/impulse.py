@@ -49,9 +49,9 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from harness.cancel import CancelToken
-from harness.config import integer_ratio
 from harness.parallel import default_workers
 from harness.sim.plant import Plant, modal_damping
+from harness.sim.timing import steps_per_period
 
 #: Pulse amplitude, N (unit-sample pulse: impulse of 1 N x dt).
 PULSE_N = 1.0
@@ -225,7 +225,7 @@ def _check_not_stopped(plant: Plant, input_index: int, t_end_s: float, step0: in
 
 def _sampling(plant: Plant, sample_rate_hz: float, duration_s: float) -> tuple[int, int]:
     """(n_sub, n_t): physics steps per sample period and samples in the record."""
-    n_sub = integer_ratio("impulse.sample_rate_hz", 1.0 / sample_rate_hz, plant.timestep_s)
+    n_sub = steps_per_period("impulse.sample_rate_hz", 1.0 / sample_rate_hz, plant.timestep_s)
     return n_sub, n_samples(sample_rate_hz=sample_rate_hz, duration_s=duration_s)
 
 
