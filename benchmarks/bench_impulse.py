@@ -12,7 +12,7 @@ run of the same repeat ("paired"):
   another, on one thread, no damping callback: MuJoCo alone, undamped, the same
   steps as the tests (the reference of ``ratio_vs_bare``).
 * ``bare + damping``: the same inside ``harness.sim.plant.modal_damping``.
-* ``stepwise``: ``harness.sim.impulse.simulate_impulses_stepwise`` (the former
+* ``stepwise``: ``tests/oracles.py``'s ``simulate_impulses_stepwise`` (the former
   harness path: a Python loop of mj_forward, read, set ctrl, ``mj_step(nstep=n_sub)``).
 * ``rollout, 1 thread``: ``simulate_impulses(threads=1)``: the C loop alone.
 * ``rollout``: ``simulate_impulses`` with its default threads (one per input, at
@@ -55,6 +55,7 @@ import os
 import sys
 import threading
 import time
+from pathlib import Path
 from unittest import mock
 
 import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is imported)
@@ -146,6 +147,8 @@ def main(argv=None) -> int:
     from harness.sim.plant import modal_damping
     from harness.stages import impulse as stage
     from harness.stages.plant import plant as plant_stage
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the stepwise reference is a test oracle
+    from oracles import simulate_impulses_stepwise
 
     cfg = Config()
     icfg = cfg.impulse if args.seconds is None else dataclasses.replace(cfg.impulse, duration_s=args.seconds)
@@ -157,7 +160,7 @@ def main(argv=None) -> int:
     n_u = len(plant.actuator_ids)
     n_steps = n_u * (n_t - 1) * n_sub  # the tests' integrating steps (rollout takes one more per input)
     threads = sim.default_threads(n_u)
-    reference = sim.simulate_impulses_stepwise(plant, sample_rate_hz=rate, duration_s=seconds)
+    reference = simulate_impulses_stepwise(plant, sample_rate_hz=rate, duration_s=seconds)
     diffs = {}
 
     def check(name, Y):
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
         return run
 
     def stepwise_as_stage_calls(plant_, *, sample_rate_hz, duration_s, threads, progress, cancel):
-        return sim.simulate_impulses_stepwise(plant_, sample_rate_hz=sample_rate_hz, duration_s=duration_s)
+        return simulate_impulses_stepwise(plant_, sample_rate_hz=sample_rate_hz, duration_s=duration_s)
 
     def stage_run():
         return stage.impulse(p, icfg, rng=np.random.default_rng(SEED), seed=SEED).Y_clean
@@ -203,7 +206,7 @@ def main(argv=None) -> int:
     cases = {
         "bare": timed("bare", bare),
         "bare + damping": timed("bare + damping", bare_damped),
-        "stepwise": timed("stepwise", lambda: sim.simulate_impulses_stepwise(plant, sample_rate_hz=rate,
+        "stepwise": timed("stepwise", lambda: simulate_impulses_stepwise(plant, sample_rate_hz=rate,
                                                                              duration_s=seconds)),
         "rollout, 1 thread": timed("rollout, 1 thread", lambda: sim.simulate_impulses(
             plant, sample_rate_hz=rate, duration_s=seconds, threads=1)),

@@ -5,7 +5,7 @@ Oracles:
   the same loop on an exact linear model of what MuJoCo integrates (the RK4
   one-step map of the truth, composed over the 10 physics steps of a tick), to
   the size of the bars' geometric nonlinearity; and it equals the loop on the
-  ZOH-discretized truth (``simulate_linear``) to the a-priori RK4 truncation
+  ZOH-discretized truth (``oracles.simulate_linear``) to the a-priori RK4 truncation
   error. The controller equations, the no-delay timing (u_0 uses z_0) and the
   recorded noise are checked sample by sample.
 * Statistics: simulated sigma_y, sigma_u within 3 predicted standard errors
@@ -43,6 +43,7 @@ from moms import lqg, mass_stiffness, reduction, statistics
 from moms.discretize import discretize_zoh
 from moms.types import SecondOrderModel
 from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
+from oracles import simulate_linear
 
 pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
@@ -146,9 +147,9 @@ def linear_refs(plant, models, wiring_run):
     zoh = models["zoh"]
     a_rk, b_rk = rk4_tick_map(ss.a, ss.b, plant.timestep_s, n_sub)
     ctrl = wiring_run["ctrl"]
-    return {"zoh": closed_loop.simulate_linear(zoh.a, zoh.b, zoh.c, ctrl, noise_source(3, WIRING_SEED, AMPLITUDE_SCALE),
+    return {"zoh": simulate_linear(zoh.a, zoh.b, zoh.c, ctrl, noise_source(3, WIRING_SEED, AMPLITUDE_SCALE),
                                                n_ticks=n),
-            "rk4": closed_loop.simulate_linear(a_rk, b_rk, zoh.c, ctrl, noise_source(3, WIRING_SEED, AMPLITUDE_SCALE),
+            "rk4": simulate_linear(a_rk, b_rk, zoh.c, ctrl, noise_source(3, WIRING_SEED, AMPLITUDE_SCALE),
                                                n_ticks=n)}
 
 
@@ -378,7 +379,7 @@ def test_linear_loop_statistics_match_sampled_lyapunov(models, wiring_design):
     """
     burn, n = 2000, 200_000
     zoh = models["zoh"]
-    out = closed_loop.simulate_linear(zoh.a, zoh.b, zoh.c, controller_of(wiring_design), noise_source(3, 4242),
+    out = simulate_linear(zoh.a, zoh.b, zoh.c, controller_of(wiring_design), noise_source(3, 4242),
                                       n_ticks=burn + n)
     res = check_within_3se(models, wiring_design, out["y"], out["u"], burn)
     assert res["sigma_y"][2] / res["sigma_y"][1] < 0.03  # the test has power: 3 SE < 9 % of sigma_y

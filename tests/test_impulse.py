@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harness.sim.impulse import add_noise, simulate_impulses, simulate_impulses_stepwise
+from harness.sim.impulse import add_noise, simulate_impulses
 from moms.discretize import discretize_zoh, markov_parameters
+from oracles import simulate_impulses_stepwise
 
 pytestmark = pytest.mark.numerics
 

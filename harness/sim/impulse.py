@@ -16,7 +16,7 @@ Two implementations of that one convention, giving the same bits:
   so the ``sensordata`` that rollout stores after global step s belongs to the
   state after s steps: sample k is rollout step k n_sub. The record is rolled out
   for (n_t - 1) n_sub + 1 steps; the last one only produces sample n_t - 1.
-* ``simulate_impulses_stepwise`` (the reference): one input after another, a
+* ``simulate_impulses_stepwise`` (the reference, in ``tests/oracles.py``): one input after another, a
   Python loop of ``mj_forward`` (read ``sensordata``), set ``ctrl``,
   ``mj_step(nstep=n_sub)`` per sample.
 
@@ -86,7 +86,7 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
 
     One ``mujoco.rollout`` rollout per input (the unit-sample pulse of the module
     docstring), on ``threads`` C threads with the native modal damping installed;
-    the same bits as ``simulate_impulses_stepwise``.
+    the same bits as the stepwise reference (``tests/oracles.py``).
 
     Parameters
     ----------
@@ -146,54 +146,6 @@ def simulate_impulses(plant: Plant, *, sample_rate_hz: float, duration_s: float,
                 pos[j] += n
             if progress:
                 progress(int(np.sum(-(-pos // n_sub))))  # samples read: ceil(steps / n_sub) per input
-    return Y
-
-
-def simulate_impulses_stepwise(plant: Plant, *, sample_rate_hz: float, duration_s: float,
-                               progress: Callable[[str], None] | None = None,
-                               cancel: CancelToken | None = None) -> np.ndarray:
-    """The reference of ``simulate_impulses``: one input after another, a Python loop per sample.
-
-    Per sample k: ``mj_forward`` (so that ``sensordata`` belongs to the current
-    state; after ``mj_step`` it lags one physics step), read the sensors, set the
-    pulse (1 N for k = 0, else 0), ``mj_step(nstep=n_sub)``. Not used by the
-    harness's stages; ``tests/test_impulse.py`` and ``benchmarks/bench_impulse.py``
-    compare ``simulate_impulses`` with it.
-
-    Parameters
-    ----------
-    plant : the MuJoCo truss.
-    sample_rate_hz : sensor sample rate, Hz; the physics step must divide its period.
-    duration_s : record length, s; n_t = round(duration_s * sample_rate_hz) + 1 samples.
-    progress : called with a one-line message per input.
-    cancel : checked before each input and every ``CANCEL_CHECK_SAMPLES`` samples.
-
-    Returns
-    -------
-    (n_t, n_y, n_u) array of Markov parameters, m/s per N of the pulse.
-
-    Raises
-    ------
-    harness.cancel.Cancelled : ``cancel`` was requested (no partial result is returned).
-    """
-    m = plant.model
-    n_sub, n_t = _sampling(plant, sample_rate_hz, duration_s)
-    n_u = len(plant.actuator_ids)
-    Y = np.empty((n_t, len(plant.sensor_adr), n_u))
-    d = mujoco.MjData(m)
-    with modal_damping(plant):
-        for j, act in enumerate(plant.actuator_ids):
-            mujoco.mj_resetData(m, d)
-            for k in range(n_t):
-                if cancel is not None and k % CANCEL_CHECK_SAMPLES == 0:
-                    cancel.check()
-                mujoco.mj_forward(m, d)
-                Y[k, :, j] = d.sensordata[plant.sensor_adr]
-                d.ctrl[act] = PULSE_N if k == 0 else 0.0
-                mujoco.mj_step(m, d, nstep=n_sub)
-            if progress:
-                progress(f"impulse test {j + 1}/{n_u}: input {plant.truss.actuator_names[j]}, "
-                         f"{n_t} samples, {(n_t - 1) * n_sub} physics steps")
     return Y
 
 
