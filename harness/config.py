@@ -26,8 +26,9 @@ from harness.sim import timing as timing_mod
 from harness.sim import truss as truss_mod
 from moms import era as era_mod
 from moms import rigid as rigid_mod
-from moms.lqg import FEEDBACK_NAMES, LqgWeights, feedback_sets
+from moms.lqg import FEEDBACK_NAMES, FeedbackSet, LqgWeights, feedback_sets
 from moms.reduction import ROM_METHODS
+from moms.selection import PERSISTENCE_MIN
 
 #: MuJoCo integrators by name (``harness.sim.plant.MJ_INTEGRATORS`` maps them).
 INTEGRATORS = ("RK4", "Euler", "implicitfast")
@@ -130,6 +131,11 @@ class IdentificationConfig:
     0.018 % (0.048 % as error norm): the rest is the first mode's damping, which 10 s at 5 %
     noise do not pin down better. Residues alone at ERA's poles do not help (0.115 %).
     Not for free-free trusses (refused).
+
+    ``persistence_min``: the fraction of the nearby orders of the order study (within
+    ``moms.selection.PERSIST_WINDOW`` states) in which a mode must be found to be kept
+    (``moms.selection.SelectionCriteria.persistence_min``); 0 (default, ``moms.selection.PERSISTENCE_MIN``):
+    persistence is reported in modes.csv but is not a test (why: ``moms.selection``).
     """
 
     order: int = 70
@@ -139,6 +145,7 @@ class IdentificationConfig:
     order_sweep_max: int = 0
     order_sweep_step: int = 2
     residue_refit: bool = False
+    persistence_min: float = PERSISTENCE_MIN
 
 
 @dataclass(frozen=True)
@@ -464,7 +471,46 @@ def _check_era_size(cfg: Config, *, n_t: int, n_y: int, n_in: int) -> None:
                           "more Hankel block rows/columns")
 
 
+def check_rom_order(key: str, n_c: int, *, n_u: int, max_order: int, order_name: str) -> None:
+    """The size rule of a MOMS ROM (Eq. 24): N_C even, >= 2 n_u + 2 and <= the model's order.
+
+    MOMS keeps the n_u actuator DOF q_m and N_C / 2 - n_u residual modes (Eq. 24); at least one
+    residual mode makes it more than the static (Guyan) reduction. The rule of ``control.rom_sizes``,
+    of the MOMS closed-loop cases (``closed_loop.cases``) and of the cases run against an identified
+    model (``harness.run.check_cases``).
+
+    Parameters
+    ----------
+    key : what N_C comes from, for the message.
+    n_c : the ROM order N_C, first-order states.
+    n_u : number of actuators.
+    max_order : the order of the model it is cut from; 0: not bounded (automatic ERA order).
+    order_name : what ``max_order`` is, for the message.
+
+    Raises
+    ------
+    ConfigError : N_C breaks the rule.
+    """
+    lo = 2 * n_u + 2  # Eq. (24) with one residual mode
+    if n_c % 2 or n_c < lo or (max_order and n_c > max_order):
+        bound = f" and <= {order_name} = {max_order}" if max_order else ""
+        raise ConfigError(f"{key}: N_C = {n_c} must be even, >= {lo} (the {n_u} actuator DOF plus one residual "
+                          f"mode, Eq. 24){bound}")
+
+
 def _validate(cfg: Config) -> None:
+    """Every section in turn (``validate``); each check names its key."""
+    _validate_top_level(cfg)
+    t = _validated_truss(cfg)
+    n_t = _validate_physics_and_impulse(cfg, t)
+    _validate_identification(cfg, t, n_t=n_t)
+    fb_rows = feedback_sets(t.collocated_rows, t.C_vel.shape[0])
+    _validate_control(cfg, fb_rows)
+    _validate_closed_loop(cfg, fb_rows)
+
+
+def _validate_top_level(cfg: Config) -> None:
+    """Seed, floats, workers, the truss size ERA can realize, and the stages."""
     if not 0 <= cfg.seed <= MAX_SEED:
         raise ConfigError(f"seed = {cfg.seed}: must be in 0 .. 2**63 - 1 = {MAX_SEED}")
     _finite_floats(cfg)
@@ -483,6 +529,10 @@ def _validate(cfg: Config) -> None:
     if list(cfg.stages) != list(STAGES[: len(cfg.stages)]) or not cfg.stages:
         raise ConfigError(f"stages = {list(cfg.stages)}: must be a non-empty prefix of {list(STAGES)} "
                           "(each stage needs the ones before it)")
+
+
+def _validated_truss(cfg: Config) -> truss_mod.Truss:
+    """The configured truss, built (its errors as ConfigError), free-free rules checked."""
     try:
         spec = cfg.truss.spec()
         t = truss_mod.build_truss(spec)
@@ -490,6 +540,16 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(str(exc)) from None
     if not cfg.truss.fixed_nodes:
         _check_free_free(cfg, t)
+    return t
+
+
+def _validate_physics_and_impulse(cfg: Config, t: truss_mod.Truss) -> float:
+    """Damping, physics step and integrator; the impulse record against the truss's modes and memory.
+
+    Returns
+    -------
+    n_t = duration x sample rate (samples after t = 0, unrounded).
+    """
     ph = cfg.physics
     if not 0 < ph.zeta < 1:
         raise ConfigError(f"physics.zeta = {ph.zeta}: must be in (0, 1); undamped modes never decay, so ERA cannot "
@@ -513,7 +573,7 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"physics.timestep_s = {ph.timestep_s:g}: too large for the top mode ({f_max:.1f} Hz); "
                           f"need omega_max * h <= 1, i.e. h <= {1 / omega.max():.3g} s")
     _steps_per_period(f"physics.timestep_s = {ph.timestep_s:g} with impulse.sample_rate_hz = {imp.sample_rate_hz:g}",
-                  1.0 / imp.sample_rate_hz, ph.timestep_s)
+                      1.0 / imp.sample_rate_hz, ph.timestep_s)
     n_t = imp.duration_s * imp.sample_rate_hz
     if n_t < 200:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g}: gives {n_t:.0f} samples; need >= 200")
@@ -524,6 +584,13 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"impulse.duration_s = {imp.duration_s:g} at {imp.sample_rate_hz:g} Hz: the records need "
                           f"~{record / 2**30:.1f} GiB; the budget is {budget / 2**30:.1f} GiB "
                           f"({limits.MEMORY_FRACTION:.0%} of this machine's memory)")
+    return n_t
+
+
+def _validate_identification(cfg: Config, t: truss_mod.Truss, *, n_t: float) -> None:
+    """ERA order, order sweep and Hankel size against the record and the truss; the selection's persistence."""
+    imp = cfg.impulse
+    n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
     if "identify" in cfg.stages:
         _check_era_size(cfg, n_t=round(n_t) + 1, n_y=n_y, n_in=n_in)
     idc = cfg.identification
@@ -532,7 +599,6 @@ def _validate(cfg: Config) -> None:
                           "(the refit fits the elastic modes only, and the rigid-body response would bias them); "
                           "set it to false")
     n_modes = t.n_dof
-    n_y, n_in = t.C_vel.shape[0], t.B_force.shape[1]
     if idc.order and (not 2 <= idc.order or idc.order % 2):
         raise ConfigError(f"identification.order = {idc.order}: must be 0 (automatic, from the Hankel singular "
                           f"values) or an even number >= 2 (this truss has {n_modes} modes: >= {2 * n_modes} "
@@ -565,20 +631,26 @@ def _validate(cfg: Config) -> None:
                 raise ConfigError(f"identification.{key} = {blocks}: {blocks} x {width} = {blocks * width} Hankel "
                                   f"{'rows' if width == n_y else 'columns'} cannot hold an order-{top} realization; "
                                   f"need >= {-(-top // width)} blocks (0: automatic)")
+    if not 0 <= idc.persistence_min <= 1:
+        raise ConfigError(f"identification.persistence_min = {idc.persistence_min}: must be in [0, 1] (the "
+                          "fraction of the nearby orders of the sweep a kept mode must be found in; 0: reported, "
+                          "not a test)")
+
+
+def _validate_control(cfg: Config, fb_rows: dict[str, FeedbackSet]) -> None:
+    """ROM sizes (Eq. 24), methods, feedback sets, weights and the rho grid."""
+    idc = cfg.identification
     ctl = cfg.control
     n_u = len(cfg.truss.actuators)
     if "control" in cfg.stages and not ctl.rom_sizes:
         raise ConfigError("control.rom_sizes = []: give at least one ROM order, e.g. [24, 12]")
     for n_c in ctl.rom_sizes:
-        if n_c % 2 or n_c < 2 * n_u + 2 or (idc.order and n_c > idc.order):
-            raise ConfigError(f"control.rom_sizes: {n_c} must be even, >= {2 * n_u + 2} (the {n_u} actuator DOF plus "
-                              f"one residual mode, Eq. 24) and <= identification.order = {idc.order}")
+        check_rom_order("control.rom_sizes", n_c, n_u=n_u, max_order=idc.order, order_name="identification.order")
     for mth in ctl.methods:
         if mth not in ROM_METHODS:
             raise ConfigError(f"control.methods: {mth!r} is not a method; valid: {', '.join(ROM_METHODS)}")
     if ctl.msm_equation not in (27, 28):
         raise ConfigError(f"control.msm_equation = {ctl.msm_equation}: must be 27 or 28")
-    fb_rows = feedback_sets(t.collocated_rows, t.C_vel.shape[0])
     for fb in ctl.feedback_sets:
         if fb not in FEEDBACK_NAMES:
             raise ConfigError(f"control.feedback_sets: {fb!r} is not valid; valid: {', '.join(FEEDBACK_NAMES)}")
@@ -594,6 +666,12 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"control.rho_min/rho_max = {ctl.rho_min:g}/{ctl.rho_max:g}: need 0 < rho_min < rho_max")
     if not 2 <= ctl.n_rho <= MAX_N_RHO:
         raise ConfigError(f"control.n_rho = {ctl.n_rho}: need 2 .. {MAX_N_RHO}")
+
+
+def _validate_closed_loop(cfg: Config, fb_rows: dict[str, FeedbackSet]) -> None:
+    """Cases (feedback, N_C, Eq. 24), rates, start, lengths, batches, delay and the viewer."""
+    idc, ph = cfg.identification, cfg.physics
+    n_u = len(cfg.truss.actuators)
     cl = cfg.closed_loop
     for case in cl.cases:
         c = parse_case(case)
@@ -604,9 +682,9 @@ def _validate(cfg: Config) -> None:
                               "truss (no sensor other than the collocated ones)")
         if c.method != "full" and idc.order and c.n_c > idc.order:
             raise ConfigError(f"closed_loop.cases: {case!r}: N_C = {c.n_c} exceeds identification.order = {idc.order}")
-        if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
-            raise ConfigError(f"closed_loop.cases: {case!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "
-                              "plus one residual mode, Eq. 24)")
+        if c.method == "MOMS":
+            check_rom_order(f"closed_loop.cases: {case!r}: MOMS", c.n_c, n_u=n_u, max_order=idc.order,
+                            order_name="identification.order")
     _positive("closed_loop.rho", cl.rho)
     _positive("closed_loop.controller_rate_hz", cl.controller_rate_hz)
     _steps_per_period("closed_loop.controller_rate_hz", 1.0 / cl.controller_rate_hz, ph.timestep_s)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from harness.cancel import CancelToken, call_interruptible
-from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
+from harness.config import Config, ConfigError, check_rom_order, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
 from harness.io.ownership import SIMULATIONS
 from harness.parallel import default_workers
@@ -283,9 +283,9 @@ def check_cases(cfg: Config, ident: IdentifyResult) -> None:
         if c.method != "full" and not (2 <= c.n_c <= n_max):
             raise ConfigError(f"closed-loop case {text!r}: N_C = {c.n_c} exceeds the identified model's order {n_max} "
                               f"({ident.modes.n_modes} modes); choose N_C <= {n_max}")
-        if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
-            raise ConfigError(f"closed-loop case {text!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "
-                              "plus one residual mode, Eq. 24)")
+        if c.method == "MOMS":
+            check_rom_order(f"closed-loop case {text!r}: MOMS", c.n_c, n_u=n_u, max_order=n_max,
+                            order_name="the identified model's order")
 
 
 def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = None,

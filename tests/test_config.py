@@ -7,7 +7,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from harness.config import ConfigError, config_from_dict, load_config, parse_case, rng_for, to_toml
+from harness.config import (ConfigError, check_rom_order, config_from_dict, load_config, parse_case, rng_for,
+                            to_toml)
+from moms.selection import PERSISTENCE_MIN
 
 
 def test_resolved_toml_round_trips_to_the_same_config():
@@ -45,6 +47,9 @@ def test_override_a_subset(tmp_path):
     ({"impulse": {"duration_s": 2.0}}, "hankel_block_rows/cols"),
     ({"truss": {"fixed_nodes": []}}, "free-free"),
     ({"impulse": 3}, "table"),
+    ({"identification": {"persistence_min": 1.5}}, r"identification.persistence_min = 1.5: must be in \[0, 1\]"),
+    ({"identification": {"persistence_min": -0.1}}, "identification.persistence_min"),
+    ({"closed_loop": {"cases": ["MOMS:6:collocated"]}}, r"MOMS: N_C = 6 must be even, >= 8 .*Eq. 24"),
 ])
 def test_bad_values_name_the_key(data, match):
     with pytest.raises(ConfigError, match=match):
@@ -108,3 +113,33 @@ def test_rng_streams_are_independent_and_reproducible():
     d = rng_for(cfg, "closed-loop/MOMS_nc24_collocated").standard_normal(4)
     e = rng_for(cfg, "closed-loop/MOMS_nc12_collocated").standard_normal(4)
     assert not (d == e).any()
+
+
+@pytest.mark.parametrize(("n_c", "max_order", "ok"), [
+    (8, 70, True), (70, 70, True), (8, 0, True), (6, 70, False), (9, 70, False), (72, 70, False), (1000, 0, True)])
+def test_the_eq24_rule_of_a_moms_order(n_c, max_order, ok):
+    """N_C even, >= 2 n_u + 2 (n_u = 3: 8), <= the model order unless that is 0 (automatic)."""
+    if ok:
+        check_rom_order("k", n_c, n_u=3, max_order=max_order, order_name="the order")
+    else:
+        with pytest.raises(ConfigError, match=f"k: N_C = {n_c} must be even, >= 8"):
+            check_rom_order("k", n_c, n_u=3, max_order=max_order, order_name="the order")
+
+
+def test_rom_sizes_and_moms_cases_follow_the_one_eq24_rule():
+    """One actuator: N_C = 4 is the smallest MOMS order (2 x 1 + 2), for control.rom_sizes and the cases alike."""
+    one = {"truss": {"actuators": ["t9_z"]}, "control": {"rom_sizes": [4], "table1_n_c": 4}}
+    config_from_dict({**one, "closed_loop": {"cases": ["MOMS:4:collocated"]}})
+    with pytest.raises(ConfigError, match=r"control.rom_sizes: N_C = 2 must be even, >= 4"):
+        config_from_dict({**one, "control": {"rom_sizes": [2], "table1_n_c": 4}})
+    with pytest.raises(ConfigError, match=r"MOMS:2:collocated'?: MOMS: N_C = 2 must be even, >= 4"):
+        config_from_dict({**one, "closed_loop": {"cases": ["MOMS:2:collocated"]}})
+
+
+def test_persistence_min_is_a_config_key():
+    """The default keeps today's criterion (persistence reported, not a test); a set value round-trips
+    (``tests/test_selection.py`` checks that the identify stage applies it)."""
+    assert config_from_dict({}).identification.persistence_min == PERSISTENCE_MIN == 0.0
+    cfg = config_from_dict({"identification": {"persistence_min": 0.5}})
+    assert cfg.identification.persistence_min == 0.5
+    assert tomllib.loads(to_toml(cfg))["identification"]["persistence_min"] == 0.5
