@@ -137,3 +137,53 @@ def test_a_moving_or_reshaped_mode_is_not_persistent(clean_sweep):
     # orders farther than the window do not count; none left is an error
     with pytest.raises(ValueError, match=r"at least one order other than 72 within 2 states"):
         persistence(r0, clean_sweep[:1] + clean_sweep[2:], window=2)
+
+
+@pytest.mark.mujoco  # harness.stages.identify imports the MuJoCo plant module; no simulation runs
+def test_identification_persistence_min_reaches_the_criterion(clean_sweep, truss):
+    """``identification.persistence_min`` > 0 makes persistence a test in the identify stage's selection."""
+    from harness.config import config_from_dict
+    from harness.stages.identify import select_and_normalize  # lazy: pulls in MuJoCo
+
+    r0 = clean_sweep[0]
+    moved = dataclasses.replace(r0.modes, freq_hz=r0.modes.freq_hz * np.where(np.arange(36) == 5, 1.02, 1.0))
+    sweep = [r0, dataclasses.replace(r0, order=74, modes=moved)]  # mode 5 is found at no other order
+    coll = np.array(truss.collocated_rows)
+    default, _ = select_and_normalize(r0, sweep, coll, rigid_body_expected=False)
+    assert default.kept.all()  # the default: reported, not a test
+    cfg = config_from_dict({"identification": {"persistence_min": 0.5}})
+    criteria = SelectionCriteria(persistence_min=cfg.identification.persistence_min)
+    sel, modes = select_and_normalize(r0, sweep, coll, rigid_body_expected=False, criteria=criteria)
+    assert sel.dropped_index.tolist() == [5] and "not persistent" in sel.reasons[5] and modes.n_modes == 35
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.mujoco  # harness.stages.identify imports the MuJoCo plant module; no simulation runs
+def test_identify_stage_selects_with_the_configured_persistence_min(truss, monkeypatch):
+    """``identify`` hands ``identification.persistence_min`` to every selection of its order study."""
+    from types import SimpleNamespace
+
+    from harness.config import config_from_dict
+    from harness.stages import identify as stage  # lazy: pulls in MuJoCo
+
+    a, b, c = hand_state_space(truss)
+    ss = StateSpace(a=a, b=b, c=c, d=np.zeros((c.shape[0], b.shape[1])))
+    y = markov_parameters(discretize_zoh(ss, DT_S), 2001)
+    seen = []
+
+    def spy(*args, criteria, **kwargs):
+        seen.append(criteria)
+        raise _Stop
+
+    monkeypatch.setattr(stage, "select_and_normalize", spy)
+    idc = config_from_dict({"identification": {"order": 72, "order_sweep_min": 72, "order_sweep_max": 76,
+                                               "hankel_block_rows": 100, "hankel_block_cols": 600,
+                                               "persistence_min": 0.25}}).identification
+    plant = SimpleNamespace(truss=SimpleNamespace(collocated_rows=truss.collocated_rows, sensor_dof=truss.sensor_dof,
+                                                  spec=SimpleNamespace(fixed_nodes=("b0", "t0"))))
+    with pytest.raises(_Stop):
+        stage.identify(SimpleNamespace(Y_noisy=y, dt_s=DT_S), plant, idc)
+    assert [c.persistence_min for c in seen] == [0.25]

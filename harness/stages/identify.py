@@ -28,7 +28,7 @@ from moms.ranking import Ranking
 from moms.rigid import PLANAR_RIGID_MODES, RigidModes, merge_modes, rigid_cluster, rigid_modes
 from moms.reduction import StaticCompleteness
 from moms.scoring import FrequencyMatch, ModeMatch, match_frequencies, match_modes, modal_energy_share
-from moms.selection import ModeSelection
+from moms.selection import ModeSelection, SelectionCriteria
 from moms.types import NormalModes
 
 #: ||Kbar|| is "converged" from the first order after which it stays within this of the last order's.
@@ -211,7 +211,8 @@ def required_modes(ctl: ControlConfig, n_u: int) -> int:
 
 def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
                          rigid_body_expected: bool,
-                         refit_markov: np.ndarray | None = None) -> tuple[ModeSelection, NormalModes]:
+                         refit_markov: np.ndarray | None = None,
+                         criteria: SelectionCriteria = SelectionCriteria()) -> tuple[ModeSelection, NormalModes]:
     """The physical-mode criterion on one realization, then CBSI of the kept modes.
 
     Parameters
@@ -223,13 +224,15 @@ def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
     refit_markov : (n_t, n_y, n_u) the Markov data ERA ran on: if given, the kept modes' poles
         and residues are refit to the whole record (``moms.refit``, ``refine_poles=True``)
         before CBSI; ``None``: ERA's own (``IdentificationConfig.residue_refit``).
+    criteria : the physical-mode criterion's thresholds (``IdentificationConfig.persistence_min`` among them).
 
     Returns
     -------
     (selection with CBSI's drops added, the kept modes mass-normalized).
     """
     sel = selection.select_modes(real.modes, persistence=selection.persistence(real, sweep),
-                                 complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected)
+                                 complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected,
+                                 criteria=criteria)
     idx = sel.kept_index
     if refit_markov is not None and idx.size:
         ss = refit.refit_residues(real.modes.z[idx], refit_markov, real.discrete.dt_s, refine_poles=True).continuous
@@ -270,7 +273,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     plant : where the sensors sit (collocated rows), whether the truss is free-free, and,
         for ``TruthScore`` only, the truth.
     cfg : ERA order (0: ``moms.era.auto_order`` from the Hankel singular values), Hankel
-        size, order sweep.
+        size, order sweep, the persistence threshold of the physical-mode criterion.
     min_modes : fewest kept modes the later stages need (``required_modes``).
     cancel : checked between the study and the final model.
     progress : gets one-line messages.
@@ -288,6 +291,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     Y, dt = impulse.Y_noisy, impulse.dt_s
     collocated = np.array(truss.collocated_rows)
     rigid = not truss.spec.fixed_nodes
+    criteria = SelectionCriteria(persistence_min=cfg.persistence_min)
     rows, cols = cfg.hankel_block_rows or None, cfg.hankel_block_cols or None
     if cfg.order:
         order = cfg.order
@@ -319,7 +323,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     n_sensors = len(truss.sensor_dof)
     norms, norms6, chosen = [], [], None
     for r in reals:
-        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid)
+        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid, criteria=criteria)
         if r.order == order:
             chosen = (r, sel, md)
         norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2) if md.n_modes else np.nan)
@@ -335,7 +339,8 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
                        converged_order=converged, stabilization=era.stabilization_diagram(reals))
     real, sel, modes = chosen
     if cfg.residue_refit:  # the chosen order only: the order study compares ERA's own models across orders
-        sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y)
+        sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y,
+                                          criteria=criteria)
         if progress:
             progress.line(f"residue refit: poles and residues of the kept modes fitted to all {Y.shape[0] - 1} "
                           f"samples of all {Y.shape[1] * Y.shape[2]} channels (moms.refit)")
