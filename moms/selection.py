@@ -20,7 +20,8 @@ every test; a dropped mode carries the reasons of all the tests it failed:
   rigid-body modes of a free-free structure (taken from the discrete model by
   ``moms.rigid``) or, for a fixed structure, noise;
 * **persistence** (stabilization across the order sweep) is computed and reported, and is a
-  test only if ``SelectionCriteria.persistence_min`` > 0 (default 0: see ``PERSISTENCE_MIN``).
+  test only if ``SelectionCriteria.persistence_min`` > 0 (default 0: see ``PERSISTENCE_MIN``; the
+  harness sets it from the config key ``identification.persistence_min``).
 
 Then CBSI drops the modes it cannot mass-normalize (``moms.cbsi.normalize_modes``).
 The thresholds come from ``benchmarks/study_identification.py`` (noise 1-20 %, 5 seeds,
