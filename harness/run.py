@@ -31,7 +31,7 @@ from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
 from harness.sim.faults import NO_FAULTS, LoopFaults
-from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, required_modes
+from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, kbar_error_text, required_modes
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
 from harness.stages.verdicts import FAMILY_ALPHA
@@ -186,7 +186,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
-                    f"{s['Kbar_rel_err_percent']:.3f} %, static completeness "
+                    f"{kbar_error_text(s['Kbar_rel_err_percent'])}, static completeness "
                     f"{s['static_completeness_percent_norm_difference']:.4f} % / "
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)

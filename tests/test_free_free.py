@@ -135,3 +135,30 @@ def test_lqg_scores_finite_with_small_residuals(run):
         assert r["stable"] in ("1", "True", "true"), r
         assert np.isfinite(float(r["sigma_y"])) and float(r["sigma_u"]) > 0
         assert float(r["riccati_residual"]) < RICCATI_TOL and float(r["lyapunov_residual"]) < LYAPUNOV_TOL
+
+
+def test_kbar_is_zero_by_construction_with_one_input_per_rigid_motion():
+    """Three inputs that reach the three rigid-body motions: K̄ is identically zero (Eq. 15, m = n_r) and so is
+    the truth's Guyan K̄ (to round-off); the reports say so instead of the ratio of round-offs (100 %)."""
+    from harness.config import TrussConfig
+    from harness.sim.truss import build_truss, normal_modes
+    from harness.stages.identify import KBAR_ZERO_TEXT, kbar_error_text, kbar_relative_error  # lazy: MuJoCo
+    from moms.mass_stiffness import build_moms, guyan_stiffness
+    from moms.types import NormalModes
+
+    t = build_truss(TrussConfig(fixed_nodes=(), actuators=("t9_z", "b6_z", "t3_x")).spec())
+    omega, phi = normal_modes(t.M, t.K)
+    n = omega.size
+    zeta = np.full(n, 1e-3)
+    modes = NormalModes(omega_rad_s=omega, zeta=zeta, phi_sensors=t.C_vel @ phi, phi_inputs=t.B_force.T @ phi,
+                        Xi=np.diag(2 * zeta * omega), collocated=np.array(t.collocated_rows), complexity=np.zeros(n))
+    mm = build_moms(modes)
+    assert mm.n_rigid == mm.n_retained == 3
+    assert not mm.Kbar.any()  # identically zero, not small
+    kbar_true = guyan_stiffness(t.K, t.actuator_dof)
+    assert np.linalg.norm(kbar_true, 2) < 1e-6 * np.linalg.norm(t.K, 2)  # zero up to round-off
+    assert np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2) == pytest.approx(1.0)  # the defect
+    err = kbar_relative_error(mm, kbar_true)
+    assert np.isnan(err)
+    assert kbar_error_text(100 * err) == KBAR_ZERO_TEXT and "by construction" in KBAR_ZERO_TEXT
+    assert kbar_error_text(0.1234) == "0.123 %"

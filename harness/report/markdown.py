@@ -11,7 +11,7 @@ from harness.stages.closed_loop import (BURN_IN_TIME_CONSTANTS, CHECKS, MIN_RUN_
                                        check_text)
 from harness.stages.verdicts import FAMILY_ALPHA
 from harness.stages.control import ControlResult
-from harness.stages.identify import IdentifyResult
+from harness.stages.identify import IdentifyResult, kbar_error_text
 
 
 def identify_markdown(res: IdentifyResult) -> str:
@@ -33,7 +33,7 @@ def identify_markdown(res: IdentifyResult) -> str:
             f"truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
             f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
             f"damping-ratio error max {s['max_abs_zeta_err']:.2e} (median {s['median_abs_zeta_err']:.1e}); "
-            f"identified Kbar vs truth Guyan Kbar: {s['Kbar_rel_err_percent']:.3f} % (spectral norm).\n"
+            f"identified Kbar vs truth Guyan Kbar: {kbar_error_text(s['Kbar_rel_err_percent'])} (spectral norm).\n"
             f"Static completeness of the full identified model (Eq. 29): {s['static_completeness_percent_norm_difference']:.4f} % "
             f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
             f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "

@@ -43,6 +43,11 @@ SWEEP_ABOVE = 10
 AUTO_PROBE_SV = 400
 
 
+#: What the reports say instead of a K̄ error where K̄ is zero by construction (``kbar_error_text``).
+KBAR_ZERO_TEXT = ("K̄ = 0 by construction (as many inputs as rigid-body modes: q_m only moves the truss rigidly, "
+                  "Eq. 15), as is the truth's Guyan K̄; no relative error")
+
+
 class IdentificationError(ConfigError):
     """The identified model cannot deliver what the configuration asks for (e.g. too few modes).
 
@@ -81,7 +86,8 @@ class TruthScore:
     kbar_true : (n_u, n_u) Guyan stiffness of the truth at the actuator DOF (Eq. 7), N/m.
     kbar_true_norm, kbar6_true_norm : spectral norms of the truth's Kbar at the actuator
         and at the sensor DOF, N/m.
-    kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2.
+    kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2; NaN where Kbar is zero by
+        construction (``kbar_relative_error``: as many inputs as rigid-body modes).
     static_completeness : the full identified model's zero-frequency receptance against
         the truth's (Eq. 29).
     era_match : nearest truth mode of every ERA mode at the chosen order, kept or dropped
@@ -371,6 +377,37 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
                           rigid=fit)
 
 
+def kbar_relative_error(mm: MomsModel, kbar_true: np.ndarray) -> float:
+    """||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2, or NaN where both are zero by construction.
+
+    With as many retained DOF as rigid-body modes (m = n_r: a free-free truss with one input per
+    rigid-body motion) the q_m only move the structure rigidly, so Kbar is identically zero
+    (Eq. 15, ``moms.mass_stiffness.constraint_coordinates``) and so is the truth's Guyan Kbar
+    (up to round-off, ~1e-9 of ||K||): their ratio would read 100 %, a figure of round-off.
+
+    Parameters
+    ----------
+    mm : the identified MOMS model (``Kbar``, ``n_rigid``).
+    kbar_true : (m, m) the truth's Guyan Kbar at the same DOF, N/m.
+    """
+    if mm.n_rigid == mm.n_retained:
+        return float("nan")
+    return float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2))
+
+
+def kbar_error_text(rel_err_percent: float, *, digits: int = 3) -> str:
+    """The K̄ error for a report: ``"0.123 %"``, or ``KBAR_ZERO_TEXT`` where it is NaN (K̄ zero by construction).
+
+    Parameters
+    ----------
+    rel_err_percent : ``TruthScore.kbar_rel_err`` in percent (NaN: zero by construction).
+    digits : decimals of the percentage.
+    """
+    if np.isnan(rel_err_percent):
+        return KBAR_ZERO_TEXT
+    return f"{rel_err_percent:.{digits}f} %"
+
+
 def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *, real: Realization,
                         n_t: int, dt_s: float) -> TruthScore:
     """``TruthScore`` of identified modes and their MOMS model.
@@ -412,5 +449,5 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
     return TruthScore(era_match=era_match, energy_share=energy,
                       match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
                       kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
-                      kbar_rel_err=float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)),
+                      kbar_rel_err=kbar_relative_error(mm, kbar_true),
                       static_completeness=sc)
