@@ -31,8 +31,9 @@ import moms
 #: Modules outside ``moms`` whose docstrings are held to the same rule.
 EXTRA_MODULES: tuple[str, ...] = (
     "harness.report.tables", "harness.stages.plant", "harness.stages.impulse", "harness.stages.identify",
-    "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
-    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.stages.verdicts",
+    "harness.stages.control", "harness.stages.closed_loop", "harness.stages.closed_loop_plan",
+    "harness.stages.closed_loop_pair", "harness.stages.closed_loop_rows", "harness.cancel", "harness.io.codec",
+    "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.sim.timing", "harness.stages.verdicts",
     "harness.sim.faults", "harness.sim.long_twin", "harness.report.readme", "harness.sil.protocol",
     "harness.sil.server", "harness.sil.export", "harness.sil.run")
 

@@ -45,6 +45,8 @@ import scipy.stats
 from harness.config import config_from_dict, parse_case, rng_for
 from harness.sim import closed_loop as sim
 from harness.stages import closed_loop as stage
+from harness.stages.closed_loop_pair import BatchStats
+from harness.stages.closed_loop_rows import batch_kappa
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import plant as plant_stage
 from moms import lqg, mass_stiffness, statistics
@@ -285,15 +287,15 @@ def test_difference_se_agrees_with_replica_spread(fast_case):
     loop2, samp2 = perturbed_loop(p, plan)
     exact_d = stand_in_difference(plan, loop2)
     twin_pred = (plan.predicted_y, plan.predicted_u)
-    kappa_twin = np.array([stage.batch_kappa(q, n_b, batch) for q in twin_pred])
-    kappa_diff = np.array([stage.batch_kappa(q, n_b, batch) for q in exact_d])
+    kappa_twin = np.array([batch_kappa(q, n_b, batch) for q in twin_pred])
+    kappa_diff = np.array([batch_kappa(q, n_b, batch) for q in exact_d])
     diff, se, plain = [], [], []
     for r in range(N_REPLICAS_DIFFERENCE):
         rng = np.random.default_rng([6, r])
         s0 = plan.initial_state(rng)
         noise = noise_source(plan, rng)
         a, b = sim.LinearTwin(loop2, n_y=6, s0=s0), sim.LinearTwin(plan.loop, n_y=6, s0=s0)
-        stats = stage.BatchStats(n_b, batch, 6, 3)
+        stats = BatchStats(n_b, batch, 6, 3)
         for k in range(0, plan.n_ticks, sim.DEFAULT_BLOCK_TICKS):
             w, v = noise.draw(min(sim.DEFAULT_BLOCK_TICKS, plan.n_ticks - k))
             stats.add(np.zeros(len(w)), *a.step(w, v), *b.step(w, v))
