@@ -347,7 +347,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
     if faults.twin_controller:
         truth_modal = lqg.to_modal_coordinates(plant.truth.second_order.state_space())
     pair = pair_mod.simulate_pair(plan, plant, cfg, rng=rng, initial_rng=initial_rng, scale=1.0, faults=faults,
-                                  truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress, external=external)
+                                  truth_modal=truth_modal, sink=sink, cancel=cancel, progress=progress,
+                                  external=external)
     long = pair_mod.long_twin_check(plan, cfg, rng=long_rng, faults=faults, truth_modal=truth_modal, cancel=cancel)
     res = _case_result(plan, plant.truss, pair.stats, pair.wall_s, pair.twin_wall_s, long=long, alpha=alpha)
     failed = [i for i, r in enumerate(res.rows) if r.verdict_paired == FAILED]
@@ -365,7 +366,8 @@ def run_case(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, rng: 
         if progress is not None:
             progress.line(f"{plan.case.name}: cause diagnosis: rerunning MuJoCo and twin at intensity x{s:g}")
         again = pair_mod.simulate_pair(plan, plant, cfg, rng=copy.deepcopy(reruns[0]),
-                                       initial_rng=copy.deepcopy(reruns[1]), scale=s, faults=faults, truth_modal=truth_modal, sink=None, cancel=cancel, progress=None)
+                                       initial_rng=copy.deepcopy(reruns[1]), scale=s, faults=faults,
+                                       truth_modal=truth_modal, sink=None, cancel=cancel, progress=None)
         scales.append(s)
         batches.append(pair_mod.batch_differences(again.stats, k) / (s * row.analytic_sampled))
     *_, pred = rows_mod.quantities(plan, plant.truss)[k]

@@ -31,7 +31,7 @@ BURN_IN_TIME_CONSTANTS = 3.0
 #: and their raw batch-means variance is low: exactly, for the twin's sigma_y on the default case (tau =
 #: 7 s, ``TraceEstimatorVariance.batch_means_variance``), by a factor kappa = 0.90 at 10 batches of 1 tau,
 #: 0.71 at 30 of tau / 3, 0.95 only at batches of 2 tau. ``difference_se`` is therefore the raw
-#: batch-means SE divided by sqrt(kappa) of the twin's own series (``harness.stages.closed_loop_rows``), and 10 tau in 30
+#: batch-means SE divided by sqrt(kappa) of the twin's own series (``closed_loop_rows``), and 10 tau in 30
 #: batches (29 degrees of freedom: the SE itself uncertain by ~13 %, against 24 % with 10) keeps the
 #: default run's length and size.
 MIN_RUN_TIME_CONSTANTS = 10.0
