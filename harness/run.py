@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from harness.cancel import CancelToken, call_interruptible
-from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
+from harness.config import Config, ConfigError, check_rom_order, parse_case, rng_for, to_toml
 from harness.io import artifacts, stage_recordings
 from harness.io.ownership import SIMULATIONS
 from harness.parallel import default_workers
@@ -32,7 +32,7 @@ from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
 from harness.stages.control import control
 from harness.sim.faults import NO_FAULTS, LoopFaults
-from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, required_modes
+from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, kbar_error_text, required_modes
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
 from harness.stages.verdicts import FAMILY_ALPHA
@@ -187,7 +187,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 s = ident.summary()
                 say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
                     f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
-                    f"{s['Kbar_rel_err_percent']:.3f} %, static completeness "
+                    f"{kbar_error_text(s['Kbar_rel_err_percent'])}, static completeness "
                     f"{s['static_completeness_percent_norm_difference']:.4f} % / "
                     f"{s['static_completeness_percent_error_norm']:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
@@ -285,9 +285,9 @@ def check_cases(cfg: Config, ident: IdentifyResult) -> None:
         if c.method != "full" and not (2 <= c.n_c <= n_max):
             raise ConfigError(f"closed-loop case {text!r}: N_C = {c.n_c} exceeds the identified model's order {n_max} "
                               f"({ident.modes.n_modes} modes); choose N_C <= {n_max}")
-        if c.method == "MOMS" and c.n_c < 2 * n_u + 2:
-            raise ConfigError(f"closed-loop case {text!r}: MOMS needs N_C >= {2 * n_u + 2} (the {n_u} actuator DOF "
-                              "plus one residual mode, Eq. 24)")
+        if c.method == "MOMS":
+            check_rom_order(f"closed-loop case {text!r}: MOMS", c.n_c, n_u=n_u, max_order=n_max,
+                            order_name="the identified model's order")
 
 
 def simulate_from_run(source: Path, cfg: Config, *, progress: Reporter | None = None,

@@ -44,8 +44,8 @@ import mujoco
 import numpy as np
 
 from harness.cancel import CancelToken
-from harness.config import integer_ratio
 from harness.sim.plant import Plant, modal_damping
+from harness.sim.timing import steps_per_period
 from moms.types import StateSpace
 
 #: Ticks per recorded block (0.5 s at 1 kHz): one MCAP message per signal per block, so the recorder's
@@ -194,7 +194,7 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
     """
     m = plant.model
     d = mujoco.MjData(m)
-    n_sub = integer_ratio("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
+    n_sub = steps_per_period("closed_loop.controller_rate_hz", controller.dt_s, plant.timestep_s)
     rows = np.asarray(controller.feedback_rows)
     sens = plant.sensor_dof
     act = plant.actuator_ids
@@ -330,52 +330,3 @@ class LinearTwin:
         self._s = s
         out = states @ self._h.T + e @ self._j.T
         return out[:, :self._n_y], out[:, self._n_y:]
-
-
-def simulate_linear(a_d: np.ndarray, b_d: np.ndarray, c_y: np.ndarray, controller: DiscreteController,
-                    noise: NoiseSource, *, n_ticks: int, block_ticks: int = DEFAULT_BLOCK_TICKS,
-                    cancel: CancelToken | None = None) -> dict[str, np.ndarray]:
-    """Reference: the same loop on the ZOH-discretized truth (x_{k+1} = a_d x_k + b_d (u_k + w_k), y_k = c_y x_k).
-
-    Draws noise in the same block order as ``simulate``, so with an identically
-    seeded ``NoiseSource`` both loops see the same w and v.
-
-    Parameters
-    ----------
-    a_d : (n, n) state matrix of the ZOH-discretized truth, one controller period.
-    b_d : (n, n_u) its input matrix, per N.
-    c_y : (n_y, n) output matrix to the velocity sensors, m/s.
-    controller : the discrete controller (its period is the step of ``a_d``).
-    noise : the w and v source.
-    n_ticks : ticks to simulate from rest.
-    block_ticks : ticks per noise draw (as ``simulate``, for the same sequences).
-    cancel : checked before each block.
-
-    Returns
-    -------
-    ``{"u", "y", "z", "w", "v"}``: (n_ticks, width) arrays, time first.
-
-    Raises
-    ------
-    harness.cancel.Cancelled : ``cancel`` was requested.
-    """
-    rows = np.asarray(controller.feedback_rows)
-    x = np.zeros(a_d.shape[0])
-    xc = np.zeros(controller.a.shape[0])
-    out = {k: [] for k in ("u", "y", "z", "w", "v")}
-    done = 0
-    while done < n_ticks:
-        if cancel is not None:
-            cancel.check()
-        n = min(block_ticks, n_ticks - done)
-        w, v = noise.draw(n)
-        for k in range(n):
-            y = c_y @ x
-            z = y[rows] + v[k]
-            u = controller.c @ xc + controller.d @ z
-            xc = controller.a @ xc + controller.b @ z
-            x = a_d @ x + b_d @ (u + w[k])
-            for key, val in (("u", u), ("y", y), ("z", z), ("w", w[k]), ("v", v[k])):
-                out[key].append(val)
-        done += n
-    return {k: np.array(v) for k, v in out.items()}

@@ -28,7 +28,7 @@ from moms.ranking import Ranking
 from moms.rigid import PLANAR_RIGID_MODES, RigidModes, merge_modes, rigid_cluster, rigid_modes
 from moms.reduction import StaticCompleteness
 from moms.scoring import FrequencyMatch, ModeMatch, match_frequencies, match_modes, modal_energy_share
-from moms.selection import ModeSelection
+from moms.selection import ModeSelection, SelectionCriteria
 from moms.types import NormalModes
 
 #: ||Kbar|| is "converged" from the first order after which it stays within this of the last order's.
@@ -41,6 +41,11 @@ SWEEP_ABOVE = 10
 #: the lower half of them must be noise: signal ranks up to 200, i.e. 100 modes), bounded by the
 #: Hankel rank.
 AUTO_PROBE_SV = 400
+
+
+#: What the reports say instead of a K̄ error where K̄ is zero by construction (``kbar_error_text``).
+KBAR_ZERO_TEXT = ("K̄ = 0 by construction (as many inputs as rigid-body modes: q_m only moves the truss rigidly, "
+                  "Eq. 15), as is the truth's Guyan K̄; no relative error")
 
 
 class IdentificationError(ConfigError):
@@ -81,7 +86,8 @@ class TruthScore:
     kbar_true : (n_u, n_u) Guyan stiffness of the truth at the actuator DOF (Eq. 7), N/m.
     kbar_true_norm, kbar6_true_norm : spectral norms of the truth's Kbar at the actuator
         and at the sensor DOF, N/m.
-    kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2.
+    kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2; NaN where Kbar is zero by
+        construction (``kbar_relative_error``: as many inputs as rigid-body modes).
     static_completeness : the full identified model's zero-frequency receptance against
         the truth's (Eq. 29).
     era_match : nearest truth mode of every ERA mode at the chosen order, kept or dropped
@@ -211,7 +217,8 @@ def required_modes(ctl: ControlConfig, n_u: int) -> int:
 
 def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
                          rigid_body_expected: bool,
-                         refit_markov: np.ndarray | None = None) -> tuple[ModeSelection, NormalModes]:
+                         refit_markov: np.ndarray | None = None,
+                         criteria: SelectionCriteria = SelectionCriteria()) -> tuple[ModeSelection, NormalModes]:
     """The physical-mode criterion on one realization, then CBSI of the kept modes.
 
     Parameters
@@ -223,13 +230,15 @@ def select_and_normalize(real: Realization, sweep, collocated: np.ndarray, *,
     refit_markov : (n_t, n_y, n_u) the Markov data ERA ran on: if given, the kept modes' poles
         and residues are refit to the whole record (``moms.refit``, ``refine_poles=True``)
         before CBSI; ``None``: ERA's own (``IdentificationConfig.residue_refit``).
+    criteria : the physical-mode criterion's thresholds (``IdentificationConfig.persistence_min`` among them).
 
     Returns
     -------
     (selection with CBSI's drops added, the kept modes mass-normalized).
     """
     sel = selection.select_modes(real.modes, persistence=selection.persistence(real, sweep),
-                                 complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected)
+                                 complexity=cbsi.complexity(real.continuous), rigid_body_expected=rigid_body_expected,
+                                 criteria=criteria)
     idx = sel.kept_index
     if refit_markov is not None and idx.size:
         ss = refit.refit_residues(real.modes.z[idx], refit_markov, real.discrete.dt_s, refine_poles=True).continuous
@@ -270,7 +279,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     plant : where the sensors sit (collocated rows), whether the truss is free-free, and,
         for ``TruthScore`` only, the truth.
     cfg : ERA order (0: ``moms.era.auto_order`` from the Hankel singular values), Hankel
-        size, order sweep.
+        size, order sweep, the persistence threshold of the physical-mode criterion.
     min_modes : fewest kept modes the later stages need (``required_modes``).
     cancel : checked between the study and the final model.
     progress : gets one-line messages.
@@ -288,6 +297,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     Y, dt = impulse.Y_noisy, impulse.dt_s
     collocated = np.array(truss.collocated_rows)
     rigid = not truss.spec.fixed_nodes
+    criteria = SelectionCriteria(persistence_min=cfg.persistence_min)
     rows, cols = cfg.hankel_block_rows or None, cfg.hankel_block_cols or None
     if cfg.order:
         order = cfg.order
@@ -319,7 +329,7 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     n_sensors = len(truss.sensor_dof)
     norms, norms6, chosen = [], [], None
     for r in reals:
-        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid)
+        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid, criteria=criteria)
         if r.order == order:
             chosen = (r, sel, md)
         norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2) if md.n_modes else np.nan)
@@ -335,7 +345,8 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
                        converged_order=converged, stabilization=era.stabilization_diagram(reals))
     real, sel, modes = chosen
     if cfg.residue_refit:  # the chosen order only: the order study compares ERA's own models across orders
-        sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y)
+        sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y,
+                                          criteria=criteria)
         if progress:
             progress.line(f"residue refit: poles and residues of the kept modes fitted to all {Y.shape[0] - 1} "
                           f"samples of all {Y.shape[1] * Y.shape[2]} channels (moms.refit)")
@@ -364,6 +375,37 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
                           interface_mass=ranking.effective_interface_mass(mm.Mc), study=study,
                           score=score_against_truth(elastic, mm, plant, real=real, n_t=Y.shape[0], dt_s=dt),
                           rigid=fit)
+
+
+def kbar_relative_error(mm: MomsModel, kbar_true: np.ndarray) -> float:
+    """||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2, or NaN where both are zero by construction.
+
+    With as many retained DOF as rigid-body modes (m = n_r: a free-free truss with one input per
+    rigid-body motion) the q_m only move the structure rigidly, so Kbar is identically zero
+    (Eq. 15, ``moms.mass_stiffness.constraint_coordinates``) and so is the truth's Guyan Kbar
+    (up to round-off, ~1e-9 of ||K||): their ratio would read 100 %, a figure of round-off.
+
+    Parameters
+    ----------
+    mm : the identified MOMS model (``Kbar``, ``n_rigid``).
+    kbar_true : (m, m) the truth's Guyan Kbar at the same DOF, N/m.
+    """
+    if mm.n_rigid == mm.n_retained:
+        return float("nan")
+    return float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2))
+
+
+def kbar_error_text(rel_err_percent: float, *, digits: int = 3) -> str:
+    """The K̄ error for a report: ``"0.123 %"``, or ``KBAR_ZERO_TEXT`` where it is NaN (K̄ zero by construction).
+
+    Parameters
+    ----------
+    rel_err_percent : ``TruthScore.kbar_rel_err`` in percent (NaN: zero by construction).
+    digits : decimals of the percentage.
+    """
+    if np.isnan(rel_err_percent):
+        return KBAR_ZERO_TEXT
+    return f"{rel_err_percent:.{digits}f} %"
 
 
 def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *, real: Realization,
@@ -407,5 +449,5 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
     return TruthScore(era_match=era_match, energy_share=energy,
                       match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
                       kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
-                      kbar_rel_err=float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)),
+                      kbar_rel_err=kbar_relative_error(mm, kbar_true),
                       static_completeness=sc)
