@@ -26,7 +26,7 @@ from harness.sim import truss as truss_mod
 from moms import era as era_mod
 from moms import rigid as rigid_mod
 from moms.lqg import FEEDBACK_NAMES, LqgWeights, feedback_sets
-from moms.reduction import ROM_METHODS
+from moms.reduction import FULL_MODEL, ROM_METHODS
 
 #: MuJoCo integrators by name (``harness.sim.plant.MJ_INTEGRATORS`` maps them).
 INTEGRATORS = ("RK4", "Euler", "implicitfast")
@@ -39,7 +39,7 @@ MAX_NOISE_FRACTION = 1.0
 #: Longest closed-loop simulation per case, s (about 14 h of wall time at 2k ticks/s).
 MAX_SIMULATED_S = 1e5
 #: A closed-loop case may also use the full identified model.
-CASE_METHODS = ROM_METHODS + ("full",)
+CASE_METHODS = ROM_METHODS + (FULL_MODEL,)
 
 
 class ConfigError(ValueError):

@@ -39,27 +39,28 @@ import control
 import numpy as np
 import scipy.linalg
 
+from moms import methods
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S, MomsModel, build_moms
+from moms.methods import Method
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
 from moms.rigid import RIGID_MAX_HZ
 from moms.types import NormalModes, SecondOrderModel, StateSpace
 
-#: Method labels, as in the seed's Table 2.
-METHOD_FULL = "Full order"
-METHOD_MOMS = "MOMS"
-METHOD_MT_MSV = "MT-MSV"
-METHOD_BR = "Balanced Reduction"
-METHOD_MT_MSM = "MT-MSM"
+#: Method labels, as in the seed's Table 2 (``moms.methods.Method.label``).
+METHOD_FULL = Method.FULL.label
+METHOD_MOMS = Method.MOMS.label
+METHOD_MT_MSV = Method.MT_MSV.label
+METHOD_BR = Method.BR.label
+METHOD_MT_MSM = Method.MT_MSM.label
 #: ROM method names of the configuration (``harness.config.ControlConfig.methods``);
 #: ``build_rom`` also accepts ``"full"`` (the full identified model).
-ROM_METHODS = ("MOMS", "MT-MSV", "MT-MSM", "BR")
+ROM_METHODS = tuple(m.config_name for m in methods.ROM_METHODS)
 #: Name of the full identified normal-mode model in ``build_rom``.
-FULL_MODEL = "full"
+FULL_MODEL = Method.FULL.config_name
 #: Result labels (``ReducedModel.method``, Table 2) of each ``build_rom`` name.
-METHOD_LABELS = MappingProxyType({"MOMS": METHOD_MOMS, "MT-MSV": METHOD_MT_MSV, "MT-MSM": METHOD_MT_MSM,
-                                  "BR": METHOD_BR, FULL_MODEL: METHOD_FULL})
+METHOD_LABELS = MappingProxyType({m.config_name: m.label for m in (*methods.ROM_METHODS, Method.FULL)})
 #: Row order of the ROM methods in the seed's Table 2.
-TABLE2_METHODS = ("MOMS", "MT-MSV", "BR", "MT-MSM")
+TABLE2_METHODS = tuple(m.config_name for m in (Method.MOMS, Method.MT_MSV, Method.BR, Method.MT_MSM))
 
 
 @dataclass(frozen=True, eq=False)
@@ -459,17 +460,16 @@ def build_rom(method: str, n_c: int, *, modes: NormalModes, msv: np.ndarray, mom
     ValueError
         If ``method`` is not a valid name, or from the builder (order out of range).
     """
-    if method == "MOMS":
+    m = Method.from_config(method)
+    if m is Method.MOMS:
         return moms_rom(moms, n_c)
-    if method == "MT-MSV":
+    if m is Method.MT_MSV:
         return mt_msv_rom(modes, n_c, msv=msv)
-    if method == "MT-MSM":
+    if m is Method.MT_MSM:
         return mt_msm_rom(modes, n_c, equation=msm_equation)
-    if method == "BR":
+    if m is Method.BR:
         return balanced_rom(modes, n_c)
-    if method == FULL_MODEL:
-        return full_order_model(modes)
-    raise ValueError(f"method = {method!r}: must be one of {ROM_METHODS + (FULL_MODEL,)}")
+    return full_order_model(modes)
 
 
 def static_receptance(sys: StateSpace) -> np.ndarray:

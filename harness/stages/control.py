@@ -11,11 +11,12 @@ from harness.cancel import CancelToken
 from harness.config import ControlConfig
 from harness.parallel import process_map
 from harness.progress import Reporter
-from harness.report.claims import Claim, claims
+from harness.stages.claims import Claim, claims
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
 from moms import lqg, reduction
 from moms.lqg import FeedbackSet, LqgWeights, SweepRow
+from moms.methods import Method
 from moms.reduction import ReducedModel, Table1Row, Table2Row
 from moms.types import StateSpace
 
@@ -90,10 +91,11 @@ def sweep_roms(model: IdentifiedModel, n_c: int, cfg: ControlConfig) -> list[tup
     """
     out = []
     for method in cfg.methods:
-        out.append((reduction.METHOD_LABELS[method], rom(model, method, n_c, msm_equation=cfg.msm_equation)))
-        if method == "MT-MSM":  # the paper's claim about Eq. 27 needs both orderings
+        m = Method.from_config(method)
+        out.append((m.label, rom(model, method, n_c, msm_equation=cfg.msm_equation)))
+        if m is Method.MT_MSM:  # the paper's claim about Eq. 27 needs both orderings
             other = 27 if cfg.msm_equation == 28 else 28
-            out.append((f"{reduction.METHOD_MT_MSM} (Eq. {other})", rom(model, method, n_c, msm_equation=other)))
+            out.append((m.msm_label(other), rom(model, method, n_c, msm_equation=other)))
     return out
 
 
