@@ -13,7 +13,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from harness import campaign as cp
+from harness.campaign import execute, spec, state
 from harness.progress import Reporter
 
 #: The benchmark's cells (seed index x this one grid point).
@@ -27,12 +27,12 @@ BASE = {
 
 def bench(n_cells: int, workers: int, root: Path) -> float:
     """Cells per hour of an ``n_cells`` campaign on ``workers`` embedded workers."""
-    camp = cp.parse_campaign({"campaign": {"seeds": n_cells, "stages": ["plant", "impulse", "identify", "control"]},
+    camp = spec.parse_campaign({"campaign": {"seeds": n_cells, "stages": ["plant", "impulse", "identify", "control"]},
                               "base": BASE}, source=f"benchmark, {workers} worker(s)")
     out = root / f"w{workers}"
     shutil.rmtree(out, ignore_errors=True)
-    res = cp.run_campaign(camp, out, workers=workers, progress=Reporter(lambda line: None))
-    n = res.counts.get(cp.COMPLETE, 0)
+    res = execute.run_campaign(camp, out, workers=workers, progress=Reporter(lambda line: None))
+    n = res.counts.get(state.COMPLETE, 0)
     assert n == n_cells, res.counts
     return 3600.0 * n / res.wall_s
 

@@ -18,7 +18,10 @@ import sys
 import typing
 from pathlib import Path
 
-from harness import campaign, errors, limits
+from harness import errors, limits
+from harness.campaign.execute import check_scheduler, parse_scheduler, run_campaign
+from harness.campaign.spec import CampaignError, load_campaign
+from harness.campaign.state import COMPLETE, DEFAULT_OUT, check_campaign_dir
 from harness.cancel import signals_cancel
 from harness.config import RERUN_MODES, STAGES, ConfigError, load_config, validate
 from harness.io.rundir import CONFIG, write_text
@@ -38,6 +41,8 @@ EXIT_CHECK_FAILED = 3
 EXIT_CONTROLLER_FAULT = 4
 #: An unexpected error (a defect): one line naming the log file with its traceback.
 EXIT_INTERNAL = 1
+#: ``harness campaign``: some cells did not complete (each is recorded with its error); everything was written.
+EXIT_INCOMPLETE = 1
 #: Expected errors: one line and exit 2, no traceback (``harness.errors`` adds the environment's).
 EXPECTED_ERRORS = errors.EXPECTED_ERRORS
 
@@ -189,6 +194,47 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return recover_main(args.partial, args.out)
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """``harness campaign``: run (or resume) a campaign and write its summary (``harness.campaign``)."""
+    if args.workers is not None and args.workers < 1:
+        raise CampaignError(f"--workers {args.workers}: must be >= 1")
+    if args.workers is not None:
+        try:
+            limits.check_workers(args.workers, key="--workers")
+        except limits.LimitError as exc:
+            raise CampaignError(str(exc)) from None
+    if args.scheduler is not None:
+        parse_scheduler(args.scheduler)  # the syntax at once, before the campaign is even read
+    out = Path(args.out) if args.out else DEFAULT_OUT
+    try:
+        limits.check_out_dir(out, what="campaign --out")
+    except limits.LimitError as exc:
+        raise CampaignError(str(exc)) from None
+    check_campaign_dir(out)
+    print(f"reading campaign {args.config or 'built-in default campaign'} (every cell is validated)")
+    camp = load_campaign(args.config, cancel=args.cancel)
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler, cancel=args.cancel)
+    res = run_campaign(camp, out, workers=args.workers, scheduler=args.scheduler, cancel=args.cancel)
+    if res.cancelled:
+        print("harness: campaign cancelled; run the same command again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0 if res.counts.get(COMPLETE, 0) == len(camp.cells) else EXIT_INCOMPLETE
+
+
+def _add_campaign_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="a grid of runs over seeds and config values on Dask (resumable)",
+                       description="Campaigns: grids of whole runs (cells) over seeds and configuration values, "
+                                   "on Dask.")
+    p.add_argument("--config", help="campaign TOML file (default: the built-in campaign, "
+                                    "harness.campaign.spec.DEFAULT_CAMPAIGN)")
+    p.add_argument("--out", help=f"campaign directory (default: {DEFAULT_OUT}); rerunning resumes it")
+    grp = p.add_mutually_exclusive_group()
+    grp.add_argument("--workers", type=int, help="worker processes of the embedded Dask cluster (default: one per core)")
+    grp.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.set_defaults(func=cmd_campaign)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with its errors as one line (``harness: error: ...``), exit 2."""
 
@@ -234,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("partial", help="the <name>.partial.mcap a killed run left")
     rc.add_argument("out", help="the MCAP file to write (never overwritten)")
     rc.set_defaults(func=cmd_recover)
-    campaign.add_parser(sub)
+    _add_campaign_parser(sub)
     for name, helptext, func in (("export-controller", "write a case's discrete controller as JSON (for SIL)",
                                   cmd_export_controller),
                                  ("sil", "run a case with its controller in another process (software in the loop)",

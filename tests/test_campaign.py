@@ -24,7 +24,9 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from harness import campaign as cp  # noqa: E402
+from harness.campaign import aggregate, execute, spec, state  # noqa: E402
+from harness.cancel import CancelToken  # noqa: E402
+from harness.io.artifacts import load_result  # noqa: E402
 from harness.io.rundir import read_manifest  # noqa: E402
 from harness.progress import Reporter  # noqa: E402
 from harness.run import run_experiment  # noqa: E402
@@ -54,17 +56,17 @@ def _toml_value(v: object) -> str:
     return json.dumps(v)  # lists of strings and numbers are valid TOML in JSON syntax
 
 
-def campaign_toml(seeds: int, noise: list[float]) -> str:
+def campaign_toml(seeds: int, noise: list[float], base: dict = TINY_BASE) -> str:
     lines = ["[campaign]", f"seeds = {seeds}", f"stages = {_toml_value(STAGES)}", "[campaign.grid]",
              f'"impulse.noise_rms_fraction" = {_toml_value(noise)}', "[base]"]
-    lines += [f"{k} = {_toml_value(v)}" for k, v in TINY_BASE.items()]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in base.items()]
     return "\n".join(lines) + "\n"
 
 
-def campaign(seeds: int, noise: list[float]) -> cp.Campaign:
+def campaign(seeds: int, noise: list[float]) -> spec.Campaign:
     import tomllib
 
-    return cp.parse_campaign(tomllib.loads(campaign_toml(seeds, noise)), source="test")
+    return spec.parse_campaign(tomllib.loads(campaign_toml(seeds, noise)), source="test")
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -77,34 +79,34 @@ def read_csv(path: Path) -> list[dict]:
 def reference(tmp_path_factory) -> Path:
     """An uninterrupted campaign: 2 seeds x noise {5 %, 100 %} (the 100 % cells fail), 2 workers."""
     out = tmp_path_factory.mktemp("ref") / "camp"
-    res = cp.run_campaign(campaign(2, [0.05, 1.0]), out, workers=2, progress=QUIET)
+    res = execute.run_campaign(campaign(2, [0.05, 1.0]), out, workers=2, progress=QUIET)
     assert not res.cancelled
     return out
 
 
 def test_seeds_are_derived_deterministically():
-    s = cp.derive_seeds(20261213, 5)
-    assert s == cp.derive_seeds(20261213, 5)
-    assert s[:3] == cp.derive_seeds(20261213, 3)  # a longer campaign extends, never reshuffles
+    s = spec.derive_seeds(20261213, 5)
+    assert s == spec.derive_seeds(20261213, 5)
+    assert s[:3] == spec.derive_seeds(20261213, 3)  # a longer campaign extends, never reshuffles
     assert len(set(s)) == 5 and all(0 <= x < 2**63 for x in s)
     camp = campaign(3, [0.05])
-    assert [c.seed for c in camp.cells] == list(cp.derive_seeds(20261213, 3))
+    assert [c.seed for c in camp.cells] == list(spec.derive_seeds(20261213, 3))
     assert all(c.config.workers == 1 and c.config.closed_loop.rerun == "none" for c in camp.cells)
 
 
 def test_bad_campaign_is_refused_before_work():
     import tomllib
 
-    with pytest.raises(cp.CampaignError, match="impulse.noise_rms_fraction"):
-        cp.parse_campaign(tomllib.loads(campaign_toml(1, [0.05, 2.0])))
-    with pytest.raises(cp.CampaignError, match="unknown key"):
-        cp.parse_campaign({"campaign": {"seeds": 1, "sedes": 2}})
-    with pytest.raises(cp.CampaignError, match="non-empty list"):
-        cp.parse_campaign({"campaign": {"seeds": 1, "grid": {"impulse.noise_rms_fraction": 0.05}}})
+    with pytest.raises(spec.CampaignError, match="impulse.noise_rms_fraction"):
+        spec.parse_campaign(tomllib.loads(campaign_toml(1, [0.05, 2.0])))
+    with pytest.raises(spec.CampaignError, match="unknown key"):
+        spec.parse_campaign({"campaign": {"seeds": 1, "sedes": 2}})
+    with pytest.raises(spec.CampaignError, match="non-empty list"):
+        spec.parse_campaign({"campaign": {"seeds": 1, "grid": {"impulse.noise_rms_fraction": 0.05}}})
 
 
 def test_default_campaign_parses():
-    camp = cp.load_campaign(None)
+    camp = spec.load_campaign(None)
     noise = {c.config.impulse.noise_rms_fraction for c in camp.cells}
     assert noise == {0.01, 0.02, 0.05, 0.10}
     assert sum(c.config.impulse.noise_rms_fraction == 0.05 for c in camp.cells) >= 20
@@ -116,7 +118,7 @@ def test_cell_equals_harness_run(reference, tmp_path):
     camp = campaign(2, [0.05, 1.0])
     cell = next(c for c in camp.cells if c.config.impulse.noise_rms_fraction == 0.05 and c.seed_index == 1)
     direct = run_experiment(cell.config, out=tmp_path / "run", progress=QUIET)
-    cell_dir = reference / cp.CELLS / cell.cell_id
+    cell_dir = reference / state.CELLS / cell.cell_id
     assert (cell_dir / "lqg.csv").read_text() == (direct / "lqg.csv").read_text()
     assert (cell_dir / "config.toml").read_text() == (direct / "config.toml").read_text()
     a, b = np.load(cell_dir / "modal.npz"), np.load(direct / "modal.npz")
@@ -126,25 +128,66 @@ def test_cell_equals_harness_run(reference, tmp_path):
     assert read_manifest(cell_dir)["summary"] == read_manifest(direct)["summary"]
 
 
+#: Every claim of the table has its evidence: three feedback sets, MT-MSM for Eq. 27, 10 curves x 3 rho per set.
+CLAIMS_BASE = {**TINY_BASE, "control.methods": ["MOMS", "BR", "MT-MSM"],
+               "control.feedback_sets": ["collocated", "noncollocated", "hybrid"]}
+
+
+def _claim_rows(markdown: str, header: str) -> dict[str, str]:
+    """statement -> verdict of the claims table that follows ``header`` in a Markdown file."""
+    lines = markdown[markdown.index(header):].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| paper's statement"))
+    out = {}
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        cols = [c.strip() for c in line.strip("|").split(" | ")]
+        out[cols[0]] = cols[-1].strip("* |")
+    return out
+
+
+def test_run_and_one_seed_campaign_agree_claim_by_claim(tmp_path):
+    """The claims of a run's report.md and of a one-seed campaign's summary.md: same statements, same verdicts."""
+    import tomllib
+
+    camp = spec.parse_campaign(tomllib.loads(campaign_toml(1, [0.05], CLAIMS_BASE)), source="test")
+    (cell,) = camp.cells
+    assert cell.config.control.feedback_sets == ("collocated", "noncollocated", "hybrid")
+    out = tmp_path / "camp"
+    o = execute.run_cell(cell.cell_id, cell.config, str(out / state.CELLS / cell.cell_id),
+                         str(out / state.LOGS / f"{cell.cell_id}.log"))
+    assert o.status == state.COMPLETE, o.error
+    aggregate.aggregate(out, camp)
+    run_dir = out / state.CELLS / cell.cell_id
+    run = _claim_rows((run_dir / "report.md").read_text(), "| paper's statement")
+    camp_v = _claim_rows((out / state.SUMMARY_MD).read_text(), "### The paper's claims across seeds")
+    assert len(run) == 9, run  # 2 static; per N_C (24, 12): BR (no MT-MSV configured), Eq. 27, hybrid; robustness
+    assert any("robust" in k for k in run) and any("Eq. 27" in k for k in run) and any("Hybrid" in k for k in run)
+    assert camp_v == run
+    # and the typed results say the same as the files
+    stored = {c.statement: c.verdict for c in load_result(run_dir, "control").claims}
+    assert stored == run
+
+
 def test_failing_cell_is_recorded_and_others_complete(reference):
-    state = json.loads((reference / cp.CAMPAIGN_JSON).read_text())
+    state = json.loads((reference / state.CAMPAIGN_JSON).read_text())
     by_noise = {}
     for cid, c in state["cells"].items():
         by_noise.setdefault(c["values"]["impulse.noise_rms_fraction"], []).append(c)
     assert all(c["status"] == "complete" and c["error"] is None for c in by_noise[0.05])
     assert all(c["status"] == "failed" and "ERA modes kept" in c["error"] for c in by_noise[1.0])
-    rows = read_csv(reference / cp.CELLS_CSV)
+    rows = read_csv(reference / state.CELLS_CSV)
     assert [r["status"] for r in rows].count("failed") == 2
-    summary = (reference / cp.SUMMARY_MD).read_text()
+    summary = (reference / state.SUMMARY_MD).read_text()
     assert "Cells not complete" in summary and "The paper's claims across seeds" in summary
-    assert (reference / cp.FIGURES / "table2_vs_noise.png").is_file()
+    assert (reference / state.FIGURES / "table2_vs_noise.png").is_file()
 
 
 def test_resume_skips_complete_cells(reference, tmp_path):
     """Cancel after the first finished cell; the second invocation recomputes no complete cell."""
     out = tmp_path / "camp"
     camp = campaign(2, [0.05, 1.0])
-    token = cp.CancelToken()
+    token = CancelToken()
     first = []
 
     def on_outcome(o):
@@ -152,17 +195,17 @@ def test_resume_skips_complete_cells(reference, tmp_path):
             first.append(o.cell_id)
             token.cancel()
 
-    res1 = cp.run_campaign(camp, out, workers=2, cancel=token, progress=QUIET, on_outcome=on_outcome)
+    res1 = execute.run_campaign(camp, out, workers=2, cancel=token, progress=QUIET, on_outcome=on_outcome)
     assert res1.cancelled
-    done1 = {c.cell_id: (out / cp.CELLS / c.cell_id / "manifest.json").stat().st_mtime_ns
-             for c in camp.cells if (read_manifest(out / cp.CELLS / c.cell_id) or {}).get("status") == "complete"}
+    done1 = {c.cell_id: (out / state.CELLS / c.cell_id / "manifest.json").stat().st_mtime_ns
+             for c in camp.cells if (read_manifest(out / state.CELLS / c.cell_id) or {}).get("status") == "complete"}
     assert first[0] in done1 and len(done1) < len(camp.cells)
-    res2 = cp.run_campaign(camp, out, workers=2, progress=QUIET)
+    res2 = execute.run_campaign(camp, out, workers=2, progress=QUIET)
     assert not res2.cancelled
     assert set(res2.skipped) == set(done1) and not set(res2.ran) & set(done1)
     for cid, mtime in done1.items():
-        assert (out / cp.CELLS / cid / "manifest.json").stat().st_mtime_ns == mtime
-    assert read_csv(out / cp.CELLS_CSV) == read_csv(reference / cp.CELLS_CSV)
+        assert (out / state.CELLS / cid / "manifest.json").stat().st_mtime_ns == mtime
+    assert read_csv(out / state.CELLS_CSV) == read_csv(reference / state.CELLS_CSV)
 
 
 def _free_port() -> int:
@@ -205,14 +248,14 @@ def test_external_scheduler(dask_cluster, tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text(campaign_toml(2, [0.05]))
     out = tmp_path / "camp"
-    r = subprocess.run([sys.executable, "-m", "harness.campaign", "--config", str(cfg), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "harness", "campaign", "--config", str(cfg), "--out", str(out),
                         "--scheduler", dask_cluster], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scheduler " + dask_cluster in r.stdout
-    state = json.loads((out / cp.CAMPAIGN_JSON).read_text())
+    state = json.loads((out / state.CAMPAIGN_JSON).read_text())
     assert [c["status"] for c in state["cells"].values()] == ["complete", "complete"]
     assert len({c["pid"] for c in state["cells"].values()}) == 2  # the two workers ran one each
-    assert len(read_csv(out / cp.CELLS_CSV)) == 2
+    assert len(read_csv(out / state.CELLS_CSV)) == 2
 
 
 def test_killed_worker_cell_is_retried(dask_cluster, tmp_path):
@@ -220,13 +263,13 @@ def test_killed_worker_cell_is_retried(dask_cluster, tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text(campaign_toml(1, [0.05]))
     out = tmp_path / "camp"
-    proc = subprocess.Popen([sys.executable, "-m", "harness.campaign", "--config", str(cfg), "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "harness", "campaign", "--config", str(cfg), "--out", str(out),
                              "--scheduler", dask_cluster], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     cell = campaign(1, [0.05]).cells[0]
     killed = None
     deadline = time.monotonic() + 120
     while killed is None and time.monotonic() < deadline and proc.poll() is None:
-        m = read_manifest(out / cp.CELLS / cell.cell_id)
+        m = read_manifest(out / state.CELLS / cell.cell_id)
         if m is not None and m["status"] == "running" and "impulse" in m["stages_done"]:
             killed = m["pid"]
             os.kill(killed, signal.SIGKILL)
@@ -234,5 +277,5 @@ def test_killed_worker_cell_is_retried(dask_cluster, tmp_path):
     stdout, _ = proc.communicate(timeout=300)
     assert killed is not None, stdout
     assert proc.returncode == 0, stdout
-    m = read_manifest(out / cp.CELLS / cell.cell_id)
+    m = read_manifest(out / state.CELLS / cell.cell_id)
     assert m["status"] == "complete" and m["pid"] != killed

@@ -60,7 +60,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from harness import campaign as cp
+from harness.campaign import aggregate, spec, state
+from harness.io.artifacts import load_result
+from harness.report.campaign import verdict_counts
 from harness import cli
 from harness.config import config_from_dict, parse_case, rng_for
 from harness.io.rundir import RunDir, read_manifest
@@ -229,10 +231,9 @@ def test_a_failed_check_reaches_csv_manifest_and_exit_status(setting, tmp_path):
     su = next(r for r in rows if r["quantity"] == "sigma_u")
     assert su["verdict_long_twin"] == "failed" and su["estimate"] == "nan" and su["estimate_note"].startswith("withheld")
     # a campaign cell with this manifest keeps the verdict in cells.csv, and the summary counts it
-    camp = cp.parse_campaign({"campaign": {"seeds": 1}}, source="test")
-    data = cp.CellData(cell=camp.cells[0], status=cp.COMPLETE, summary=read_manifest(tmp_path)["summary"], sweep=(),
-                       table2=())
-    row = cp.cell_row(data, {"wall_s": 1.0}, camp)
+    camp = spec.parse_campaign({"campaign": {"seeds": 1}}, source="test")
+    data = aggregate.CellData(cell=camp.cells[0], status=state.COMPLETE, closed_loop=load_result(tmp_path, "closed_loop"))
+    row = aggregate.cell_row(data, {"wall_s": 1.0}, camp)
     assert row["verdict"] == "failed" and row["cl_MOMS_24_collocated_verdict"] == "failed"
     assert "MOMS_nc24_collocated:sigma_u:long_twin" in row["failed_checks"].split("+")
-    assert "0 cells passed every check, 1 failed (s000" in cp._verdict_counts([row])
+    assert "0 cells passed every check, 1 failed (s000" in verdict_counts([row])

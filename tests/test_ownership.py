@@ -26,11 +26,11 @@ from pathlib import Path
 
 import pytest
 
-from harness import campaign as cp
+from harness.campaign import execute, state
 from harness import cli
 from harness.config import load_config
 from harness.io import ownership
-from harness.io.rundir import REPLACED_INFIX, read_manifest
+from harness.io.rundir import REPLACED_INFIX, RunDirError, read_manifest
 from harness.progress import Reporter
 from harness.run import run_experiment
 
@@ -217,7 +217,7 @@ def test_campaign_out_must_be_new_empty_or_a_campaign(run_copy, tmp_path):
     # a campaign directory with something of the user's at its top level is refused too
     camp = tmp_path / "camp"
     camp.mkdir()
-    (camp / cp.CAMPAIGN_JSON).write_text('{"format": "%s"}' % cp.CAMPAIGN_FORMAT)
+    (camp / state.CAMPAIGN_JSON).write_text('{"format": "%s"}' % state.CAMPAIGN_FORMAT)
     (camp / "notes.txt").write_text("mine")
     rc, err = run_cli(["campaign", "--config", str(cfg), "--out", str(camp), "--workers", "1"])
     one_error_line(rc, err, "notes.txt")
@@ -226,14 +226,14 @@ def test_campaign_out_must_be_new_empty_or_a_campaign(run_copy, tmp_path):
 def test_resume_keeps_the_users_file_in_an_unfinished_cell(tmp_path):
     """The issue: on resume the campaign deleted an unfinished cell's directory with a notes.txt it never wrote."""
     (tmp_path / "slow.toml").write_text(SLOW_IMPULSE)
-    cell = tmp_path / "camp" / cp.CELLS / "s000"
+    cell = tmp_path / "camp" / state.CELLS / "s000"
     child = harness_proc("run", "--config", str(tmp_path / "slow.toml"), "--stages", "plant,impulse", "--out",
                          str(cell), cwd=tmp_path)
     try:
         wait_for(lambda: (read_manifest(cell) or {}).get("stages_done") == ["plant"], child, "plant stage done")
         # a live cell is never cleared
-        with pytest.raises(cp.RunDirError, match="live harness process"):
-            cp.reset_cell_dir(cell)
+        with pytest.raises(RunDirError, match="live harness process"):
+            state.reset_cell_dir(cell)
     finally:
         child.kill()  # SIGKILL: the manifest stays at "running", the journal proves what it wrote
         child.communicate()
@@ -241,13 +241,13 @@ def test_resume_keeps_the_users_file_in_an_unfinished_cell(tmp_path):
     assert ownership.foreign_files(cell) == []
     (cell / "notes.txt").write_text("the user's notes")
     cfg = load_config(None, stages=("plant",))
-    o = cp.run_cell("s000", cfg, str(cell), str(tmp_path / "camp" / cp.LOGS / "s000.log"))
-    assert o.status == cp.FAILED and "notes.txt" in o.error
+    o = execute.run_cell("s000", cfg, str(cell), str(tmp_path / "camp" / state.LOGS / "s000.log"))
+    assert o.status == state.FAILED and "notes.txt" in o.error
     assert sorted(p.name for p in cell.iterdir()) == ["notes.txt"]
     assert (cell / "notes.txt").read_text() == "the user's notes"
     (cell / "notes.txt").unlink()
-    o = cp.run_cell("s000", cfg, str(cell), str(tmp_path / "camp" / cp.LOGS / "s000.log"))
-    assert o.status == cp.COMPLETE, o.error
+    o = execute.run_cell("s000", cfg, str(cell), str(tmp_path / "camp" / state.LOGS / "s000.log"))
+    assert o.status == state.COMPLETE, o.error
 
 
 def test_a_cell_killed_before_its_first_manifest_is_cleared_by_its_journal(tmp_path):
@@ -261,11 +261,11 @@ def test_a_cell_killed_before_its_first_manifest_is_cleared_by_its_journal(tmp_p
     lock.acquire()
     write_text(run.path("config.toml"), "seed = 1\n")
     lock.release()  # as if killed here: config.toml, .owned, .lock and no manifest
-    cp.reset_cell_dir(cell)
+    state.reset_cell_dir(cell)
     assert not cell.exists()
     cell.mkdir()
     (cell / ".owned").write_text("notes.txt\n")  # no header: not this harness's journal
     (cell / "notes.txt").write_text("the user's")
-    with pytest.raises(cp.RunDirError, match="notes.txt"):
-        cp.reset_cell_dir(cell)
+    with pytest.raises(RunDirError, match="notes.txt"):
+        state.reset_cell_dir(cell)
     assert (cell / "notes.txt").read_text() == "the user's"
