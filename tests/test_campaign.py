@@ -170,14 +170,23 @@ def test_run_and_one_seed_campaign_agree_claim_by_claim(tmp_path):
 
 
 def test_failing_cell_is_recorded_and_others_complete(reference):
-    state = json.loads((reference / state.CAMPAIGN_JSON).read_text())
+    doc = json.loads((reference / state.CAMPAIGN_JSON).read_text())
     by_noise = {}
-    for cid, c in state["cells"].items():
+    for cid, c in doc["cells"].items():
         by_noise.setdefault(c["values"]["impulse.noise_rms_fraction"], []).append(c)
     assert all(c["status"] == "complete" and c["error"] is None for c in by_noise[0.05])
     assert all(c["status"] == "failed" and "ERA modes kept" in c["error"] for c in by_noise[1.0])
     rows = read_csv(reference / state.CELLS_CSV)
     assert [r["status"] for r in rows].count("failed") == 2
+    # the figures are read from each cell's typed results: the same numbers as its manifest's summary
+    assert "poles_rejected" in rows[0] and "modes_spurious" not in rows[0]
+    for r in (r for r in rows if r["status"] == "complete"):
+        ident = read_manifest(reference / state.CELLS / r["cell_id"])["summary"]["identify"]
+        assert r["poles_rejected"] == str(ident["n_rejected_poles"]) and r["modes_kept"] == str(ident["n_modes_identified"])
+        for col, key in (("Kbar_rel_err_percent", "Kbar_rel_err_percent"),
+                         ("max_abs_freq_err_percent", "max_abs_freq_err_percent"),
+                         ("static_completeness_percent", "static_completeness_percent_error_norm")):
+            assert r[col] == repr(float(ident[key])), col
     summary = (reference / state.SUMMARY_MD).read_text()
     assert "Cells not complete" in summary and "The paper's claims across seeds" in summary
     assert (reference / state.FIGURES / "table2_vs_noise.png").is_file()
@@ -252,9 +261,9 @@ def test_external_scheduler(dask_cluster, tmp_path):
                         "--scheduler", dask_cluster], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "scheduler " + dask_cluster in r.stdout
-    state = json.loads((out / state.CAMPAIGN_JSON).read_text())
-    assert [c["status"] for c in state["cells"].values()] == ["complete", "complete"]
-    assert len({c["pid"] for c in state["cells"].values()}) == 2  # the two workers ran one each
+    doc = json.loads((out / state.CAMPAIGN_JSON).read_text())
+    assert [c["status"] for c in doc["cells"].values()] == ["complete", "complete"]
+    assert len({c["pid"] for c in doc["cells"].values()}) == 2  # the two workers ran one each
     assert len(read_csv(out / state.CELLS_CSV)) == 2
 
 

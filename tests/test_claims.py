@@ -30,8 +30,8 @@ def _rows(method: str, feedback: str, *, sigma_y_scale: float = 1.0, n_unstable:
         s = sigma_y_scale * (high_scale if high_scale is not None and k >= 2 * N_RHO // 3 else 1.0)
         stable = k >= n_unstable
         out.append(SweepRow(method=method, n_c=SIZES[0], feedback=feedback, rho=float(k), sigma_y=s / math.sqrt(u),
-                            sigma_u=float(u), stable=stable, max_real_pole=-1.0, status="stable" if stable else "unstable",
-                            riccati_residual=0.0, lyapunov_residual=0.0))
+                            sigma_u=float(u), stable=stable, max_real_pole=-1.0,
+                            status="stable" if stable else "unstable", riccati_residual=0.0, lyapunov_residual=0.0))
     return out
 
 

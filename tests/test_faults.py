@@ -65,7 +65,7 @@ from harness.io.artifacts import load_result
 from harness.report.campaign import verdict_counts
 from harness import cli
 from harness.config import config_from_dict, parse_case, rng_for
-from harness.io.rundir import RunDir, read_manifest
+from harness.io.rundir import RunDir
 from harness.progress import Reporter
 from harness.run import failed_checks, simulate_cases
 from harness.sim import faults as sim_faults

@@ -136,31 +136,36 @@ def expand_dotted(data: Mapping) -> dict:
     """
     out: dict = {}
     for key, value in data.items():
-        parts = key.split(".")
-        d = out
-        for p in parts[:-1]:
-            d = d.setdefault(p, {})
-            if not isinstance(d, dict):
-                raise CampaignError(f"[base] key {key!r}: {p!r} is both a value and a table")
+        d, last = _parent_table(out, key, why=lambda p, k=key: f"[base] key {k!r}: {p!r} is both a value and a table")
         if isinstance(value, Mapping):
-            merged = d.setdefault(parts[-1], {})
+            merged = d.setdefault(last, {})
             if not isinstance(merged, dict):
                 raise CampaignError(f"[base] key {key!r} is both a value and a table")
             for k2, v2 in expand_dotted(value).items():
                 merged[k2] = v2
         else:
-            d[parts[-1]] = copy.deepcopy(value)
+            d[last] = copy.deepcopy(value)
     return out
 
 
-def _set_dotted(data: dict, key: str, value: object) -> None:
+def _parent_table(data: dict, key: str, *, why) -> tuple[dict, str]:
+    """(the table that holds dotted ``key``, created as needed; its last part).
+
+    ``why(part)`` is the message when a part of ``key`` is a value, not a table.
+    """
     parts = key.split(".")
     d = data
     for p in parts[:-1]:
         d = d.setdefault(p, {})
         if not isinstance(d, dict):
-            raise CampaignError(f"[campaign.grid] key {key!r}: {p!r} is not a table of the run config")
-    d[parts[-1]] = value
+            raise CampaignError(why(p))
+    return d, parts[-1]
+
+
+def _set_dotted(data: dict, key: str, value: object) -> None:
+    d, last = _parent_table(data, key,
+                            why=lambda p: f"[campaign.grid] key {key!r}: {p!r} is not a table of the run config")
+    d[last] = value
 
 
 def fmt_value(v: object) -> str:
