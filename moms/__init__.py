@@ -14,6 +14,7 @@ Reduced-Order Control"):
 ``moms.mass_stiffness``   ``NormalModes`` -> ``MomsModel`` (Eqs. 13-20, 15); Guyan Kbar (Eq. 7)
 ``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
+``moms.methods``          ``Method``: one name per reduction method (config name and display label)
 ``moms.lqg``              LQG design and closed-loop covariances (Eqs. 30-40), sampled data
 ``moms.delay``            a one-tick computational delay: the delayed controller, the delay-aware LQG
 ``moms.statistics``       standard error of simulated covariance estimates
@@ -42,7 +43,9 @@ from moms.lqg import (
     assemble_closed_loop, assemble_sampled_loop, design_lqg, design_sampled_lqg, evaluate_closed_loop,
     evaluate_sampled_loop, feedback_sets, remove_rigid_displacements, sampled_cost, sweep_rho, to_modal_coordinates,
 )
+from moms import methods
 from moms.mass_stiffness import MomsModel, build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
+from moms.methods import Method
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
 from moms.reduction import (
     ReducedModel, StaticCompleteness, Table1Row, Table2Row, balanced_rom, build_rom, elastic_part, full_order_model,
@@ -81,6 +84,8 @@ __all__ = [
     "MomsModel", "build_moms", "constraint_coordinates", "guyan_stiffness", "kbar_from_shapes",
     # moms.ranking
     "Ranking", "effective_interface_mass", "mode_shape_magnitude", "msv_ranking", "rank_by",
+    # moms.methods
+    "methods", "Method",
     # moms.reduction
     "ReducedModel", "StaticCompleteness", "Table1Row", "Table2Row", "balanced_rom", "build_rom", "elastic_part",
     "full_order_model", "modal_truncation", "moms_rom", "msm_ranking", "mt_msm_rom", "mt_msv_rom",
