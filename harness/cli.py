@@ -130,6 +130,47 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return _check_status(out, fail=cfg.closed_loop.fail_on_check)
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """``harness campaign``: run (or resume) a campaign and write its summary (``harness.campaign``)."""
+    if args.workers is not None and args.workers < 1:
+        raise CampaignError(f"--workers {args.workers}: must be >= 1")
+    if args.workers is not None:
+        try:
+            limits.check_workers(args.workers, key="--workers")
+        except limits.LimitError as exc:
+            raise CampaignError(str(exc)) from None
+    if args.scheduler is not None:
+        parse_scheduler(args.scheduler)  # the syntax at once, before the campaign is even read
+    out = Path(args.out) if args.out else DEFAULT_OUT
+    try:
+        limits.check_out_dir(out, what="campaign --out")
+    except limits.LimitError as exc:
+        raise CampaignError(str(exc)) from None
+    check_campaign_dir(out)
+    print(f"reading campaign {args.config or 'built-in default campaign'} (every cell is validated)")
+    camp = load_campaign(args.config, cancel=args.cancel)
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler, cancel=args.cancel)
+    res = run_campaign(camp, out, workers=args.workers, scheduler=args.scheduler, cancel=args.cancel)
+    if res.cancelled:
+        print("harness: campaign cancelled; run the same command again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0 if res.counts.get(COMPLETE, 0) == len(camp.cells) else EXIT_INCOMPLETE
+
+
+def _add_campaign_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="a grid of runs over seeds and config values on Dask (resumable)",
+                       description="Campaigns: grids of whole runs (cells) over seeds and configuration values, "
+                                   "on Dask.")
+    p.add_argument("--config", help="campaign TOML file (default: the built-in campaign, "
+                                    "harness.campaign.spec.DEFAULT_CAMPAIGN)")
+    p.add_argument("--out", help=f"campaign directory (default: {DEFAULT_OUT}); rerunning resumes it")
+    grp = p.add_mutually_exclusive_group()
+    grp.add_argument("--workers", type=int, help="worker processes of the embedded Dask cluster (default: one per core)")
+    grp.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.set_defaults(func=cmd_campaign)
+
+
 def _sil_config(args: argparse.Namespace):
     delay = args.delay_ticks if args.delay_ticks is not None else (1 if args.delay_aware else None)
     return sil_run.case_config(Path(args.run), args.case, delay_ticks=delay,
@@ -192,47 +233,6 @@ def cmd_recover(args: argparse.Namespace) -> int:
     limits.input_file(args.partial, what="partial recording", max_bytes=None)
     limits.check_path(Path(args.out), what="recover OUT")
     return recover_main(args.partial, args.out)
-
-
-def cmd_campaign(args: argparse.Namespace) -> int:
-    """``harness campaign``: run (or resume) a campaign and write its summary (``harness.campaign``)."""
-    if args.workers is not None and args.workers < 1:
-        raise CampaignError(f"--workers {args.workers}: must be >= 1")
-    if args.workers is not None:
-        try:
-            limits.check_workers(args.workers, key="--workers")
-        except limits.LimitError as exc:
-            raise CampaignError(str(exc)) from None
-    if args.scheduler is not None:
-        parse_scheduler(args.scheduler)  # the syntax at once, before the campaign is even read
-    out = Path(args.out) if args.out else DEFAULT_OUT
-    try:
-        limits.check_out_dir(out, what="campaign --out")
-    except limits.LimitError as exc:
-        raise CampaignError(str(exc)) from None
-    check_campaign_dir(out)
-    print(f"reading campaign {args.config or 'built-in default campaign'} (every cell is validated)")
-    camp = load_campaign(args.config, cancel=args.cancel)
-    if args.scheduler is not None:
-        check_scheduler(args.scheduler, cancel=args.cancel)
-    res = run_campaign(camp, out, workers=args.workers, scheduler=args.scheduler, cancel=args.cancel)
-    if res.cancelled:
-        print("harness: campaign cancelled; run the same command again to resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return 0 if res.counts.get(COMPLETE, 0) == len(camp.cells) else EXIT_INCOMPLETE
-
-
-def _add_campaign_parser(sub) -> None:
-    p = sub.add_parser("campaign", help="a grid of runs over seeds and config values on Dask (resumable)",
-                       description="Campaigns: grids of whole runs (cells) over seeds and configuration values, "
-                                   "on Dask.")
-    p.add_argument("--config", help="campaign TOML file (default: the built-in campaign, "
-                                    "harness.campaign.spec.DEFAULT_CAMPAIGN)")
-    p.add_argument("--out", help=f"campaign directory (default: {DEFAULT_OUT}); rerunning resumes it")
-    grp = p.add_mutually_exclusive_group()
-    grp.add_argument("--workers", type=int, help="worker processes of the embedded Dask cluster (default: one per core)")
-    grp.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://127.0.0.1:8786")
-    p.set_defaults(func=cmd_campaign)
 
 
 class _Parser(argparse.ArgumentParser):
