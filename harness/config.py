@@ -27,7 +27,7 @@ from harness.sim import truss as truss_mod
 from moms import era as era_mod
 from moms import rigid as rigid_mod
 from moms.lqg import FEEDBACK_NAMES, FeedbackSet, LqgWeights, feedback_sets
-from moms.reduction import ROM_METHODS
+from moms.reduction import FULL_MODEL, ROM_METHODS
 from moms.selection import PERSISTENCE_MIN
 
 #: MuJoCo integrators by name (``harness.sim.plant.MJ_INTEGRATORS`` maps them).
@@ -41,7 +41,7 @@ MAX_NOISE_FRACTION = 1.0
 #: Longest closed-loop simulation per case, s (about 14 h of wall time at 2k ticks/s).
 MAX_SIMULATED_S = 1e5
 #: A closed-loop case may also use the full identified model.
-CASE_METHODS = ROM_METHODS + ("full",)
+CASE_METHODS = ROM_METHODS + (FULL_MODEL,)
 
 
 class ConfigError(ValueError):
