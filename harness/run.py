@@ -11,6 +11,7 @@ is written after ``control`` and again after ``closed_loop``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import time
 from collections.abc import Callable, Iterator
@@ -20,7 +21,9 @@ from pathlib import Path
 from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
+from harness.io.artifacts import RunSummary
 from harness.io.ownership import SIMULATIONS
+from harness.jsonable import to_json
 from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, RunLock, abandon, as_disk_full,
@@ -29,6 +32,7 @@ from harness.io.rundir import (CONFIG, MANIFEST, PARTIAL, RunDir, RunDirError, R
 from harness.report import plots
 from harness.report.markdown import report_markdown
 from harness.stages.closed_loop import ClosedLoopResult, closed_loop
+from harness.stages.closed_loop_summary import ChecksSummary
 from harness.stages.control import control
 from harness.sim.faults import NO_FAULTS, LoopFaults
 from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, required_modes
@@ -37,8 +41,6 @@ from harness.stages.plant import PlantResult, plant
 from harness.stages.verdicts import FAMILY_ALPHA
 
 REPORT = "report.md"
-#: The manifest summary's key of the validation verdict (``checks_summary``; the CLI's exit status reads it).
-CHECKS = "checks"
 #: What ``harness simulate`` (and ``harness sil``) needs in the run it starts from.
 SIMULATE_NEEDS = (CONFIG, "truth.npz", "model.xml", "results/identify.npz")
 #: ``closed_loop.rerun`` modes with a live viewer: the closed-loop cases then run in this process, serially.
@@ -56,11 +58,16 @@ class _Progress:
     cancel: CancelToken | None = None
     done: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
-    summary: dict[str, object] = field(default_factory=dict)
+    summary: RunSummary = field(default_factory=RunSummary)
+
+    def add(self, **summaries: object) -> None:
+        """Set the summaries of stages just done (``RunSummary`` fields); the next manifest shows them."""
+        self.summary = dataclasses.replace(self.summary, **summaries)
 
     def manifest(self, status: str, error: str | None = None) -> None:
+        artifacts.save_summary(self.run, self.summary)  # before the manifest, which lists it
         write_manifest(self.run, status=status, seed=self.seed, stages=self.stages, done=self.done,
-                       timings_s=self.timings_s, summary=self.summary, error=error)
+                       timings_s=self.timings_s, summary=to_json(self.summary), error=error)
 
     @contextlib.contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -160,11 +167,11 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
         with prog.stage("plant"):
             p = plant(cfg)
             say(f"{p.truss.n_dof} DOF, {len(p.truss.bars)} bars; MuJoCo K vs hand assembly: rel. err "
-                f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary()['f_min_hz']:.2f} .. {p.summary()['f_max_hz']:.1f} Hz")
+                f"{p.k_rel_err_vs_hand:.1e}; f = {p.summary().f_min_hz:.2f} .. {p.summary().f_max_hz:.1f} Hz")
             artifacts.write_plant(run, p)
             with _immediate(cancel):  # figures are written atomically: a signal stops them at once
                 plots.plot_plant(run, p)
-            prog.summary["plant"] = p.summary()
+            prog.add(plant=p.summary())
         if "impulse" in wanted:
             with prog.stage("impulse"):
                 # cfg.workers bounds the cores a run may use (a campaign cell runs with 1): the rollout threads too;
@@ -176,7 +183,7 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
                     plots.plot_impulse(run, imp)
                 recording.record_impulse(run, imp, p.truss)
-                prog.summary["impulse"] = imp.summary()
+                prog.add(impulse=imp.summary())
         if "identify" in wanted:
             with prog.stage("identify"):
                 need = required_modes(cfg.control, len(cfg.truss.actuators)) if "control" in wanted else 1
@@ -184,15 +191,15 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 ident = call_interruptible(identify, imp, p, cfg.identification, min_modes=need, cancel=cancel,
                                            progress=inner)
                 s = ident.summary()
-                say(f"order {s['order']}: {s['n_modes_identified']} modes (missed truth modes "
-                    f"{s['missed_truth_modes']}), max |f err| {s['max_abs_freq_err_percent']:.3f} %, Kbar err "
-                    f"{s['Kbar_rel_err_percent']:.3f} %, static completeness "
-                    f"{s['static_completeness_percent_norm_difference']:.4f} % / "
-                    f"{s['static_completeness_percent_error_norm']:.4f} %")
+                say(f"order {s.order}: {s.n_modes_identified} modes (missed truth modes "
+                    f"{list(s.missed_truth_modes)}), max |f err| {s.max_abs_freq_err_percent:.3f} %, Kbar err "
+                    f"{s.Kbar_rel_err_percent:.3f} %, static completeness "
+                    f"{s.static_completeness_percent_norm_difference:.4f} % / "
+                    f"{s.static_completeness_percent_error_norm:.4f} %")
                 artifacts.write_identify(run, ident, p, imp)
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
                     plots.plot_identify(run, ident, p, imp)
-                prog.summary["identify"] = s
+                prog.add(identify=s)
         if "control" in wanted:
             with prog.stage("control"):
                 ctl = control(ident.model, p, cfg.control, workers=cfg.workers or default_workers(), cancel=cancel,
@@ -201,13 +208,12 @@ def _run_stages(run: RunDir, cfg: Config, *, progress: Reporter, cancel: CancelT
                 with _immediate(cancel):  # figures are written atomically: a signal stops them at once
                     plots.plot_control(run, ctl, p, cfg)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl))
-                prog.summary["control"] = ctl.summary()
+                prog.add(control=ctl.summary())
         if "closed_loop" in wanted:
             with prog.stage("closed_loop"):
                 cl = run_closed_loop(run, cfg, ident.model, p, progress=inner, cancel=cancel)
                 write_text(run.path(REPORT), report_markdown(cfg, ident, ctl, cl))
-                prog.summary["closed_loop"] = cl.summary()
-                prog.summary[CHECKS] = checks_summary(cl)
+                prog.add(closed_loop=cl.summary(), checks=checks_summary(cl))
 
 
 def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantResult, *,
@@ -245,27 +251,26 @@ def run_closed_loop(run: RunDir, cfg: Config, model: IdentifiedModel, p: PlantRe
     return cl
 
 
-def checks_summary(cl: ClosedLoopResult) -> dict[str, object]:
+def checks_summary(cl: ClosedLoopResult) -> ChecksSummary:
     """The run's validation verdict for the manifest: ``verdict`` and the failed ``"<case>:<row>:<check>"``.
 
     Parameters
     ----------
     cl : the closed-loop stage's result.
     """
-    return {"verdict": cl.verdict, "family_alpha": FAMILY_ALPHA,
-            "failed": [f"{c.name}:{x}" for c in cl.cases for x in c.failed_checks()]}
+    return ChecksSummary(verdict=cl.verdict, family_alpha=FAMILY_ALPHA,
+                         failed=tuple(f"{c.name}:{x}" for c in cl.cases for x in c.failed_checks()))
 
 
 def failed_checks(run_dir: Path) -> list[str] | None:
-    """The failed checks recorded in a finished run's manifest (None: no closed-loop verdict there).
+    """The failed checks recorded in a finished run's summaries (None: no closed-loop verdict there).
 
     Parameters
     ----------
-    run_dir : a run (or simulations) directory.
+    run_dir : a run (or simulations) directory of this harness (``harness.io.artifacts.load_summary``).
     """
-    m = read_manifest(run_dir)
-    checks = (m or {}).get("summary", {}).get(CHECKS)
-    return None if checks is None else list(checks["failed"])
+    checks = artifacts.load_summary(run_dir).checks
+    return None if checks is None else list(checks.failed)
 
 
 def check_cases(cfg: Config, ident: IdentifyResult) -> None:
@@ -386,5 +391,4 @@ def simulate_cases(run: RunDir, cfg: Config, p: PlantResult, model: IdentifiedMo
     prog = _Progress(run=run, seed=cfg.seed, stages=("closed_loop",), progress=progress, cancel=cancel)
     with prog.finalizing(), prog.stage("closed_loop"):
         cl = run_closed_loop(run, cfg, model, p, progress=progress.indented(), cancel=cancel, faults=faults)
-        prog.summary["closed_loop"] = cl.summary()
-        prog.summary[CHECKS] = checks_summary(cl)
+        prog.add(closed_loop=cl.summary(), checks=checks_summary(cl))

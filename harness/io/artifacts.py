@@ -5,11 +5,13 @@ Each ``write_<stage>`` writes the files a user loads with numpy or a spreadsheet
 and the complete typed result; ``load_plant`` and ``load_result`` rebuild the results from the run
 directory, equal to what was written (``harness.io.codec``). ``truth.npz`` and
 ``markov.npz`` are themselves the stored results (their keys are the result's fields);
-the identify, control and closed-loop results are in ``results/<stage>.npz``.
+the identify, control and closed-loop results are in ``results/<stage>.npz``, every stage's
+summary in ``results/summary.npz`` (``RunSummary``, ``load_summary``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +22,11 @@ from harness.io.rundir import CONFIG, RunDir, save_npz, write_text
 from harness.report.tables import table_to_csv, table_to_markdown
 from harness.sim.plant import TruthModel
 from harness.stages.closed_loop import COVARIANCE_COLUMNS, ClosedLoopResult, CovarianceRow
-from harness.stages.control import ControlResult
-from harness.stages.identify import IdentifyResult, rejected_reason
-from harness.stages.impulse import ImpulseResult
-from harness.stages.plant import PlantResult, model_for, plant_from_mjcf, plant_result
+from harness.stages.closed_loop_summary import CaseSummary, ChecksSummary
+from harness.stages.control import ControlResult, ControlSummary
+from harness.stages.identify import IdentifyResult, IdentifySummary, rejected_reason
+from harness.stages.impulse import ImpulseResult, ImpulseSummary
+from harness.stages.plant import PlantResult, PlantSummary, model_for, plant_from_mjcf, plant_result
 from moms.rigid import RIGID_MAX_HZ
 
 TRUTH = "truth.npz"
@@ -173,7 +176,8 @@ def write_identify(run: RunDir, res: IdentifyResult, plant: PlantResult, impulse
              A_c=real.continuous.a, B_c=real.continuous.b, C_c=real.continuous.c, D_c=real.continuous.d,
              dt_s=impulse.dt_s, hankel_sv=real.hankel_sv, order=real.order, n_block_rows=real.n_block_rows,
              n_block_cols=real.n_block_cols, orders=res.study.orders, kbar_norm=res.study.kbar_norm,
-             kbar6_norm=res.study.kbar6_norm, kbar_true_norm=sc.kbar_true_norm, kbar6_true_norm=sc.kbar6_true_norm,
+             kbar_sensors_norm=res.study.kbar_sensors_norm, kbar_true_norm=sc.kbar_true_norm,
+             kbar_sensors_true_norm=sc.kbar_sensors_true_norm,
              rejected_lambda_c=np.array([p.lambda_c for p in real.rejected], dtype=complex),
              rejected_reason=np.array([p.reason for p in real.rejected], dtype=str),
              kept=sel.kept, drop_reason=np.array(sel.reasons, dtype=str), persistence=sel.persistence)
@@ -336,3 +340,69 @@ def load_result(root: Path, stage: str) -> ImpulseResult | IdentifyResult | Cont
         raise ValueError(f"stage {stage!r}: stored results exist for {', '.join(STORED_RESULTS)}")
     name, cls = STORED_RESULTS[stage]
     return codec.load(root / name, cls)
+
+
+# --------------------------------------------------------------------------- summaries
+
+#: Where a run's typed summaries are stored (``save_summary``; the manifest shows them as JSON).
+SUMMARY = f"{RESULTS}/summary.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class RunSummary:
+    """Every stage's key figures of a run (``None``: the stage did not run), in stage order.
+
+    The manifest's ``summary`` is ``harness.jsonable.to_json`` of it; ``results/summary.npz``
+    stores it (``save_summary``, ``load_summary``).
+
+    Attributes
+    ----------
+    plant, impulse, identify, control : the stages' ``summary()``.
+    closed_loop : one ``CaseSummary`` per closed-loop case, in the configured order.
+    checks : the closed-loop validation verdict.
+    """
+
+    plant: PlantSummary | None = None
+    impulse: ImpulseSummary | None = None
+    identify: IdentifySummary | None = None
+    control: ControlSummary | None = None
+    closed_loop: tuple[CaseSummary, ...] | None = None
+    checks: ChecksSummary | None = None
+
+
+def save_summary(run: RunDir, summary: RunSummary) -> None:
+    """Write ``results/summary.npz`` (atomically; ``harness.io.codec``).
+
+    Parameters
+    ----------
+    run : harness.io.rundir.RunDir
+        The run directory written into.
+    summary : RunSummary
+        The summaries of the stages done so far.
+    """
+    codec.save(run.path(SUMMARY), summary)
+
+
+def load_summary(root: Path) -> RunSummary:
+    """The typed summaries of a run (or simulations) directory, equal to what was written.
+
+    Parameters
+    ----------
+    root : pathlib.Path
+        The run directory.
+
+    Returns
+    -------
+    RunSummary
+
+    Raises
+    ------
+    harness.io.codec.CodecError
+        ``results/summary.npz`` is missing (a run written before summaries were stored: its
+        manifest still shows them, as JSON), unreadable or holds another type.
+    """
+    path = root / SUMMARY
+    if not path.is_file():
+        raise codec.CodecError(f"{path}: no stored summaries (a run of an older harness, or not a run directory; "
+                               "its manifest.json shows them as JSON): rerun it to read them")
+    return codec.load(path, RunSummary)

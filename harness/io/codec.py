@@ -16,14 +16,13 @@ Layout of the keys, for a field ``f`` of a dataclass stored under prefix ``p``:
 
 Every file also carries ``__type__`` (the dataclass's qualified name), checked on
 load, so a file of one result cannot be read as another.
+
+The JSON form of the same trees (manifest summaries) is ``harness.jsonable``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import importlib
-import types
 import typing
 import zipfile
 from collections.abc import Mapping
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.io.rundir import save_npz
+from harness.jsonable import SCALARS, strip_optional, type_hints
 
 #: Stored for a field whose value is ``None``.
 NONE = np.array("__none__")
@@ -41,7 +41,6 @@ TYPE_KEY = "__type__"
 NONE_MASK = "__none__"
 #: Suffix of the element count of a stored tuple.
 LEN_SUFFIX = "__len__"
-SCALARS = (bool, int, float, complex, str)
 
 
 class CodecError(ValueError):
@@ -67,23 +66,9 @@ def qualified_name(cls: type) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
-@functools.cache
-def _hints(cls: type) -> dict[str, object]:
-    return typing.get_type_hints(cls, vars(importlib.import_module(cls.__module__)))
-
-
-def _strip_optional(tp: object) -> tuple[object, bool]:
-    """(tp without ``None``, whether ``None`` was allowed)."""
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return args[0], len(args) != len(typing.get_args(tp))
-    return tp, False
-
-
 def _is_scalar_record(cls: type) -> bool:
-    hints = _hints(cls)
-    return all(_strip_optional(hints[f.name])[0] in SCALARS for f in dataclasses.fields(cls))
+    hints = type_hints(cls)
+    return all(strip_optional(hints[f.name])[0] in SCALARS for f in dataclasses.fields(cls))
 
 
 def flatten(obj: object, prefix: str = "") -> dict[str, np.ndarray]:
@@ -109,14 +94,14 @@ def flatten(obj: object, prefix: str = "") -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     if not prefix:
         out[TYPE_KEY] = np.array(qualified_name(type(obj)))
-    hints = _hints(type(obj))
+    hints = type_hints(type(obj))
     for f in dataclasses.fields(obj):
         _put(out, prefix + f.name, getattr(obj, f.name), hints[f.name])
     return out
 
 
 def _put(out: dict[str, np.ndarray], key: str, value: object, tp: object) -> None:
-    tp, _ = _strip_optional(tp)
+    tp, _ = strip_optional(tp)
     if value is None:
         out[key] = NONE
     elif dataclasses.is_dataclass(value):
@@ -126,10 +111,10 @@ def _put(out: dict[str, np.ndarray], key: str, value: object, tp: object) -> Non
         if isinstance(elem, type) and dataclasses.is_dataclass(elem):
             out[f"{key}.{LEN_SUFFIX}"] = np.array(len(value))
             if _is_scalar_record(elem):
-                eh = _hints(elem)
+                eh = type_hints(elem)
                 for f in dataclasses.fields(elem):
                     col = [getattr(v, f.name) for v in value]
-                    if _strip_optional(eh[f.name])[1]:  # None cells: a mask beside a filled column
+                    if strip_optional(eh[f.name])[1]:  # None cells: a mask beside a filled column
                         mask = np.array([c is None for c in col], dtype=bool)
                         fill = next((c for c in col if c is not None), 0)
                         col = [type(fill)(0) if c is None else c for c in col]
@@ -171,7 +156,7 @@ def unflatten(cls: type, data: Mapping[str, np.ndarray], prefix: str = "") -> ob
     """
     if not prefix and TYPE_KEY in data and str(data[TYPE_KEY]) != qualified_name(cls):
         raise CodecError(f"holds a {data[TYPE_KEY]}, not a {qualified_name(cls)}")
-    hints = _hints(cls)
+    hints = type_hints(cls)
     kwargs = {f.name: _get(data, prefix + f.name, hints[f.name]) for f in dataclasses.fields(cls)}
     return cls(**kwargs)
 
@@ -189,20 +174,20 @@ def _scalar(tp: object, a: np.ndarray) -> object:
 
 
 def _get(data: Mapping[str, np.ndarray], key: str, tp: object) -> object:
-    tp, optional = _strip_optional(tp)
+    tp, optional = strip_optional(tp)
+    if optional and key in data and _is_none(data[key]):
+        return None
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if optional and key in data and _is_none(data[key]):
-            return None
         return unflatten(tp, data, key + ".")
     if typing.get_origin(tp) is tuple:
         elem = typing.get_args(tp)[0]
         if isinstance(elem, type) and dataclasses.is_dataclass(elem):
             n = int(_need(data, f"{key}.{LEN_SUFFIX}"))
             if _is_scalar_record(elem):
-                eh = _hints(elem)
+                eh = type_hints(elem)
                 cols = {f.name: _need(data, f"{key}.{f.name}") for f in dataclasses.fields(elem)}
                 masks = {k: data[f"{key}.{k}.{NONE_MASK}"] for k in cols if f"{key}.{k}.{NONE_MASK}" in data}
-                return tuple(elem(**{k: None if k in masks and masks[k][i] else _scalar(_strip_optional(eh[k])[0], c[i])
+                return tuple(elem(**{k: None if k in masks and masks[k][i] else _scalar(strip_optional(eh[k])[0], c[i])
                                      for k, c in cols.items()}) for i in range(n))
             return tuple(unflatten(elem, data, f"{key}.{i}.") for i in range(n))
         arr = _need(data, key)

@@ -19,26 +19,26 @@ def identify_markdown(res: IdentifyResult) -> str:
     s = res.summary()
     sel = res.selection
     c = sel.criteria
-    text = (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s['kbar_converged_order']} on "
+    text = (f"||Kbar|| converges (within 0.1 % of the highest order's) from order {s.kbar_converged_order} on "
             f"(figures/order_convergence.png, cf. Fig. 3). "
-            f"ERA order {s['order']} (Hankel {s['hankel_block_rows']} x {s['hankel_block_cols']} blocks): "
+            f"ERA order {s.order} (Hankel {s.hankel_block_rows} x {s.hankel_block_cols} blocks): "
             f"{sel.n_modes} ERA modes, of which the physical-mode criterion (moms.selection: EMAC >= "
             f"{c.emac_coherent:g} or MSV >= {c.msv_weak:g}, MPC >= {c.mpc_min:g}, complexity <= {c.complexity_max:g}, "
             f"0 < zeta < {c.zeta_max:g}, f >= {c.rigid_max_hz:g} Hz, found in >= {100 * c.persistence_min:.0f} % of "
-            f"the nearby orders of the sweep, mass-normalizable) kept {s['n_modes_identified']} and dropped {s['n_modes_dropped']}; "
-            f"{s['n_rejected_poles']} poles rejected ({'; '.join(s['rejected']) or 'none'}). "
+            f"the nearby orders of the sweep, mass-normalizable) kept {s.n_modes_identified} and dropped {s.n_modes_dropped}; "
+            f"{s.n_rejected_poles} poles rejected ({'; '.join(s.rejected) or 'none'}). "
             f"Scored against the truth (simulated data only; the criterion does not see it): "
-            f"{len(s['spurious_kept'])} kept modes are spurious (> 0.5 % from every truth mode"
-            f"{': ' + ', '.join(s['spurious_kept']) if s['spurious_kept'] else ''}); "
-            f"truth modes not identified: {s['missed_truth_modes'] or 'none'}.\n"
-            f"Frequency error max {s['max_abs_freq_err_percent']:.4f} % (median {s['median_abs_freq_err_percent']:.5f} %); "
-            f"damping-ratio error max {s['max_abs_zeta_err']:.2e} (median {s['median_abs_zeta_err']:.1e}); "
-            f"identified Kbar vs truth Guyan Kbar: {s['Kbar_rel_err_percent']:.3f} % (spectral norm).\n"
-            f"Static completeness of the full identified model (Eq. 29): {s['static_completeness_percent_norm_difference']:.4f} % "
-            f"(difference of norms, the paper's measure; paper: 0.0499 %), {s['static_completeness_percent_error_norm']:.4f} % "
+            f"{len(s.spurious_kept)} kept modes are spurious (> 0.5 % from every truth mode"
+            f"{': ' + ', '.join(s.spurious_kept) if s.spurious_kept else ''}); "
+            f"truth modes not identified: {list(s.missed_truth_modes) or 'none'}.\n"
+            f"Frequency error max {s.max_abs_freq_err_percent:.4f} % (median {s.median_abs_freq_err_percent:.5f} %); "
+            f"damping-ratio error max {s.max_abs_zeta_err:.2e} (median {s.median_abs_zeta_err:.1e}); "
+            f"identified Kbar vs truth Guyan Kbar: {s.Kbar_rel_err_percent:.3f} % (spectral norm).\n"
+            f"Static completeness of the full identified model (Eq. 29): {s.static_completeness_percent_norm_difference:.4f} % "
+            f"(difference of norms, the paper's measure; paper: 0.0499 %), {s.static_completeness_percent_error_norm:.4f} % "
             f"(norm of difference). Per-mode table: modes.csv. Figures: order_convergence.png (Fig. 3), "
             f"stabilization.png, Khat.png (Fig. 4), Mhat.png (Fig. 5), frf_identified.png.\n")
-    rigid_f = s.get("rigid_body_pole_freq_hz") or []
+    rigid_f = s.rigid_body_pole_freq_hz
     if rigid_f:
         text += (f"Free-free: {len(rigid_f)} ERA poles below {c.rigid_max_hz:g} Hz (max {max(rigid_f):.2g} Hz) form the "
                  f"rigid-body cluster (moms.rigid); their summed residue, split through the driving points, gives "

@@ -37,6 +37,7 @@ from harness.config import STAGES, Config, ConfigError, load_config, parse_case,
 from harness.io import artifacts, record, recording, view
 from harness.io import ownership
 from harness.io.rundir import CONFIG, RunDir, RunLock, write_manifest, write_text
+from harness.jsonable import to_json
 from harness.progress import Reporter
 from harness.report import figures
 from harness.report.sil import sil_markdown
@@ -426,7 +427,9 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         summary["sil"]["client_exit_status"] = child.end()
     timings["closed_loop"] = time.perf_counter() - t_start
     summary["sil"]["timing"] = dataclasses.asdict(timing)
-    summary["closed_loop"] = ClosedLoopResult(cases=(res,)).summary()
+    cases = ClosedLoopResult(cases=(res,)).summary()
+    artifacts.save_summary(run, artifacts.RunSummary(closed_loop=cases))
+    summary["closed_loop"] = to_json(cases)
     artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
     write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
     write_text(run.path(REPORT), sil_markdown(summary["sil"], res))

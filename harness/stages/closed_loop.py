@@ -96,6 +96,8 @@ from harness.sim import faults as sim_faults
 from harness.sim import long_twin as sim_long_twin
 from harness.sim.faults import NO_FAULTS, LoopFaults
 from harness.stages import verdicts as checks
+from harness.stages.closed_loop_summary import (CaseSummary, DetectableSummary, LongTwinSummary, QuantitySummary,
+                                               SimulatedCaseSummary)
 from harness.stages.control import rom
 from harness.stages.identify import IdentifiedModel
 from harness.stages.plant import PlantResult
@@ -380,41 +382,42 @@ class CaseResult:
     cause_ci_low: float = np.nan
     cause_ci_high: float = np.nan
 
-    def summary(self) -> dict[str, object]:
-        """JSON-able key figures (manifest)."""
+    def summary(self) -> CaseSummary:
+        """Key figures (manifest)."""
         label = dict(method=self.method_label, n_c=self.n_c, feedback=self.feedback, rho=self.rho)
         if self.status == DESIGN_FAILED:
-            return {**label, "status": self.status, "failure": self.failure}
+            return CaseSummary(**label, status=self.status, failure=self.failure)
         if self.status == UNSTABLE:
-            return {**label, "status": self.status, "spectral_radius": self.spectral_radius}
+            return CaseSummary(**label, status=self.status, spectral_radius=self.spectral_radius)
         sy, su = self.rows[0], self.rows[1]
-        keys = ("analytic_continuous", "analytic_sampled", "simulated", "std_error", "twin_simulated", "difference",
-                "difference_se", "estimate", "estimate_se", "long_twin", "long_twin_se", "trajectory_nrms", "verdict")
-        return {**label, "status": self.status, "start": self.start, "wall_s": self.wall_s,
-                "twin_wall_s": self.twin_wall_s, "ticks_per_s": self.ticks_per_s,
-                "sigma_y": {k: getattr(sy, k) for k in keys}, "sigma_u": {k: getattr(su, k) for k in keys},
-                "rel_se_sigma_y": sy.std_error / sy.simulated, "rel_se_sigma_u": su.std_error / su.simulated,
-                "rel_se_estimate_sigma_y": sy.estimate_se / sy.estimate,
-                "rel_se_estimate_sigma_u": su.estimate_se / su.estimate,
-                "predicted_rel_se_sigma_y": sy.predicted_std_error / sy.analytic_sampled,
-                "predicted_rel_se_sigma_u": su.predicted_std_error / su.analytic_sampled,
-                "simulated_s": self.simulated_s, "burn_in_s": self.burn_in_s,
-                "slowest_time_constant_s": self.slowest_time_constant_s,
-                "within_3se": bool(sy.within_3se and su.within_3se),
-                "within_3se_difference": bool(sy.within_3se_difference and su.within_3se_difference),
-                "finding": self.finding, "batch_lag1_corr": self.batch_lag1_corr,
-                "batch_lag1_corr_difference": self.batch_lag1_corr_difference,
-                "batch_kappa_sigma_y": self.batch_kappa_sigma_y, "batch_kappa_sigma_u": self.batch_kappa_sigma_u,
-                "std_error_over_predicted_sigma_y": sy.std_error / sy.predicted_std_error,
-                "std_error_over_predicted_sigma_u": su.std_error / su.predicted_std_error,
-                "verdict": self.verdict, "failed_checks": self.failed_checks(),
-                "detectable": {r.quantity: {k: getattr(r, f"detectable_{k}") for k in CHECKS} for r in self.rows[:2]},
-                "long_twin": {"chains": self.long_twin_chains, "observed_ticks": self.long_twin_observed_ticks,
-                              "stride_ticks": self.long_twin_stride_ticks, "wall_s": self.long_twin_wall_s,
-                              "rel_se_sigma_y": sy.long_twin_se / sy.analytic_sampled,
-                              "rel_se_sigma_u": su.long_twin_se / su.analytic_sampled},
-                "cause": self.cause, "cause_text": self.cause_text, "cause_exponent": self.cause_exponent,
-                "cause_ci": [self.cause_ci_low, self.cause_ci_high]}
+        keys = [f.name for f in dataclasses.fields(QuantitySummary)]
+        simulated = SimulatedCaseSummary(
+            start=self.start, wall_s=self.wall_s, twin_wall_s=self.twin_wall_s, ticks_per_s=self.ticks_per_s,
+            sigma_y=QuantitySummary(**{k: getattr(sy, k) for k in keys}),
+            sigma_u=QuantitySummary(**{k: getattr(su, k) for k in keys}),
+            rel_se_sigma_y=sy.std_error / sy.simulated, rel_se_sigma_u=su.std_error / su.simulated,
+            rel_se_estimate_sigma_y=sy.estimate_se / sy.estimate, rel_se_estimate_sigma_u=su.estimate_se / su.estimate,
+            predicted_rel_se_sigma_y=sy.predicted_std_error / sy.analytic_sampled,
+            predicted_rel_se_sigma_u=su.predicted_std_error / su.analytic_sampled,
+            simulated_s=self.simulated_s, burn_in_s=self.burn_in_s,
+            slowest_time_constant_s=self.slowest_time_constant_s,
+            within_3se=bool(sy.within_3se and su.within_3se),
+            within_3se_difference=bool(sy.within_3se_difference and su.within_3se_difference),
+            finding=self.finding, batch_lag1_corr=self.batch_lag1_corr,
+            batch_lag1_corr_difference=self.batch_lag1_corr_difference,
+            batch_kappa_sigma_y=self.batch_kappa_sigma_y, batch_kappa_sigma_u=self.batch_kappa_sigma_u,
+            std_error_over_predicted_sigma_y=sy.std_error / sy.predicted_std_error,
+            std_error_over_predicted_sigma_u=su.std_error / su.predicted_std_error,
+            verdict=self.verdict, failed_checks=tuple(self.failed_checks()),
+            detectable=tuple(DetectableSummary(quantity=r.quantity, **{k: getattr(r, f"detectable_{k}") for k in CHECKS})
+                             for r in self.rows[:2]),
+            long_twin=LongTwinSummary(chains=self.long_twin_chains, observed_ticks=self.long_twin_observed_ticks,
+                                      stride_ticks=self.long_twin_stride_ticks, wall_s=self.long_twin_wall_s,
+                                      rel_se_sigma_y=sy.long_twin_se / sy.analytic_sampled,
+                                      rel_se_sigma_u=su.long_twin_se / su.analytic_sampled),
+            cause=self.cause, cause_text=self.cause_text, cause_exponent=self.cause_exponent,
+            cause_ci=(self.cause_ci_low, self.cause_ci_high))
+        return CaseSummary(**label, status=self.status, simulated=simulated)
 
     def failed_checks(self) -> list[str]:
         """``"<quantity>:<check>"`` of every failed check, in row order."""
@@ -437,9 +440,9 @@ class ClosedLoopResult:
         """Every covariance row, case after case."""
         return tuple(r for c in self.cases for r in c.rows)
 
-    def summary(self) -> list[dict[str, object]]:
-        """JSON-able key figures (manifest)."""
-        return [c.summary() for c in self.cases]
+    def summary(self) -> tuple[CaseSummary, ...]:
+        """Key figures of every case (manifest)."""
+        return tuple(c.summary() for c in self.cases)
 
 
 #: Why an estimate is withheld (``CovarianceRow.estimate_note``).

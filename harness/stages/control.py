@@ -34,6 +34,40 @@ class LabeledRom:
 
 
 @dataclass(frozen=True, eq=False)
+class ClaimSummary:
+    """One of the paper's statements with this run's numbers and verdict (``harness.report.claims.Claim``).
+
+    Attributes
+    ----------
+    claim : the statement.
+    numbers : this run's numbers behind it.
+    verdict : the verdict.
+    """
+
+    claim: str
+    numbers: str
+    verdict: str
+
+
+@dataclass(frozen=True, eq=False)
+class ControlSummary:
+    """Key figures of the control stage (the manifest's ``summary.control``).
+
+    Attributes
+    ----------
+    n_designs : rows of the LQG sweep.
+    n_unstable : designs whose loop around the truth is unstable.
+    table2 : Table 2's rows (``ControlResult.table2``).
+    claims : the paper's statements.
+    """
+
+    n_designs: int
+    n_unstable: int
+    table2: tuple[Table2Row, ...]
+    claims: tuple[ClaimSummary, ...]
+
+
+@dataclass(frozen=True, eq=False)
 class ControlResult:
     """ROM tables and LQG trade-off curves of a run.
 
@@ -57,12 +91,12 @@ class ControlResult:
     rom_sizes: tuple[int, ...]
     roms: tuple[LabeledRom, ...]
 
-    def summary(self) -> dict[str, object]:
-        """JSON-able key figures (manifest)."""
-        return {"n_designs": len(self.sweep), "n_unstable": sum(not r.stable for r in self.sweep),
-                "table2": [dict(model=r.model, n_c=r.n_c, percent_norm_difference=r.percent_norm_difference,
-                                percent_error_norm=r.percent_error_norm) for r in self.table2],
-                "claims": [{"claim": c.statement, "numbers": c.numbers, "verdict": c.verdict} for c in self.claims]}
+    def summary(self) -> ControlSummary:
+        """Key figures (manifest)."""
+        return ControlSummary(
+            n_designs=len(self.sweep), n_unstable=sum(not r.stable for r in self.sweep),
+            table2=self.table2,
+            claims=tuple(ClaimSummary(claim=c.statement, numbers=c.numbers, verdict=c.verdict) for c in self.claims))
 
 
 def rom(model: IdentifiedModel, method: str, n_c: int, *, msm_equation: int) -> ReducedModel:

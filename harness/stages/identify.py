@@ -58,7 +58,7 @@ class OrderStudy:
     ----------
     orders : (k,) ERA orders (first-order states), ascending.
     kbar_norm : (k,) spectral norm of Kbar at the actuator DOF from each order's modes (Eq. 13), N/m.
-    kbar6_norm : (k,) the same at all sensor DOF (NaN where fewer modes than sensors), N/m.
+    kbar_sensors_norm : (k,) the same at all sensor DOF (NaN where fewer modes than sensors), N/m.
     converged_order : first order after which ``kbar_norm`` stays within ``KBAR_CONVERGED_RTOL``
         of the highest order's.
     stabilization : poles of each order flagged against the previous one.
@@ -66,7 +66,7 @@ class OrderStudy:
 
     orders: np.ndarray
     kbar_norm: np.ndarray
-    kbar6_norm: np.ndarray
+    kbar_sensors_norm: np.ndarray
     converged_order: int
     stabilization: StabilizationDiagram
 
@@ -79,7 +79,7 @@ class TruthScore:
     ----------
     match : nearest truth mode of each identified mode, frequency / damping / shape errors.
     kbar_true : (n_u, n_u) Guyan stiffness of the truth at the actuator DOF (Eq. 7), N/m.
-    kbar_true_norm, kbar6_true_norm : spectral norms of the truth's Kbar at the actuator
+    kbar_true_norm, kbar_sensors_true_norm : spectral norms of the truth's Kbar at the actuator
         and at the sensor DOF, N/m.
     kbar_rel_err : ||Kbar_id - Kbar_true||_2 / ||Kbar_true||_2.
     static_completeness : the full identified model's zero-frequency receptance against
@@ -93,7 +93,7 @@ class TruthScore:
     match: ModeMatch
     kbar_true: np.ndarray
     kbar_true_norm: float
-    kbar6_true_norm: float
+    kbar_sensors_true_norm: float
     kbar_rel_err: float
     static_completeness: StaticCompleteness
     era_match: FrequencyMatch
@@ -114,6 +114,54 @@ class IdentifiedModel:
     modes: NormalModes
     msv: np.ndarray | None
     moms: MomsModel
+
+
+@dataclass(frozen=True, eq=False)
+class IdentifySummary:
+    """Key figures of the identification (the manifest's ``summary.identify``, the report's paragraph).
+
+    Attributes
+    ----------
+    order : the chosen ERA order (first-order states).
+    kbar_converged_order : ``OrderStudy.converged_order``.
+    n_modes_identified : modes kept and mass-normalized (rigid-body ones included).
+    n_rejected_poles, rejected : ERA's unstable / real poles, and each one's reason with its
+        frequency (``"<reason> (f = <f> Hz)"``).
+    n_modes_dropped, dropped : ERA modes the physical-mode criterion dropped (``"<f> Hz: <reasons>"``).
+    spurious_kept : frequencies (``"<f> Hz"``) of kept modes more than 0.5 % from every truth mode
+        (scoring only).
+    missed_truth_modes : 1-based elastic truth modes no identified mode matches.
+    max_abs_freq_err_percent, median_abs_freq_err_percent : frequency error of the kept modes
+        against their truth modes, %.
+    max_abs_zeta_err, median_abs_zeta_err : damping-ratio error (absolute).
+    Kbar_rel_err_percent : ``TruthScore.kbar_rel_err`` in %.
+    static_completeness_percent_norm_difference, static_completeness_percent_error_norm : the full
+        identified model's static completeness (Eq. 29), difference of norms and norm of the
+        difference, %.
+    hankel_block_rows, hankel_block_cols : Hankel size in blocks.
+    rigid_body_pole_freq_hz : free-free: the frequencies of the rigid-body pole cluster, Hz; empty
+        for a fixed truss.
+    """
+
+    order: int
+    kbar_converged_order: int
+    n_modes_identified: int
+    n_rejected_poles: int
+    rejected: tuple[str, ...]
+    n_modes_dropped: int
+    dropped: tuple[str, ...]
+    spurious_kept: tuple[str, ...]
+    missed_truth_modes: tuple[int, ...]
+    max_abs_freq_err_percent: float
+    median_abs_freq_err_percent: float
+    max_abs_zeta_err: float
+    median_abs_zeta_err: float
+    Kbar_rel_err_percent: float
+    static_completeness_percent_norm_difference: float
+    static_completeness_percent_error_norm: float
+    hankel_block_rows: int
+    hankel_block_cols: int
+    rigid_body_pole_freq_hz: tuple[float, ...]
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,31 +203,30 @@ class IdentifyResult:
         """The identified model (modes, MSV, MOMS) the later stages use."""
         return IdentifiedModel(modes=self.modes, msv=self.msv, moms=self.moms)
 
-    def summary(self) -> dict[str, object]:
-        """JSON-able key figures (manifest, report)."""
+    def summary(self) -> IdentifySummary:
+        """Key figures (manifest, report)."""
         real, m, sc, sel = self.realization, self.score.match, self.score.static_completeness, self.selection
         em = self.score.era_match
         spurious = [int(i) for i in sel.kept_index if em.is_spurious[i]]
-        return {
-            "order": real.order, "kbar_converged_order": self.study.converged_order,
-            "n_modes_identified": self.modes.n_modes, "n_rejected_poles": len(real.rejected),
-            "rejected": [f"{p.reason} (f = {abs(p.lambda_c) / (2 * np.pi):.2f} Hz)" for p in real.rejected],
-            "n_modes_dropped": int(sel.dropped_index.size),
-            "dropped": [f"{sel.freq_hz[i]:.2f} Hz: {sel.reasons[i]}" for i in sel.dropped_index],
-            "spurious_kept": [f"{sel.freq_hz[i]:.2f} Hz" for i in spurious],
-            # free-free: the first truth modes are the rigid-body ones, identified by moms.rigid (self.rigid)
-            "missed_truth_modes": [int(i) + 1 for i in m.missed if i >= (0 if self.rigid is None else
-                                                                         self.rigid.modes.n_modes)],
-            "max_abs_freq_err_percent": float(100 * np.abs(m.freq_err).max()),
-            "median_abs_freq_err_percent": float(100 * np.median(np.abs(m.freq_err))),
-            "max_abs_zeta_err": float(np.abs(m.zeta_err).max()),
-            "median_abs_zeta_err": float(np.median(np.abs(m.zeta_err))),
-            "Kbar_rel_err_percent": 100 * self.score.kbar_rel_err,
-            "static_completeness_percent_norm_difference": sc.percent_norm_difference,
-            "static_completeness_percent_error_norm": sc.percent_error_norm,
-            "hankel_block_rows": real.n_block_rows, "hankel_block_cols": real.n_block_cols,
-            "rigid_body_pole_freq_hz": [] if self.rigid is None else self.rigid.cluster.freq_hz.tolist(),
-        }
+        # free-free: the first truth modes are the rigid-body ones, identified by moms.rigid (self.rigid)
+        n_rigid = 0 if self.rigid is None else self.rigid.modes.n_modes
+        return IdentifySummary(
+            order=real.order, kbar_converged_order=self.study.converged_order,
+            n_modes_identified=self.modes.n_modes, n_rejected_poles=len(real.rejected),
+            rejected=tuple(f"{p.reason} (f = {abs(p.lambda_c) / (2 * np.pi):.2f} Hz)" for p in real.rejected),
+            n_modes_dropped=int(sel.dropped_index.size),
+            dropped=tuple(f"{sel.freq_hz[i]:.2f} Hz: {sel.reasons[i]}" for i in sel.dropped_index),
+            spurious_kept=tuple(f"{sel.freq_hz[i]:.2f} Hz" for i in spurious),
+            missed_truth_modes=tuple(int(i) + 1 for i in m.missed if i >= n_rigid),
+            max_abs_freq_err_percent=float(100 * np.abs(m.freq_err).max()),
+            median_abs_freq_err_percent=float(100 * np.median(np.abs(m.freq_err))),
+            max_abs_zeta_err=float(np.abs(m.zeta_err).max()),
+            median_abs_zeta_err=float(np.median(np.abs(m.zeta_err))),
+            Kbar_rel_err_percent=100 * self.score.kbar_rel_err,
+            static_completeness_percent_norm_difference=sc.percent_norm_difference,
+            static_completeness_percent_error_norm=sc.percent_error_norm,
+            hankel_block_rows=real.n_block_rows, hankel_block_cols=real.n_block_cols,
+            rigid_body_pole_freq_hz=() if self.rigid is None else tuple(self.rigid.cluster.freq_hz.tolist()))
 
 
 def sweep_orders(cfg: IdentificationConfig, order: int | None = None) -> list[int]:
@@ -288,52 +335,15 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
     Y, dt = impulse.Y_noisy, impulse.dt_s
     collocated = np.array(truss.collocated_rows)
     rigid = not truss.spec.fixed_nodes
-    rows, cols = cfg.hankel_block_rows or None, cfg.hankel_block_cols or None
-    if cfg.order:
-        order = cfg.order
-        orders = sweep_orders(cfg, order)
-        fac = era.factor_hankel(Y, dt, max_order=max(orders), n_block_rows=rows, n_block_cols=cols)
-    else:
-        alpha, beta = era.hankel_size(Y.shape, n_block_rows=rows, n_block_cols=cols)
-        probe = min(AUTO_PROBE_SV, alpha * Y.shape[1], beta * Y.shape[2]) - era.SV_EXTRA
-        fac = era.factor_hankel(Y, dt, max_order=probe, n_block_rows=rows, n_block_cols=cols)
-        n_signal = era.signal_order(fac.hankel_sv)
-        if 2 * n_signal > fac.hankel_sv.size:
-            raise IdentificationError(
-                f"identification.order = 0 (automatic): {n_signal} of the {fac.hankel_sv.size} Hankel singular values "
-                f"factored are above the noise floor, so the floor is not seen; set identification.order (even, "
-                f"e.g. {2 * n_signal}) or more Hankel block rows/columns")
-        order = min(era.auto_order(fac.hankel_sv), fac.numerical_rank)
-        orders = [o for o in sweep_orders(cfg, order) if o <= fac.numerical_rank]
-        if progress:
-            progress.line(f"automatic ERA order {order}: {era.signal_order(fac.hankel_sv)} Hankel singular values "
-                          f"above {era.NOISE_FLOOR_FACTOR:g} x the noise floor, x {era.ORDER_MARGIN:g}")
-    if order > fac.numerical_rank:
-        raise IdentificationError(f"identification.order = {order}: above the numerical rank {fac.numerical_rank} of the "
-                                  f"Hankel matrix (noise-free data, or fewer modes than states); use an order <= "
-                                  f"{fac.numerical_rank}")
-    orders = [o for o in orders if o <= fac.numerical_rank]   # noise-free data: no states beyond the rank
+    fac, order, orders = factor_for_order(Y, dt, cfg, progress=progress)
     reals = [era.realize(fac, o) for o in orders]
     if cancel is not None:
         cancel.check()
-    n_sensors = len(truss.sensor_dof)
-    norms, norms6, chosen = [], [], None
-    for r in reals:
-        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid)
-        if r.order == order:
-            chosen = (r, sel, md)
-        norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2) if md.n_modes else np.nan)
-        norms6.append(np.linalg.norm(kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
-                      if md.n_modes >= n_sensors else np.nan)
+    study, (real, sel, modes) = order_study(reals, order, collocated, rigid_body_expected=rigid,
+                                            n_sensors=len(truss.sensor_dof))
     if progress:
         progress.line(f"ERA order study: {len(orders)} orders {orders[0]}..{orders[-1]}, Hankel "
                       f"{reals[0].n_block_rows} x {reals[0].n_block_cols} blocks")
-    last = norms[-1]
-    converged = next((o for k, o in enumerate(orders) if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:])),
-                     orders[-1])
-    study = OrderStudy(orders=np.array(orders), kbar_norm=np.array(norms), kbar6_norm=np.array(norms6),
-                       converged_order=converged, stabilization=era.stabilization_diagram(reals))
-    real, sel, modes = chosen
     if cfg.residue_refit:  # the chosen order only: the order study compares ERA's own models across orders
         sel, modes = select_and_normalize(real, reals, collocated, rigid_body_expected=rigid, refit_markov=Y)
         if progress:
@@ -349,21 +359,123 @@ def identify(impulse: ImpulseResult, plant: PlantResult, cfg: IdentificationConf
         progress.line(f"physical-mode criterion: {modes.n_modes} of {real.modes.n_modes} ERA modes kept, "
                       f"{sel.dropped_index.size} dropped, {len(real.rejected)} poles rejected")
     elastic, fit = modes, None
-    if rigid:  # free-free (moms.rigid): the pole cluster at z ~ 1 of the discrete model, normalized jointly
-        try:  # the data must agree with the physics (3 rigid-body modes): else one line, exit 2
-            fit = rigid_modes(rigid_cluster(real.discrete), collocated=collocated, n_rigid=PLANAR_RIGID_MODES)
-        except ValueError as exc:
-            raise IdentificationError(f"free-free truss (truss.fixed_nodes = []), order {order}: {exc}") from None
+    if rigid:
+        fit = rigid_body_modes(real, collocated, order=order, progress=progress)
         modes = merge_modes(fit.modes, elastic)
-        if progress:
-            progress.line(f"rigid-body modes: {fit.cluster.n_poles} poles below {selection.RIGID_MAX_HZ:g} Hz "
-                          f"(max {fit.cluster.freq_hz.max():.2g} Hz), {PLANAR_RIGID_MODES} mass-normalized "
-                          f"through the driving points, residue truncation {fit.truncation_error:.2g}")
     mm = build_moms(modes)  # Eq. (15) with the rigid-body partition when free-free
     return IdentifyResult(realization=real, selection=sel, modes=modes, moms=mm,
                           interface_mass=ranking.effective_interface_mass(mm.Mc), study=study,
                           score=score_against_truth(elastic, mm, plant, real=real, n_t=Y.shape[0], dt_s=dt),
                           rigid=fit)
+
+
+def factor_for_order(Y: np.ndarray, dt_s: float, cfg: IdentificationConfig, *,
+                     progress: Reporter | None = None) -> tuple[era.HankelFactorization, int, list[int]]:
+    """The Hankel factorization of the data, the chosen ERA order and the orders of the study.
+
+    Parameters
+    ----------
+    Y : (n_t, n_y, n_u) Markov parameters ERA runs on, m/s per N of the pulse.
+    dt_s : their sample period, s.
+    cfg : ERA order (0: ``moms.era.auto_order`` from ``AUTO_PROBE_SV`` Hankel singular values),
+        Hankel size, order sweep (``sweep_orders``).
+    progress : gets the automatic order's line.
+
+    Returns
+    -------
+    (factorization, order, orders): the study's orders ascending, none above the Hankel
+    matrix's numerical rank.
+
+    Raises
+    ------
+    IdentificationError
+        If the automatic order does not see the noise floor, or the order exceeds the rank.
+    """
+    rows, cols = cfg.hankel_block_rows or None, cfg.hankel_block_cols or None
+    if cfg.order:
+        order = cfg.order
+        orders = sweep_orders(cfg, order)
+        fac = era.factor_hankel(Y, dt_s, max_order=max(orders), n_block_rows=rows, n_block_cols=cols)
+    else:
+        alpha, beta = era.hankel_size(Y.shape, n_block_rows=rows, n_block_cols=cols)
+        probe = min(AUTO_PROBE_SV, alpha * Y.shape[1], beta * Y.shape[2]) - era.SV_EXTRA
+        fac = era.factor_hankel(Y, dt_s, max_order=probe, n_block_rows=rows, n_block_cols=cols)
+        n_signal = era.signal_order(fac.hankel_sv)
+        if 2 * n_signal > fac.hankel_sv.size:
+            raise IdentificationError(
+                f"identification.order = 0 (automatic): {n_signal} of the {fac.hankel_sv.size} Hankel singular values "
+                f"factored are above the noise floor, so the floor is not seen; set identification.order (even, "
+                f"e.g. {2 * n_signal}) or more Hankel block rows/columns")
+        order = min(era.auto_order(fac.hankel_sv), fac.numerical_rank)
+        orders = [o for o in sweep_orders(cfg, order) if o <= fac.numerical_rank]
+        if progress:
+            progress.line(f"automatic ERA order {order}: {era.signal_order(fac.hankel_sv)} Hankel singular values "
+                          f"above {era.NOISE_FLOOR_FACTOR:g} x the noise floor, x {era.ORDER_MARGIN:g}")
+    if order > fac.numerical_rank:
+        raise IdentificationError(f"identification.order = {order}: above the numerical rank {fac.numerical_rank} of the "
+                                  f"Hankel matrix (noise-free data, or fewer modes than states); use an order <= "
+                                  f"{fac.numerical_rank}")
+    return fac, order, [o for o in orders if o <= fac.numerical_rank]   # noise-free data: no states beyond the rank
+
+
+def order_study(reals: list[Realization], order: int, collocated: np.ndarray, *, rigid_body_expected: bool,
+                n_sensors: int) -> tuple[OrderStudy, tuple[Realization, ModeSelection, NormalModes]]:
+    """||Kbar|| over the orders of the sweep (Fig. 3), and the chosen order's selection and modes.
+
+    Parameters
+    ----------
+    reals : the realizations of the sweep, ascending order; one of them has ``order``.
+    order : the chosen order.
+    collocated : (n_u,) collocated sensor row of each input.
+    rigid_body_expected : free-free structure (``select_and_normalize``).
+    n_sensors : number of sensor DOF (``kbar_sensors_norm`` needs at least as many modes).
+
+    Returns
+    -------
+    (study, (realization, selection, modes) of the chosen order).
+    """
+    norms, norms_sensors, chosen = [], [], None
+    for r in reals:
+        sel, md = select_and_normalize(r, reals, collocated, rigid_body_expected=rigid_body_expected)
+        if r.order == order:
+            chosen = (r, sel, md)
+        norms.append(np.linalg.norm(kbar_from_shapes(md.phi_inputs, md.omega_rad_s), 2) if md.n_modes else np.nan)
+        norms_sensors.append(np.linalg.norm(kbar_from_shapes(md.phi_sensors, md.omega_rad_s), 2)
+                             if md.n_modes >= n_sensors else np.nan)
+    orders = [r.order for r in reals]
+    last = norms[-1]
+    converged = next((o for k, o in enumerate(orders) if all(abs(n / last - 1) < KBAR_CONVERGED_RTOL for n in norms[k:])),
+                     orders[-1])
+    study = OrderStudy(orders=np.array(orders), kbar_norm=np.array(norms), kbar_sensors_norm=np.array(norms_sensors),
+                       converged_order=converged, stabilization=era.stabilization_diagram(reals))
+    return study, chosen
+
+
+def rigid_body_modes(real: Realization, collocated: np.ndarray, *, order: int,
+                     progress: Reporter | None = None) -> RigidModes:
+    """Free-free: the rigid-body modes of the pole cluster at z ~ 1 of ``real``, normalized jointly (``moms.rigid``).
+
+    Parameters
+    ----------
+    real : the chosen realization.
+    collocated : (n_u,) collocated sensor row of each input.
+    order : its order (for the error message).
+    progress : gets one line.
+
+    Raises
+    ------
+    IdentificationError
+        If the data do not agree with the physics (``PLANAR_RIGID_MODES`` rigid-body modes): one line, exit 2.
+    """
+    try:
+        fit = rigid_modes(rigid_cluster(real.discrete), collocated=collocated, n_rigid=PLANAR_RIGID_MODES)
+    except ValueError as exc:
+        raise IdentificationError(f"free-free truss (truss.fixed_nodes = []), order {order}: {exc}") from None
+    if progress:
+        progress.line(f"rigid-body modes: {fit.cluster.n_poles} poles below {selection.RIGID_MAX_HZ:g} Hz "
+                      f"(max {fit.cluster.freq_hz.max():.2g} Hz), {PLANAR_RIGID_MODES} mass-normalized "
+                      f"through the driving points, residue truncation {fit.truncation_error:.2g}")
+    return fit
 
 
 def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *, real: Realization,
@@ -381,7 +493,7 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
     """
     truth, truss = plant.truth, plant.truss
     kbar_true = guyan_stiffness(truth.K, truss.actuator_dof)
-    kbar6_true = guyan_stiffness(truth.K, truss.sensor_dof)
+    kbar_sensors_true = guyan_stiffness(truth.K, truss.sensor_dof)
     with np.errstate(divide="ignore"):
         match = match_modes(modes, omega_true_rad_s=truth.omega_rad_s, zeta_true=truth.zeta,
                             phi_sensors_true=truth.C_vel @ truth.Phi)
@@ -406,6 +518,6 @@ def score_against_truth(modes: NormalModes, mm: MomsModel, plant: PlantResult, *
         era_match = FrequencyMatch(truth_index=idx, freq_err=err, is_spurious=era_match.is_spurious & ~rigid_era)
     return TruthScore(era_match=era_match, energy_share=energy,
                       match=match, kbar_true=kbar_true, kbar_true_norm=float(np.linalg.norm(kbar_true, 2)),
-                      kbar6_true_norm=float(np.linalg.norm(kbar6_true, 2)),
+                      kbar_sensors_true_norm=float(np.linalg.norm(kbar_sensors_true, 2)),
                       kbar_rel_err=float(np.linalg.norm(mm.Kbar - kbar_true, 2) / np.linalg.norm(kbar_true, 2)),
                       static_completeness=sc)

@@ -16,6 +16,24 @@ from moms.sampling import discretize_zoh, markov_parameters
 
 
 @dataclass(frozen=True, eq=False)
+class ImpulseSummary:
+    """Key figures of the impulse test (the manifest's ``summary.impulse``).
+
+    Attributes
+    ----------
+    n_t : samples per channel.
+    dt_s : sample period, s.
+    mujoco_vs_exact_zoh_max_rel_rms_err, mujoco_vs_exact_zoh_median_rel_rms_err : largest and median
+        ``ImpulseResult.rel_rms_err`` over the channels.
+    """
+
+    n_t: int
+    dt_s: float
+    mujoco_vs_exact_zoh_max_rel_rms_err: float
+    mujoco_vs_exact_zoh_median_rel_rms_err: float
+
+
+@dataclass(frozen=True, eq=False)
 class ImpulseResult:
     """Impulse-test data (the unit-sample ZOH pulse convention of ``harness.sim.impulse``).
 
@@ -52,11 +70,12 @@ class ImpulseResult:
         e = self.Y_exact_zoh
         return np.sqrt(np.mean((self.Y_clean - e) ** 2, axis=0)) / np.sqrt(np.mean(e**2, axis=0))
 
-    def summary(self) -> dict[str, object]:
-        """JSON-able key figures (manifest)."""
+    def summary(self) -> ImpulseSummary:
+        """Key figures (manifest)."""
         err = self.rel_rms_err
-        return {"n_t": self.Y_clean.shape[0], "dt_s": self.dt_s, "mujoco_vs_exact_zoh_max_rel_rms_err": float(err.max()),
-                "mujoco_vs_exact_zoh_median_rel_rms_err": float(np.median(err))}
+        return ImpulseSummary(n_t=self.Y_clean.shape[0], dt_s=self.dt_s,
+                              mujoco_vs_exact_zoh_max_rel_rms_err=float(err.max()),
+                              mujoco_vs_exact_zoh_median_rel_rms_err=float(np.median(err)))
 
 
 def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator, seed: int,

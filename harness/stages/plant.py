@@ -2,14 +2,49 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from harness.config import Config
+from harness.jsonable import JSON_FORM, KEYED
 from harness.sim import truss as truss_mod
 from harness.sim.plant import Plant, TruthModel, linearize, load_plant
 from moms.lqg import FEEDBACK_NAMES, FeedbackSet, feedback_sets
+
+
+@dataclass(frozen=True, eq=False)
+class FeedbackRows:
+    """One feedback set's sensor rows, as the summary shows them (``{name: rows}`` in JSON).
+
+    Attributes
+    ----------
+    name : the feedback set (one of ``FEEDBACK_NAMES``).
+    rows : its 0-based sensor rows.
+    """
+
+    name: str
+    rows: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class PlantSummary:
+    """Key figures of the plant (the manifest's ``summary.plant``).
+
+    Attributes
+    ----------
+    n_dof : degrees of freedom of the truss.
+    K_rel_err_vs_hand, M_rel_err_vs_hand : ``PlantResult.k_rel_err_vs_hand`` and ``m_rel_err_vs_hand``.
+    f_min_hz, f_max_hz : lowest and highest natural frequency of the truth, Hz.
+    feedback_rows : each feedback set's sensor rows, in ``FEEDBACK_NAMES`` order.
+    """
+
+    n_dof: int
+    K_rel_err_vs_hand: float
+    M_rel_err_vs_hand: float
+    f_min_hz: float
+    f_max_hz: float
+    feedback_rows: tuple[FeedbackRows, ...] = field(metadata={JSON_FORM: KEYED})
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,13 +89,14 @@ class PlantResult:
                 return fb
         raise ValueError(f"feedback set {name!r}: must be one of {', '.join(FEEDBACK_NAMES)}")
 
-    def summary(self) -> dict[str, object]:
-        """JSON-able key figures (manifest)."""
+    def summary(self) -> PlantSummary:
+        """Key figures (manifest)."""
         w = self.truth.omega_rad_s
-        return {"n_dof": self.truss.n_dof, "K_rel_err_vs_hand": self.k_rel_err_vs_hand,
-                "M_rel_err_vs_hand": self.m_rel_err_vs_hand, "f_min_hz": float(w.min() / (2 * np.pi)),
-                "f_max_hz": float(w.max() / (2 * np.pi)),
-                "feedback_rows": {fb.name: list(fb.rows) for fb in self.feedback}}
+        return PlantSummary(n_dof=self.truss.n_dof, K_rel_err_vs_hand=self.k_rel_err_vs_hand,
+                            M_rel_err_vs_hand=self.m_rel_err_vs_hand, f_min_hz=float(w.min() / (2 * np.pi)),
+                            f_max_hz=float(w.max() / (2 * np.pi)),
+                            feedback_rows=tuple(FeedbackRows(name=fb.name, rows=tuple(int(r) for r in fb.rows))
+                                                for fb in self.feedback))
 
 
 def model_for(cfg: Config) -> tuple[truss_mod.Truss, str]:
