@@ -19,18 +19,19 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from harness.jsonable import to_json
 from harness.report import readme
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def load():
-    return json.loads((ROOT / readme.EXTRACT).read_text()), (ROOT / readme.README).read_text()
+    return readme.load_extract(ROOT / readme.EXTRACT), (ROOT / readme.README).read_text()
 
 
 def test_extract_is_of_the_current_default_configuration():
     x, _ = load()
-    assert x["config_sha256"] == readme.default_config_hash(), (
+    assert x.config_sha256 == readme.default_config_hash(), (
         "the default configuration changed since docs/default_run.json was made: run `harness run` and "
         "`python -m harness.report.readme <run>`")
 
@@ -42,10 +43,11 @@ def test_readme_blocks_are_the_rendered_extract():
 
 def test_default_run_passed_with_the_stated_precision():
     x, _ = load()
-    assert x["checks"]["verdict"] == "passed" and not x["checks"]["failed"]
-    for case in x["closed_loop"]:
-        assert case["long_twin"]["rel_se_sigma_y"] <= 0.005 and case["long_twin"]["rel_se_sigma_u"] <= 0.005
-        assert case["cause"] == "not significant"  # the pooled -1e-4 of sigma_y is below one case's power
+    assert x.checks.verdict == "passed" and not x.checks.failed
+    for case in x.closed_loop:
+        lt = case.simulated.long_twin
+        assert lt.rel_se_sigma_y <= 0.005 and lt.rel_se_sigma_u <= 0.005
+        assert case.simulated.cause == "not significant"  # the pooled -1e-4 of sigma_y is below one case's power
 
 
 def test_rewrite_touches_only_the_blocks():
@@ -61,3 +63,11 @@ def test_rewrite_touches_only_the_blocks():
     for k in readme.BLOCKS:
         changed = readme.block_pattern(k).sub("", changed)
     assert changed == strip  # everything outside the blocks is unchanged
+
+
+def test_extract_file_is_the_json_form_of_its_typed_extract():
+    """docs/default_run.json reads back as a DefaultRunExtract whose JSON form is the file, key for key."""
+    x, _ = load()
+    stored = json.loads((ROOT / readme.EXTRACT).read_text())
+    assert json.dumps(to_json(x), sort_keys=True) == json.dumps(stored, sort_keys=True)
+    assert x.identify.order == stored["identify"]["order"] and isinstance(x.identify.rejected, tuple)

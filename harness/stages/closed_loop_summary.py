@@ -142,6 +142,23 @@ class SimulatedCaseSummary:
     cause_exponent: float
     cause_ci: tuple[float, ...]
 
+    def detectable_of(self, quantity: str) -> DetectableSummary:
+        """The detectable errors of ``quantity`` (``"sigma_y"`` or ``"sigma_u"``; else ``ValueError``).
+
+        Parameters
+        ----------
+        quantity : str
+            A quantity of ``detectable``.
+
+        Returns
+        -------
+        DetectableSummary
+        """
+        for d in self.detectable:
+            if d.quantity == quantity:
+                return d
+        raise ValueError(f"quantity {quantity!r}: must be one of {', '.join(d.quantity for d in self.detectable)}")
+
 
 @dataclass(frozen=True, eq=False)
 class CaseSummary:
