@@ -28,7 +28,7 @@ import pytest
 
 from harness import cli
 from harness.config import ConfigError, config_from_dict, to_toml
-from harness.io.artifacts import load_result
+from harness.io.artifacts import load_result, load_summary
 from moms.mass_stiffness import RIGID_OMEGA_RAD_S
 from moms.rigid import RIGID_MAX_HZ
 
@@ -92,7 +92,7 @@ def test_run_completes_through_control(run):
     m = json.loads((run / "manifest.json").read_text())
     assert m["status"] == "complete"
     assert m["stages_done"] == ["plant", "impulse", "identify", "control"]
-    f = m["summary"]["identify"]["rigid_body_pole_freq_hz"]
+    f = load_summary(run).identify.rigid_body_pole_freq_hz
     assert len(f) >= 3 and max(f) < 0.01  # acceptance: rigid-body modes identified below 0.01 Hz
     # modes.csv: the ERA poles of the rigid-body cluster pair with rigid-body truth modes, never "spurious"
     with (run / "modes.csv").open() as fh:

@@ -141,7 +141,7 @@ def test_default_configuration_finds_its_35_modes_and_no_spurious_one():
     assert res.realization.order == 70
     assert res.modes.n_modes == 35
     assert not em.is_spurious[sel.kept_index].any()
-    assert len(res.summary()["missed_truth_modes"]) == 1
+    assert len(res.summary().missed_truth_modes) == 1
 
 
 def test_too_few_modes_for_the_rom_sizes_is_one_clear_error():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -18,11 +19,15 @@ import pytest
 from harness.config import config_from_dict, rng_for, to_toml
 from harness.io import artifacts, codec
 from harness.io.rundir import CONFIG, RunDir
-from harness.stages.closed_loop import closed_loop
-from harness.stages.control import control
-from harness.stages.identify import identify
-from harness.stages.impulse import impulse
-from harness.stages.plant import plant
+from harness.jsonable import from_json, to_json
+from harness.run import checks_summary, failed_checks
+from harness.stages.closed_loop import CHECKS, closed_loop
+from harness.stages.closed_loop_summary import CaseSummary, ChecksSummary
+from harness.stages.control import ControlSummary, control
+from harness.stages.identify import IdentifySummary, identify
+from harness.stages.impulse import ImpulseSummary, impulse
+from harness.stages.plant import PlantSummary, plant
+from moms.lqg import FEEDBACK_NAMES
 
 pytestmark = pytest.mark.mujoco
 
@@ -123,6 +128,63 @@ def test_loading_the_wrong_type_is_refused(written):
 
     with pytest.raises(codec.CodecError, match="not a harness.stages.impulse.ImpulseResult"):
         codec.load(written["run"].root / "results" / "identify.npz", ImpulseResult)
+
+
+def _run_summary(written) -> artifacts.RunSummary:
+    cl = written["closed_loop"]
+    return artifacts.RunSummary(plant=written["plant"].summary(), impulse=written["impulse"].summary(),
+                                identify=written["identify"].summary(), control=written["control"].summary(),
+                                closed_loop=cl.summary(), checks=checks_summary(cl))
+
+
+def test_summaries_load_back_as_the_dataclasses_with_equal_fields(written, tmp_path):
+    """results/summary.npz holds every stage's typed summary: it loads back as the same classes, every
+    field equal (codec.equal: same keys, dtypes, values), and its JSON form (the manifest's) is unchanged."""
+    s = _run_summary(written)
+    run = RunDir(tmp_path)
+    artifacts.save_summary(run, s)
+    t = artifacts.load_summary(tmp_path)
+    assert (type(t.plant), type(t.impulse), type(t.identify), type(t.control), type(t.checks)) == (
+        PlantSummary, ImpulseSummary, IdentifySummary, ControlSummary, ChecksSummary)
+    assert [type(c) for c in t.closed_loop] == [CaseSummary, CaseSummary]
+    assert codec.equal(s, t)
+    for name in ("plant", "impulse", "identify", "control", "checks"):
+        a, b = getattr(s, name), getattr(t, name)
+        for f in dataclasses.fields(a):  # field by field (NaN shown as NaN by json)
+            assert json.dumps(to_json(getattr(a, f.name))) == json.dumps(to_json(getattr(b, f.name))), f.name
+    assert t.identify.order == written["identify"].realization.order
+    assert t.identify.missed_truth_modes == s.identify.missed_truth_modes
+    assert t.control.table2[0].model == written["control"].table2[0].model
+    simulated, unstable = t.closed_loop
+    assert simulated.simulated.sigma_y.simulated == written["closed_loop"].cases[0].rows[0].simulated
+    assert unstable.simulated is None and unstable.spectral_radius > 1
+    assert json.dumps(to_json(t)) == json.dumps(to_json(s))
+    assert codec.equal(from_json(artifacts.RunSummary, json.loads(json.dumps(to_json(s)))), s)
+
+
+def test_summary_json_keeps_the_manifest_layout(written):
+    """The JSON form of a case: label first; an unstable case has no figures of a simulated one; the
+    detectable errors are keyed by quantity and check (harness.stages.verdicts.CHECKS)."""
+    simulated, unstable = (to_json(c) for c in written["closed_loop"].summary())
+    assert list(unstable) == ["method", "n_c", "feedback", "rho", "status", "spectral_radius"]
+    assert list(simulated)[:6] == ["method", "n_c", "feedback", "rho", "status", "start"]
+    assert "failure" not in simulated and "spectral_radius" not in simulated and "simulated" not in simulated
+    assert list(simulated["detectable"]) == ["sigma_y", "sigma_u"]
+    assert tuple(simulated["detectable"]["sigma_y"]) == CHECKS
+    assert list(to_json(written["plant"].summary())["feedback_rows"]) == list(FEEDBACK_NAMES)
+    assert isinstance(simulated["cause_ci"], list) and len(simulated["cause_ci"]) == 2
+
+
+def test_a_run_without_stored_summaries_is_refused_clearly(written, tmp_path):
+    """A run directory of an older harness (a manifest, no results/summary.npz) names what is missing; a
+    file of another type is refused by its stored type name."""
+    (tmp_path / "manifest.json").write_text(json.dumps({"status": "complete", "summary": {}}))
+    with pytest.raises(codec.CodecError, match="no stored summaries .*older harness"):
+        artifacts.load_summary(tmp_path)
+    with pytest.raises(codec.CodecError, match="no stored summaries"):
+        failed_checks(tmp_path)
+    with pytest.raises(codec.CodecError, match="not a harness.io.artifacts.RunSummary"):
+        codec.load(written["run"].root / "results" / "identify.npz", artifacts.RunSummary)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -192,10 +192,10 @@ def test_covariance_csv_columns_and_rows(stage_run):
 def test_unstable_case_reported_not_simulated(stage_run):
     """The 2-state noncollocated design destabilizes the truth: status unstable, spectral radius > 1,
     no recording. Independent check: the continuous loop (Eq. 38's A_C) is unstable too."""
-    summary = {s["method"]: s for s in stage_run["result"].summary()}
+    summary = {s.method: s for s in stage_run["result"].summary()}
     bad = summary[reduction.METHOD_LABELS["MT-MSM"]]
-    assert bad["status"] == "unstable" and bad["spectral_radius"] > 1
-    assert summary[reduction.METHOD_LABELS["MOMS"]]["status"] == "simulated"
+    assert bad.status == "unstable" and bad.spectral_radius > 1 and bad.simulated is None
+    assert summary[reduction.METHOD_LABELS["MOMS"]].status == "simulated"
     assert not list((stage_run["dir"] / "closed_loop").glob("MT-MSM_nc2_*"))
     modes = stage_run["model"].modes
     design = lqg.design_sampled_lqg(reduction.mt_msm_rom(modes, 2).system, feedback=TRUSS_FEEDBACK["noncollocated"],

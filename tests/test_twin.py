@@ -364,4 +364,4 @@ def test_run_case_pairs_mujoco_and_twin(default_case):
     assert res.trace_twin_sigma_u[-1] == pytest.approx(su.twin_simulated, rel=1e-12)
     assert res.trace_estimate_sigma_y[-1] == pytest.approx(sy.estimate, rel=1e-9)
     assert 0 < res.twin_wall_s < 0.25 * res.wall_s
-    assert res.summary()["finding"] == res.finding
+    assert res.summary().simulated.finding == res.finding

@@ -81,6 +81,29 @@ CHILD_EXIT_S = 5.0
 FAULT_EXIT_S = 0.5
 
 
+@dataclass(frozen=True, eq=False)
+class SilSummary:
+    """The SIL session of a run (``sil.json``, the manifest's ``summary.sil``), filled as the session goes.
+
+    Attributes
+    ----------
+    mode : ``"realtime"`` or ``"lockstep"``.
+    delay_ticks : the computational delay, ticks.
+    case : the closed-loop case's name.
+    client : the controller's name from its handshake; ``None`` before it connected.
+    client_exit_status : the started controller process's exit status; ``None`` if none was started
+        (or it has not ended yet).
+    timing : the session's latency statistics; ``None`` before the session ran.
+    """
+
+    mode: str
+    delay_ticks: int
+    case: str
+    client: str | None = None
+    client_exit_status: int | None = None
+    timing: server.TimingSummary | None = None
+
+
 @dataclass(frozen=True)
 class SilRequest:
     """What ``harness sil`` was asked for.
@@ -213,17 +236,17 @@ def export_from_run(source: Path, cfg: Config, out: Path) -> Path:
     return out
 
 
-def sil_csv(info: dict[str, object], res: CaseResult) -> str:
+def sil_csv(info: SilSummary, res: CaseResult) -> str:
     """``closed_loop/sil.csv``: each covariance row of the case with the session's mode, delay and timing.
 
     Parameters
     ----------
-    info : the ``sil.json`` content (mode, delay_ticks, client, timing).
+    info : the session (mode, delay_ticks, client, timing; ``sil.json``).
     res : the case's result.
     """
-    t = info["timing"]
-    fixed = {"case": res.name, "mode": info["mode"], "delay_ticks": info["delay_ticks"], "client": info.get("client", ""),
-             **{k: t[k] for k in SIL_COLUMNS if k in t}}
+    timing = {f.name for f in dataclasses.fields(info.timing)}
+    fixed = {"case": res.name, "mode": info.mode, "delay_ticks": info.delay_ticks, "client": info.client or "",
+             **{k: getattr(info.timing, k) for k in SIL_COLUMNS if k in timing}}
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     w.writerow(SIL_COLUMNS)
@@ -362,10 +385,12 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
     n_x = plan.design.controller.n_states
     # a copy of the stream: run_case then draws the same bits from the original
     xi0 = plan.physical_state(plan.initial_state(copy.deepcopy(initial_rng)))[2]
-    summary: dict[str, object] = {"sil": {"mode": mode, "delay_ticks": plan.delay_ticks, "case": plan.case.name}}
+    sil = SilSummary(mode=mode, delay_ticks=plan.delay_ticks, case=plan.case.name)
+    cases = None
     timings: dict[str, float] = {}
 
     def manifest(status: str, error: str | None = None) -> None:
+        summary = {"sil": to_json(sil)} | ({} if cases is None else {"closed_loop": to_json(cases)})
         write_manifest(run, status=status, seed=cfg.seed, stages=("closed_loop",),
                        done=("closed_loop",) if status == "complete" else (), timings_s=timings, summary=summary,
                        error=error)
@@ -385,7 +410,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         reader = server.FrameReader(conn, cancel=cancel)
         name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]),
                                 timeout_s=request.connect_timeout_s)
-        summary["sil"]["client"] = name
+        sil = dataclasses.replace(sil, client=name)
         progress.line(f"controller {name!r} connected")
         session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
                                     n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
@@ -412,9 +437,9 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
                            else 0, ok=False)
             conn.close()
         if child is not None:
-            summary["sil"]["client_exit_status"] = child.end(grace_s=FAULT_EXIT_S)
+            sil = dataclasses.replace(sil, client_exit_status=child.end(grace_s=FAULT_EXIT_S))
         if session is not None:
-            summary["sil"]["timing"] = dataclasses.asdict(server.summarize(session, period_s=plan.period_s))
+            sil = dataclasses.replace(sil, timing=server.summarize(session, period_s=plan.period_s))
         timings["closed_loop"] = time.perf_counter() - t_start
         if interrupted:
             manifest("incomplete", error="interrupted")
@@ -424,16 +449,15 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         manifest("failed", error=f"{type(exc).__name__}: {reason}")
         raise
     if child is not None:
-        summary["sil"]["client_exit_status"] = child.end()
+        sil = dataclasses.replace(sil, client_exit_status=child.end())
     timings["closed_loop"] = time.perf_counter() - t_start
-    summary["sil"]["timing"] = dataclasses.asdict(timing)
+    sil = dataclasses.replace(sil, timing=timing)
     cases = ClosedLoopResult(cases=(res,)).summary()
     artifacts.save_summary(run, artifacts.RunSummary(closed_loop=cases))
-    summary["closed_loop"] = to_json(cases)
     artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
-    write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
-    write_text(run.path(REPORT), sil_markdown(summary["sil"], res))
-    write_text(run.path(SIL_CSV), sil_csv(summary["sil"], res))
+    write_text(run.path(SIL_JSON), json.dumps(to_json(sil), indent=2) + "\n")
+    write_text(run.path(REPORT), sil_markdown(sil, res))
+    write_text(run.path(SIL_CSV), sil_csv(sil, res))
     log, n = session.log, session.log.ticks
     ok = log.recv_ns[:n] > 0
     figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
