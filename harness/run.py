@@ -21,7 +21,6 @@ from pathlib import Path
 from harness.cancel import CancelToken, call_interruptible
 from harness.config import Config, ConfigError, parse_case, rng_for, to_toml
 from harness.io import artifacts, recording
-from harness.io.artifacts import RunSummary
 from harness.io.ownership import SIMULATIONS
 from harness.jsonable import to_json
 from harness.parallel import default_workers
@@ -58,7 +57,7 @@ class _Progress:
     cancel: CancelToken | None = None
     done: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
-    summary: RunSummary = field(default_factory=RunSummary)
+    summary: artifacts.RunSummary = field(default_factory=artifacts.RunSummary)
 
     def add(self, **summaries: object) -> None:
         """Set the summaries of stages just done (``RunSummary`` fields); the next manifest shows them."""

@@ -203,7 +203,7 @@ def test_unstable_case_reported_not_simulated(stage_run):
     cont = lqg.evaluate_closed_loop(lqg.to_modal_coordinates(stage_run["truth_ss"]), design.continuous)
     assert cont.status == lqg.UNSTABLE and cont.max_real_pole > 0
     # the growth rates agree: ln(radius) / T_c vs max Re(pole), 1 % (O(T_c) sampling effect)
-    assert math.log(bad["spectral_radius"]) / PERIOD_S == pytest.approx(cont.max_real_pole, rel=0.01)
+    assert math.log(bad.spectral_radius) / PERIOD_S == pytest.approx(cont.max_real_pole, rel=0.01)
 
 
 def test_csv_numbers_recomputed_from_mcap(stage_run):

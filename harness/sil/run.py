@@ -46,6 +46,7 @@ from harness.sil import export, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
 from harness.stages.closed_loop import (INITIAL_STATE_STREAM, LONG_TWIN_STREAM, CasePlan, CaseResult, ClosedLoopResult,
                                        plan_case, run_case)
+from harness.stages.closed_loop_summary import CaseSummary
 from harness.stages.identify import IdentifyResult
 from harness.stages.plant import PlantResult
 from moms import lqg
@@ -255,6 +256,28 @@ def sil_csv(info: SilSummary, res: CaseResult) -> str:
     return out.getvalue()
 
 
+def _write_outputs(run: RunDir, sil: SilSummary, res: CaseResult) -> tuple[CaseSummary, ...]:
+    """A finished SIL run's summaries, closed-loop result, ``sil.json``, ``report.md`` and ``sil.csv``.
+
+    Parameters
+    ----------
+    run : the SIL run's directory.
+    sil : the finished session.
+    res : the case's result.
+
+    Returns
+    -------
+    The case's summary (for the manifest).
+    """
+    cases = ClosedLoopResult(cases=(res,)).summary()
+    artifacts.save_summary(run, artifacts.RunSummary(closed_loop=cases))
+    artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
+    write_text(run.path(SIL_JSON), json.dumps(to_json(sil), indent=2) + "\n")
+    write_text(run.path(REPORT), sil_markdown(sil, res))
+    write_text(run.path(SIL_CSV), sil_csv(sil, res))
+    return cases
+
+
 @dataclass(frozen=True)
 class TimingHook:
     """Block hook of the case's recording: the ticks' send / round-trip / compute / miss record."""
@@ -452,12 +475,7 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
         sil = dataclasses.replace(sil, client_exit_status=child.end())
     timings["closed_loop"] = time.perf_counter() - t_start
     sil = dataclasses.replace(sil, timing=timing)
-    cases = ClosedLoopResult(cases=(res,)).summary()
-    artifacts.save_summary(run, artifacts.RunSummary(closed_loop=cases))
-    artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
-    write_text(run.path(SIL_JSON), json.dumps(to_json(sil), indent=2) + "\n")
-    write_text(run.path(REPORT), sil_markdown(sil, res))
-    write_text(run.path(SIL_CSV), sil_csv(sil, res))
+    cases = _write_outputs(run, sil, res)
     log, n = session.log, session.log.ticks
     ok = log.recv_ns[:n] > 0
     figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
