@@ -193,10 +193,10 @@ def test_covariance_csv_columns_and_rows(stage_run):
 def test_unstable_case_reported_not_simulated(stage_run):
     """The 2-state noncollocated design destabilizes the truth: status unstable, spectral radius > 1,
     no recording. Independent check: the continuous loop (Eq. 38's A_C) is unstable too."""
-    summary = {s["method"]: s for s in stage_run["result"].summary()}
+    summary = {s.method: s for s in stage_run["result"].summary()}
     bad = summary[reduction.METHOD_LABELS["MT-MSM"]]
-    assert bad["status"] == "unstable" and bad["spectral_radius"] > 1
-    assert summary[reduction.METHOD_LABELS["MOMS"]]["status"] == "simulated"
+    assert bad.status == "unstable" and bad.spectral_radius > 1 and bad.simulated is None
+    assert summary[reduction.METHOD_LABELS["MOMS"]].status == "simulated"
     assert not list((stage_run["dir"] / "closed_loop").glob("MT-MSM_nc2_*"))
     modes = stage_run["model"].modes
     design = lqg.design_sampled_lqg(reduction.mt_msm_rom(modes, 2).system, feedback=TRUSS_FEEDBACK["noncollocated"],
@@ -204,7 +204,7 @@ def test_unstable_case_reported_not_simulated(stage_run):
     cont = lqg.evaluate_closed_loop(lqg.to_modal_coordinates(stage_run["truth_ss"]), design.continuous)
     assert cont.status == lqg.UNSTABLE and cont.max_real_pole > 0
     # the growth rates agree: ln(radius) / T_c vs max Re(pole), 1 % (O(T_c) sampling effect)
-    assert math.log(bad["spectral_radius"]) / PERIOD_S == pytest.approx(cont.max_real_pole, rel=0.01)
+    assert math.log(bad.spectral_radius) / PERIOD_S == pytest.approx(cont.max_real_pole, rel=0.01)
 
 
 def test_csv_numbers_recomputed_from_mcap(stage_run):
