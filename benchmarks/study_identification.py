@@ -62,7 +62,7 @@ LAYOUTS = {
 }
 NOISE_LEVELS = (0.01, 0.05, 0.10, 0.20)
 SEEDS = (20261213, 1, 2, 3, 4)
-#: Truth modes are split at this energy share / noise^2 in the table (as in tests/test_identify_matrix.py).
+#: Truth modes are split at this energy share / noise^2 in the table (as in tests/harness/stages/test_identify_matrix.py).
 ENERGY_FACTOR = 5.0
 INDICATORS = ("persistence", "emac", "mpc", "complexity", "msv", "zeta")
 QUANTILES = (0.0, 0.01, 0.05, 0.5, 0.95, 0.99, 1.0)

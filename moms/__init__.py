@@ -15,6 +15,7 @@ Reduced-Order Control"):
 ``moms.ranking``          effective interface mass (Eq. 23), MSV, mode shape magnitude (Eqs. 26-28)
 ``moms.reduction``        ROMs (MOMS, modal truncation, balanced), Eq. 29, Tables 1-2 rows
 ``moms.methods``          ``Method``: one name per reduction method (config name and display label)
+``moms.frequency_response`` frequency response of a state-space model (figures)
 ``moms.lqg``              LQG design and closed-loop covariances (Eqs. 30-40), sampled data
 ``moms.delay``            a one-tick computational delay: the delayed controller, the delay-aware LQG
 ``moms.statistics``       standard error of simulated covariance estimates
@@ -30,8 +31,8 @@ those of their modules (``moms.era`` and ``moms.cbsi`` stay the modules); consta
 are reached through their modules.
 """
 
-from moms import (cbsi, delay, discretize, era, lqg, mass_stiffness, ranking, reduction, refit, rigid, scoring,
-                  selection, statistics, types, verdicts)
+from moms import (cbsi, delay, discretize, era, frequency_response, lqg, mass_stiffness, methods, ranking, reduction,
+                  refit, rigid, scoring, selection, statistics, types, verdicts)
 from moms.cbsi import CbsiResult, DroppedMode, complexity, normalize_modes
 from moms.delay import delay_aware_design, delayed_controller, with_delay
 from moms.discretize import checked_markov, discretize_zoh, markov_parameters
@@ -39,12 +40,12 @@ from moms.era import (
     HankelFactorization, ModeTable, Realization, RejectedPole, StabilizationDiagram, auto_order, block_hankel,
     continuous_subset, era_orders, factor_hankel, hankel_size, realize, signal_order, stabilization_diagram,
 )
+from moms.frequency_response import freq_response
 from moms.lqg import (
     ClosedLoopCovariance, FeedbackSet, LqgDesign, LqgWeights, SampledLoopCovariance, SampledLqgDesign, SweepRow,
     assemble_closed_loop, assemble_sampled_loop, design_lqg, design_sampled_lqg, evaluate_closed_loop,
     evaluate_sampled_loop, feedback_sets, remove_rigid_displacements, sampled_cost, sweep_rho, to_modal_coordinates,
 )
-from moms import methods
 from moms.mass_stiffness import MomsModel, build_moms, constraint_coordinates, guyan_stiffness, kbar_from_shapes
 from moms.methods import Method
 from moms.ranking import Ranking, effective_interface_mass, mode_shape_magnitude, msv_ranking, rank_by
@@ -66,8 +67,8 @@ from moms.verdicts import (ScalingFit, critical_value, detectable_error, fit_amp
 
 __all__ = [
     # submodules
-    "cbsi", "delay", "discretize", "era", "lqg", "mass_stiffness", "ranking", "reduction", "refit", "rigid", "scoring",
-    "selection", "statistics", "types", "verdicts",
+    "cbsi", "delay", "discretize", "era", "frequency_response", "lqg", "mass_stiffness", "methods", "ranking", "reduction",
+    "refit", "rigid", "scoring", "selection", "statistics", "types", "verdicts",
     # moms.delay
     "delay_aware_design", "delayed_controller", "with_delay",
     # moms.types
@@ -85,7 +86,9 @@ __all__ = [
     # moms.ranking
     "Ranking", "effective_interface_mass", "mode_shape_magnitude", "msv_ranking", "rank_by",
     # moms.methods
-    "methods", "Method",
+    "Method",
+    # moms.frequency_response
+    "freq_response",
     # moms.reduction
     "ReducedModel", "StaticCompleteness", "Table1Row", "Table2Row", "balanced_rom", "build_rom", "elastic_part",
     "full_order_model", "modal_truncation", "moms_rom", "msm_ranking", "mt_msm_rom", "mt_msv_rom",

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tolerance_audit
+from rerun.chunk import RrdReader
 
 from harness.config import ControlConfig
 from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
@@ -29,7 +30,7 @@ def pytest_report_header(config):
 ZETA = 1e-3
 #: The paper's LQG weights (Eqs. 33, 35): Q = 0.25 I per (m/s)^2, R = 0.01 I per N^2,
 #: W = 1 N^2 s, V = 0.01 (m/s)^2 s: the defaults of ``harness.config.ControlConfig`` (their one
-#: source; tests/test_config.py checks them against the paper's numbers).
+#: source; tests/harness/test_config.py checks them against the paper's numbers).
 PAPER_WEIGHTS = ControlConfig().weights
 #: The paper's rho range (the config's default sweep has 41 log-spaced points in it).
 PAPER_RHO_MIN = 1e-4
@@ -78,3 +79,26 @@ def exact_modes(truth):
     return NormalModes(omega_rad_s=truth.omega_rad_s, zeta=truth.zeta, phi_sensors=truth.C_vel @ truth.Phi,
                        phi_inputs=truth.B_force.T @ truth.Phi, Xi=np.diag(2 * truth.zeta * truth.omega_rad_s),
                        collocated=np.arange(truth.B_force.shape[1]), complexity=np.zeros(n))
+
+
+#: A small identified run (2 s of impulse data, a narrow order sweep): the shared input of the CLI
+#: bad-input and SIL tests.
+IDENTIFY_TOML = """\
+stages = ["plant", "impulse", "identify"]
+[impulse]
+duration_s = 2.0
+[identification]
+hankel_block_rows = 100
+hankel_block_cols = 900
+order_sweep_min = 68
+order_sweep_max = 70
+"""
+
+
+def rrd_rows(path: Path) -> dict[tuple[str, bool], int]:
+    """Rows per (entity path, static) in a Rerun ``.rrd`` file."""
+    rows: dict[tuple[str, bool], int] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        key = (chunk.entity_path, chunk.is_static)
+        rows[key] = rows.get(key, 0) + chunk.num_rows
+    return rows

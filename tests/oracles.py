@@ -2,9 +2,9 @@
 
 * ``simulate_impulses_stepwise``: the impulse tests one input after another in a Python
   loop of ``mj_forward`` / ``mj_step``, the reference of the rollout path
-  (``harness.sim.impulse.simulate_impulses``; ``tests/test_impulse.py`` checks the two bitwise).
+  (``harness.sim.impulse.simulate_impulses``; ``tests/harness/sim/test_impulse.py`` checks the two bitwise).
 * ``simulate_linear``: the closed loop of ``harness.sim.closed_loop.simulate`` on the
-  ZOH-discretized linear truth, drawing the same noise (``tests/test_closed_loop.py``).
+  ZOH-discretized linear truth, drawing the same noise (``tests/harness/sim/test_closed_loop.py``).
 
 Neither is used by the harness; they live with the tests that need them
 (``benchmarks/bench_impulse.py`` times the stepwise path too).
@@ -32,7 +32,7 @@ def simulate_impulses_stepwise(plant: Plant, *, sample_rate_hz: float, duration_
     Per sample k: ``mj_forward`` (so that ``sensordata`` belongs to the current
     state; after ``mj_step`` it lags one physics step), read the sensors, set the
     pulse (1 N for k = 0, else 0), ``mj_step(nstep=n_sub)``. Not used by the
-    harness; ``tests/test_impulse.py`` and ``benchmarks/bench_impulse.py``
+    harness; ``tests/harness/sim/test_impulse.py`` and ``benchmarks/bench_impulse.py``
     compare ``harness.sim.impulse.simulate_impulses`` with it.
 
     Parameters

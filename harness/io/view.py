@@ -25,7 +25,7 @@ What is drawn (entity paths in ``ENTITY_*``):
 Every colour reads on the viewer's light and dark themes (the web viewer follows
 the browser's, which is light in a headless Chromium). ``default_blueprint`` lays
 the truss across the top, fitted by its visual bounds, above y and u beside their
-running RMS; ``tests/test_browser.py`` checks it, served, in a real browser.
+running RMS; ``tests/harness/io/test_browser.py`` checks it, served, in a real browser.
 
 The deformation scale cannot be known before the run, so a live ``RunView``
 fixes each style parameter at the first flushed block where it is needed (a

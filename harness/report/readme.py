@@ -3,7 +3,7 @@
 ``docs/default_run.json`` is written from a finished default run (``write_extract``; the command is
 ``python -m harness.report.readme RUN_DIR``, which also rewrites the README's marked blocks). The
 README's blocks between ``<!-- default-run:NAME -->`` and ``<!-- /default-run:NAME -->`` are exactly
-``render_blocks`` of that file (tests/test_readme.py), and the file records the hash of the default
+``render_blocks`` of that file (tests/harness/report/test_readme.py), and the file records the hash of the default
 configuration it was made with, so a changed default, a hand-edited README number or a stale
 extract fails the test until the run is redone.
 """

@@ -23,13 +23,13 @@
  * then qfrc_passive_i -= y_i. The order is fixed here, not by the CPU: fma is correctly rounded
  * everywhere (AVX2/FMA instructions where the CPU has them, picked at run time, C's fma()
  * otherwise), and setup.py compiles with -ffp-contract=off so that no other product is fused;
- * tests/test_plant.py checks it bitwise against a rational-arithmetic oracle for n = 1 .. 40.
+ * tests/harness/sim/test_plant.py checks it bitwise against a rational-arithmetic oracle for n = 1 .. 40.
  *
  * What it matches: numpy's D @ v bit for bit where numpy's OpenBLAS runs its Haswell, Zen or
  * SkylakeX core (checked on OpenBLAS 0.3.31 for every n from 1 to 200); under another core
  * (OPENBLAS_CORETYPE=Sandybridge, Nehalem, ...) or another BLAS, numpy's product differs by the
  * rounding of another summation order, |dy_i| <= n eps sum_j |D_ij v_j| (Higham, Accuracy and
- * Stability of Numerical Algorithms, Sec. 3.1), and tests/test_plant.py compares a step with the
+ * Stability of Numerical Algorithms, Sec. 3.1), and tests/harness/sim/test_plant.py compares a step with the
  * Python callback at that bound. Bitwise agreement with one BLAS kernel is no longer relied on:
  * D itself comes from LAPACK (modal damping from eigh), so runs on other kernels differ anyway
  * (a bar's spring force k (L - L0) is rounded at ulp(L) ~ 2e-16 m against deflections ~1e-8 m,

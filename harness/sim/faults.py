@@ -1,4 +1,4 @@
-"""Injected faults of the closed loop: what the validation checks must catch (tests/test_faults.py).
+"""Injected faults of the closed loop: what the validation checks must catch (tests/harness/sim/test_faults.py).
 
 A ``LoopFaults`` is passed keyword-only to ``harness.stages.closed_loop.closed_loop``; the
 stage runs its real MuJoCo loop, twin and long twin with the faults applied where the

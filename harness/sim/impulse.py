@@ -26,7 +26,7 @@ only derived quantities, which ``mj_step`` recomputes from the state; the truss
 has no constraints, so the solver warm start that rollout zeroes at each call
 is never read), and the damping callback is the same C function, which keeps no
 per-call state (``harness/sim/_damping.c``), so threads cannot change a result.
-``tests/test_impulse.py`` checks the equality bitwise, over chunk boundaries
+``tests/harness/sim/test_impulse.py`` checks the equality bitwise, over chunk boundaries
 and for 1, 2 and 3 threads.
 
 Scheduling, cancellation and progress. Rollout runs in C and cannot look at a

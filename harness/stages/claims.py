@@ -5,7 +5,7 @@ on the claim's side of its threshold -> **reproduced**, else **not reproduced**;
 without its minimum evidence gets no verdict and is left out); a campaign evaluates the same
 declarations on every seed of a setting (``claim_statistics``) and gives a verdict from the
 Student-t interval of the per-seed statistic (``interval_verdict``). So a run and a one-seed
-campaign give the same verdict on every claim (tests/test_campaign.py).
+campaign give the same verdict on every claim (tests/harness/campaign/test_campaign.py).
 
 Statistics are read from typed results: the LQG sweep rows (``moms.lqg.SweepRow``) and the
 Table 2 rows (``moms.reduction.Table2Row``). Curves are compared by ``compare_curves``: the mean

@@ -61,7 +61,7 @@ the pair at other noise intensities (``verdicts.attribute_cause``). The gap (a) 
 effect (held disturbance, discrete controller), O(T_c^2).
 
 Faults (``harness.sim.faults.LoopFaults``, keyword-only ``faults``) are injected where they live;
-the analysis does not know of them (tests/test_faults.py).
+the analysis does not know of them (tests/harness/sim/test_faults.py).
 
 Computational delay. With ``delay_ticks = 1`` (config) u computed from z_k is applied at tick
 k + 1: the loop runs the controller followed by a one-tick delay (``moms.delay``), and (b), the

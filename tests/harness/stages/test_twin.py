@@ -367,3 +367,22 @@ def test_run_case_pairs_mujoco_and_twin(default_case):
     assert res.trace_estimate_sigma_y[-1] == pytest.approx(sy.estimate, rel=1e-9)
     assert 0 < res.twin_wall_s < 0.25 * res.wall_s
     assert res.summary()["finding"] == res.finding
+
+
+# --------------------------------------------------------------------------- one-tick delay (closed_loop.delay_ticks)
+
+
+@pytest.mark.mujoco
+@pytest.mark.parametrize("aware", [False, True], ids=["delay-free design", "delay-aware design"])
+def test_mujoco_loop_with_the_delay_agrees_with_its_analysis(aware):
+    """``closed_loop.delay_ticks = 1`` in the in-process MuJoCo loop (1 %-damped truss: tau ~1 s, the
+    automatic length ~10 s): both pass criteria of the stage hold, as for the zero-delay loop, and
+    the twin carries the delay (its state has the held force; MuJoCo - twin is within 3 SE)."""
+    cfg, p, plan = make_case({"seed": 4713, "physics": {"zeta": 0.01},
+                              "closed_loop": {"target_rel_se": 0.2, "delay_ticks": 1, "delay_aware_design": aware}})
+    assert plan.delay_ticks == 1 and plan.controller.a.shape[0] == plan.design.controller.n_states + 3
+    stream = f"closed-loop/{plan.case.name}"
+    res = stage.run_case(plan, p, cfg.closed_loop, rng=rng_for(cfg, stream),
+                         initial_rng=rng_for(cfg, f"{stream}/{stage.INITIAL_STATE_STREAM}"))
+    for row in res.rows[:2]:
+        assert row.within_3se and row.within_3se_difference, row

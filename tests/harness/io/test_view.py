@@ -54,7 +54,7 @@ BLOCK = 200
 FRAME_RATE_HZ = 30.0
 COV_RATE_HZ = 100.0
 ANALYTIC = {TOPIC_Y: 2.4, TOPIC_U: 1.7}
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 #: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
 RERUN = rerun_binary()
 

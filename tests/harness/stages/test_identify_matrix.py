@@ -29,7 +29,7 @@ truss's first mode, 0.55 Hz, came out 1.1 % off at 20 % noise with the 2.2 s win
 200 x 2 Hankel rows the automatic order cannot see the noise floor (``moms.era.signal_order``).
 
 Coverage: noise 1, 5, 10, 20 %; 6, 9, 12, 20 bays; 1-4 actuators; 2-8 sensors; the three
-bar patterns; cantilever (free-free: ``tests/test_free_free.py``).
+bar patterns; cantilever (free-free: ``tests/harness/stages/test_free_free.py``).
 """
 
 from __future__ import annotations

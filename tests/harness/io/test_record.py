@@ -48,7 +48,7 @@ from harness.sim.truss import TrussGeometry, TrussLayout, TrussSpec, build_truss
 
 DT_S = 1e-3
 FRAME_RATE_HZ = 30.0
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(scope="module")

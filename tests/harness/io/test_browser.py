@@ -63,7 +63,7 @@ CHROMIUM = Path("/usr/lib/chromium/chromium")
 #: No GPU here: WebGPU finds no adapter and the viewer falls back to WebGL2 on SwiftShader.
 CHROMIUM_ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--ignore-gpu-blocklist"]
 VIEWPORT = {"width": 1600, "height": 900}
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 DOCS_PNG = REPO / "docs" / "viewer.png"
 
 #: Each test ends within this many seconds, s (typical 20-30 s on 2 cores; the module < 150 s).

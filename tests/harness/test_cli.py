@@ -27,7 +27,7 @@ from harness import cli
 from harness.config import STAGES
 from harness.sim.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MODELS = REPO / "models"
 #: Seconds to wait for a subprocess milestone before failing (startup + plant take ~3 s).
 SUBPROCESS_TIMEOUT_S = 60.0

@@ -38,14 +38,14 @@ from harness import cli
 from harness.io.mcap_reader import read_recording
 from harness.sil import protocol as pb
 from harness.sil import run as sil_run
-from test_bad_inputs import IDENTIFY_TOML  # the same small identified run
+from conftest import IDENTIFY_TOML, rrd_rows  # the same small identified run
 
 pytestmark = pytest.mark.mujoco
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 PY_CLIENT = ROOT / "examples" / "sil_client.py"
 C_CLIENT = ROOT / "examples" / "sil_client.c"
-FAULT_CLIENT = ROOT / "tests" / "sil_fault_client.py"
+FAULT_CLIENT = ROOT / "tests" / "harness" / "sil" / "sil_fault_client.py"
 CASE = "MOMS:12:collocated"
 DURATION = "1"  # s simulated: 990 ticks (33 per batch x 30)
 FAULT_TICK = 600
@@ -338,7 +338,6 @@ def test_tcp_port_in_use_is_refused_before_anything_is_created(identified, capsy
 
 def test_replay_of_a_sil_record_has_the_latency_panel(identified, capsys, tmp_path):
     """``harness replay`` rebuilds the view from the SIL MCAP alone, the timing signals included."""
-    from test_stages_closed_loop import rrd_rows
 
     run, ctrl = identified
     rc, err, out = sil(run, f"{sys.executable} {PY_CLIENT} {ctrl}", capsys)

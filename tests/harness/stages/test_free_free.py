@@ -9,9 +9,9 @@ of the truth's M, K, and finite LQG scores with small Riccati / Lyapunov residua
 
 Tolerances: the identified Kbar and Mbar average thousands of noisy samples, so their
 errors are below the 5 % per-sample noise (the same bound as the cantilever pipeline test
-in ``tests/test_run.py``; measured on the full 10 s example: Kbar 0.52 %, Mbar 0.36 %).
+in ``tests/harness/test_run.py``; measured on the full 10 s example: Kbar 0.52 %, Mbar 0.36 %).
 The rigid-body residue at the collocated pairs: same bound. Riccati residuals: the
-free-free designs measured <= 3e-8 (``tests/test_rigid.py``), 1e-6 here.
+free-free designs measured <= 3e-8 (``tests/moms/test_rigid.py``), 1e-6 here.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from moms.rigid import RIGID_MAX_HZ
 
 pytestmark = pytest.mark.numerics
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "models" / "free_free.toml"
+EXAMPLE = Path(__file__).resolve().parents[3] / "models" / "free_free.toml"
 #: Cheaper than the example: shorter record, fewer ERA orders and ROMs, three rho values.
 SHORT = {"seed": 5,
          "impulse": {"duration_s": 4.0},

@@ -212,26 +212,6 @@ def test_delay_aware_design_beats_the_delay_free_one_with_the_delay(small, rho):
     assert not delay.with_delay(aware, ticks=1).controller.d.any()  # prediction estimator: D = 0
 
 
-@pytest.mark.mujoco
-@pytest.mark.parametrize("aware", [False, True], ids=["delay-free design", "delay-aware design"])
-def test_mujoco_loop_with_the_delay_agrees_with_its_analysis(aware):
-    """``closed_loop.delay_ticks = 1`` in the in-process MuJoCo loop (1 %-damped truss: tau ~1 s, the
-    automatic length ~10 s): both pass criteria of the stage hold, as for the zero-delay loop, and
-    the twin carries the delay (its state has the held force; MuJoCo - twin is within 3 SE)."""
-    from harness.config import rng_for
-    from harness.stages import closed_loop as stage
-    from test_twin import make_case
-
-    cfg, p, plan = make_case({"seed": 4713, "physics": {"zeta": 0.01},
-                              "closed_loop": {"target_rel_se": 0.2, "delay_ticks": 1, "delay_aware_design": aware}})
-    assert plan.delay_ticks == 1 and plan.controller.a.shape[0] == plan.design.controller.n_states + 3
-    stream = f"closed-loop/{plan.case.name}"
-    res = stage.run_case(plan, p, cfg.closed_loop, rng=rng_for(cfg, stream),
-                         initial_rng=rng_for(cfg, f"{stream}/{stage.INITIAL_STATE_STREAM}"))
-    for row in res.rows[:2]:
-        assert row.within_3se and row.within_3se_difference, row
-
-
 @pytest.mark.parametrize("overrides, words", [({"delay_ticks": 2}, "must be 0 or 1"),
                                               ({"delay_aware_design": True}, "needs closed_loop.delay_ticks = 1")])
 def test_delay_config_is_checked(overrides, words):

@@ -138,7 +138,7 @@ def test_rom_sizes_and_moms_cases_follow_the_one_eq24_rule():
 
 def test_persistence_min_is_a_config_key():
     """The default keeps today's criterion (persistence reported, not a test); a set value round-trips
-    (``tests/test_selection.py`` checks that the identify stage applies it)."""
+    (``tests/moms/test_selection.py`` checks that the identify stage applies it)."""
     assert config_from_dict({}).identification.persistence_min == PERSISTENCE_MIN == 0.0
     cfg = config_from_dict({"identification": {"persistence_min": 0.5}})
     assert cfg.identification.persistence_min == 0.5

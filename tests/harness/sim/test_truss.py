@@ -11,7 +11,7 @@ from harness.sim.truss import MODEL_FILES, TrussSpec, build_truss, normal_modes,
 
 pytestmark = pytest.mark.numerics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def test_default_truss_is_36_dof_with_36_bars(truss):

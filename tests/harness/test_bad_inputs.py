@@ -20,20 +20,11 @@ from pathlib import Path
 import pytest
 
 from harness import cli
+from conftest import IDENTIFY_TOML
 
 pytestmark = pytest.mark.mujoco
 
 #: A small run that finished 'identify' (plant, 2 s impulse tests, ERA order 70): ~8 s.
-IDENTIFY_TOML = """\
-stages = ["plant", "impulse", "identify"]
-[impulse]
-duration_s = 2.0
-[identification]
-hankel_block_rows = 100
-hankel_block_cols = 900
-order_sweep_min = 68
-order_sweep_max = 70
-"""
 
 
 def toml(text: str | bytes) -> Callable[[Path], list[str]]:

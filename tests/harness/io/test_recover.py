@@ -46,7 +46,7 @@ from harness.io.partial_files import partial_path
 from harness.io.viewer import rerun_binary
 from harness.sim.truss import TrussGeometry, build_truss
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 #: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
 RERUN = rerun_binary()
 #: Child's block: 50 samples at 1 kHz (1 or 2 truss frames at 30 Hz); ~8 kB of messages.

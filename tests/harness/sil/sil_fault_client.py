@@ -1,4 +1,4 @@
-"""A SIL client that misbehaves on purpose at one tick (for tests/test_sil.py).
+"""A SIL client that misbehaves on purpose at one tick (for tests/harness/sil/test_sil.py).
 
 Usage: sil_fault_client.py CONTROLLER.json FAULT TICK [ADDRESS]. Until TICK it runs the exported
 controller correctly; at TICK it does FAULT (``FAULTS``). ``version`` sends a Hello of another

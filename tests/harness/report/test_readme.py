@@ -21,7 +21,7 @@ from pathlib import Path
 
 from harness.report import readme
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def load():

@@ -43,7 +43,6 @@ import numpy as np
 import pytest
 import scipy.signal
 from mcap.reader import make_reader
-from rerun.chunk import RrdReader
 
 from harness.io import artifacts
 from harness.io.viewer import rerun_binary
@@ -60,7 +59,7 @@ from harness.parallel import default_workers
 from harness.progress import Reporter
 from harness.sim import closed_loop as sim_loop
 from moms import lqg, mass_stiffness, reduction, statistics
-from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes
+from conftest import PAPER_WEIGHTS, TRUSS_FEEDBACK, exact_modes, rrd_rows
 
 pytestmark = [pytest.mark.numerics, pytest.mark.mujoco]
 
@@ -72,7 +71,7 @@ FRAME_RATE_HZ = mcap_schema.DEFAULT_FRAME_RATE_HZ
 COV_RATE_HZ = view.DEFAULT_COVARIANCE_RATE_HZ
 #: Stage settings: start from rest with a burn-in of 0.45 s, not a multiple of the 0.5 s block,
 #: so the burn-in boundary splits a block (the counts below must account for it). (From a
-#: stationary start there is no burn-in by default: tests/test_twin.py.)
+#: stationary start there is no burn-in by default: tests/harness/stages/test_twin.py.)
 RHO = 1e-3
 BURN_IN_S = 0.45
 DURATION_S = 2.0
@@ -109,14 +108,6 @@ def block_starts(burn_in: int, n: int) -> list[tuple[int, int]]:
     for a, b in ((0, burn_in), (burn_in, burn_in + n)):
         out += [(s, min(BLOCK_TICKS, b - s)) for s in range(a, b, BLOCK_TICKS)]
     return out
-
-
-def rrd_rows(path: Path) -> dict[tuple[str, bool], int]:
-    rows: dict[tuple[str, bool], int] = {}
-    for chunk in RrdReader(path).stream().to_chunks():
-        key = (chunk.entity_path, chunk.is_static)
-        rows[key] = rows.get(key, 0) + chunk.num_rows
-    return rows
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
