@@ -106,7 +106,7 @@ def main(argv=None) -> int:
 
     cfg = Config()
     p = plant_stage(cfg)
-    truss, plant = p.truss, p.plant
+    truss, plant = p.truss, p.mujoco_plant
     modes = exact_modes(p.truth)
     # msv = None: exact modes have no modal singular values (a MOMS case does not need them)
     model = IdentifiedModel(modes=modes, msv=None, moms=mass_stiffness.build_moms(modes))

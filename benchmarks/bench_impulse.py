@@ -153,7 +153,7 @@ def main(argv=None) -> int:
     cfg = Config()
     icfg = cfg.impulse if args.seconds is None else dataclasses.replace(cfg.impulse, duration_s=args.seconds)
     p = plant_stage(cfg)
-    plant, m = p.plant, p.plant.model
+    plant, m = p.mujoco_plant, p.mujoco_plant.model
     rate, seconds = icfg.sample_rate_hz, icfg.duration_s
     n_sub = round(1.0 / rate / plant.timestep_s)
     n_t = sim.n_samples(sample_rate_hz=rate, duration_s=seconds)

@@ -27,6 +27,7 @@ from harness.sim import truss as truss_mod
 from moms import era as era_mod
 from moms import rigid as rigid_mod
 from moms.lqg import FEEDBACK_NAMES, FeedbackSet, LqgWeights, feedback_sets
+from moms.methods import Method
 from moms.reduction import FULL_MODEL, ROM_METHODS
 from moms.selection import PERSISTENCE_MIN
 
@@ -680,9 +681,9 @@ def _validate_closed_loop(cfg: Config, fb_rows: dict[str, FeedbackSet]) -> None:
         if not fb_rows[c.feedback].rows:
             raise ConfigError(f"closed_loop.cases: {case!r} uses feedback {c.feedback!r}, which is empty for this "
                               "truss (no sensor other than the collocated ones)")
-        if c.method != "full" and idc.order and c.n_c > idc.order:
+        if c.method != Method.FULL.config_name and idc.order and c.n_c > idc.order:
             raise ConfigError(f"closed_loop.cases: {case!r}: N_C = {c.n_c} exceeds identification.order = {idc.order}")
-        if c.method == "MOMS":
+        if c.method == Method.MOMS.config_name:
             check_rom_order(f"closed_loop.cases: {case!r}: MOMS", c.n_c, n_u=n_u, max_order=idc.order,
                             order_name="identification.order")
     _positive("closed_loop.rho", cl.rho)

@@ -39,6 +39,7 @@ from harness.stages.identify import IdentifiedModel, IdentifyResult, identify, k
 from harness.stages.impulse import impulse
 from harness.stages.plant import PlantResult, plant
 from harness.stages.verdicts import FAMILY_ALPHA
+from moms.methods import Method
 
 REPORT = "report.md"
 #: What ``harness simulate`` (and ``harness sil``) needs in the run it starts from.
@@ -286,10 +287,10 @@ def check_cases(cfg: Config, ident: IdentifyResult) -> None:
     n_u = ident.moms.n_retained
     for text in cfg.closed_loop.cases:
         c = parse_case(text)
-        if c.method != "full" and not (2 <= c.n_c <= n_max):
+        if c.method != Method.FULL.config_name and not (2 <= c.n_c <= n_max):
             raise ConfigError(f"closed-loop case {text!r}: N_C = {c.n_c} exceeds the identified model's order {n_max} "
                               f"({ident.modes.n_modes} modes); choose N_C <= {n_max}")
-        if c.method == "MOMS":
+        if c.method == Method.MOMS.config_name:
             check_rom_order(f"closed-loop case {text!r}: MOMS", c.n_c, n_u=n_u, max_order=n_max,
                             order_name="the identified model's order")
 

@@ -105,3 +105,57 @@ def test_no_function_local_import_without_a_reason():
                     if isinstance(sub, ast.Import | ast.ImportFrom) and LAZY_MARK not in lines[sub.lineno - 1]:
                         offenders.append(f"{path.relative_to(ROOT)}:{sub.lineno}")
     assert not offenders, f"function-local imports without '{LAZY_MARK} <reason>': {offenders}"
+
+
+
+def rooms(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The module graph of ``harness`` collapsed to its rooms (``harness.io.view`` -> ``io``)."""
+    def room(m: str) -> str | None:
+        parts = m.split(".")
+        return (parts[1] if len(parts) > 1 else "harness") if parts[0] == "harness" else None
+
+    out: dict[str, set[str]] = {}
+    for m, ts in graph.items():
+        if (r := room(m)) is None:
+            continue
+        out.setdefault(r, set()).update(t for t in map(room, ts) if t is not None and t != r)
+    return out
+
+
+#: The longest a module of ``harness`` may be, lines (issue 20: one subject a module).
+MAX_MODULE_LINES = 800
+#: The longest a function may be, lines; the closed-loop tick loop is the one exception (one flat
+#: loop read top to bottom is clearer there than helpers called 1,000 times a second).
+MAX_FUNCTION_LINES = 80
+LONG_FUNCTIONS_ALLOWED = {("harness.sim.closed_loop", "simulate")}
+
+
+def test_rooms_of_harness_form_no_cycle():
+    """Sub-packages and top-level modules as nodes: no cycle (e.g. config <-> sim, io <-> report)."""
+    g = rooms(edges(modules()))
+    assert "sim" in g["config"] and "io" in g["report"]   # the collapse sees real edges
+    assert find_cycle(rooms({"harness.a.x": {"harness.b.y"}, "harness.b.y": {"harness.a.z"},
+                             "harness.a.z": set()})) == ["a", "b", "a"]
+    cycle = find_cycle(g)
+    assert cycle is None, "room cycle: " + " -> ".join(cycle)
+
+
+def test_stages_never_import_report():
+    """Stages compute; ``report/`` formats what they computed."""
+    g = rooms(edges(modules()))
+    assert "report" not in g["stages"], sorted(g["stages"])
+
+
+def test_modules_and_functions_are_short():
+    too_long = []
+    for name, path in modules().items():
+        if not name.startswith("harness"):
+            continue
+        text = path.read_text()
+        if (n := text.count("\n")) > MAX_MODULE_LINES:
+            too_long.append(f"{name}: {n} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and (name, node.name) not in LONG_FUNCTIONS_ALLOWED:
+                if (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES:
+                    too_long.append(f"{name}.{node.name}: {n} lines")
+    assert not too_long, too_long

@@ -26,6 +26,7 @@ from harness.jsonable import JSON_FORM, KEYED, from_json, to_json
 from harness.report.claims import PAPER_TABLE2
 from harness.stages.closed_loop_summary import CaseSummary, ChecksSummary
 from harness.stages.identify import IdentifySummary
+from moms.methods import Method
 from moms.reduction import Table2Row
 
 #: Where the extract lives, relative to the repository root.
@@ -34,8 +35,8 @@ README = Path("README.md")
 #: The README's generated blocks, in order.
 BLOCKS = ("identification", "table2", "closed-loop")
 #: Table 2's rows as the README shows them: (manifest model name, README label).
-TABLE2_ROWS = (("Full order", "full order"), ("MOMS", "MOMS"), ("MT-MSV", "MT-MSV"),
-               ("Balanced Reduction", "balanced reduction"), ("MT-MSM", "MT-MSM (Eq. 28)"))
+TABLE2_ROWS = ((Method.FULL.label, "full order"), (Method.MOMS.label, "MOMS"), (Method.MT_MSV.label, "MT-MSV"),
+               (Method.BR.label, "balanced reduction"), (Method.MT_MSM.label, "MT-MSM (Eq. 28)"))
 
 
 @dataclass(frozen=True, eq=False)

@@ -215,7 +215,7 @@ def simulate_pair(plan: CasePlan, plant: PlantResult, cfg: ClosedLoopConfig, *, 
         twin_wall[0] += time.perf_counter() - tw
 
     with counters:
-        sim.simulate(sim_faults.faulty_plant(plant.plant, faults), controller, noise, n_ticks=plan.n_ticks,
+        sim.simulate(sim_faults.faulty_plant(plant.mujoco_plant, faults), controller, noise, n_ticks=plan.n_ticks,
                     burn_in_ticks=plan.burn_ticks, on_block=on_block, progress=tick_progress, cancel=cancel,
                     q0=q0, v0=v0, xi0=xi0, sensor_gain=sim_faults.sensor_gain(n_y, faults),
                     actuator_cubic_per_n2=faults.actuator_cubic_per_n2, external=external)

@@ -99,13 +99,13 @@ def impulse(plant: PlantResult, cfg: ImpulseConfig, *, rng: np.random.Generator,
     ``ImpulseResult``.
     """
     dt = 1.0 / cfg.sample_rate_hz
-    n_u = len(plant.plant.actuator_ids)
+    n_u = len(plant.mujoco_plant.actuator_ids)
     threads = default_threads(n_u) if threads is None else threads
     n_t = n_samples(sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s)
     desc = f"impulse tests ({n_u} inputs on {threads} thread{'s' if threads > 1 else ''})"
     counter = progress.counter(desc, n_u * n_t, unit="samples") if progress else contextlib.nullcontext(None)
     with counter as count:
-        Y = simulate_impulses(plant.plant, sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s,
+        Y = simulate_impulses(plant.mujoco_plant, sample_rate_hz=cfg.sample_rate_hz, duration_s=cfg.duration_s,
                               threads=threads, progress=count, cancel=cancel)
     truth_ss = plant.truth.second_order.state_space()
     exact = markov_parameters(discretize_zoh(truth_ss, dt), Y.shape[0])

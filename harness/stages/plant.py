@@ -55,7 +55,7 @@ class PlantResult:
     ----------
     truss : the hand-assembled truss (geometry, M, K, B, C; the independent truth).
     mjcf : MJCF text MuJoCo compiled (for the default truss identical to ``models/truss36.xml``).
-    plant : the compiled MuJoCo model with modal damping.
+    mujoco_plant : the compiled MuJoCo model with modal damping (``harness.sim.plant.Plant``).
     truth : exact linear model read back from MuJoCo.
     feedback : the feedback sets (collocated, noncollocated, hybrid) derived from which
         sensors sit at actuator DOF (``Truss.collocated_rows``), in ``FEEDBACK_NAMES`` order.
@@ -64,7 +64,7 @@ class PlantResult:
 
     truss: truss_mod.Truss
     mjcf: str
-    plant: Plant
+    mujoco_plant: Plant
     truth: TruthModel
     feedback: tuple[FeedbackSet, ...]
     k_rel_err_vs_hand: float
@@ -142,7 +142,7 @@ def plant_result(cfg: Config, truss: truss_mod.Truss, mjcf: str, plant: Plant, t
     del cfg
     fb = feedback_sets(truss.collocated_rows, truss.C_vel.shape[0])
     return PlantResult(
-        truss=truss, mjcf=mjcf, plant=plant, truth=truth, feedback=tuple(fb[n] for n in FEEDBACK_NAMES),
+        truss=truss, mjcf=mjcf, mujoco_plant=plant, truth=truth, feedback=tuple(fb[n] for n in FEEDBACK_NAMES),
         k_rel_err_vs_hand=float(np.linalg.norm(truth.K - truss.K) / np.linalg.norm(truss.K)),
         m_rel_err_vs_hand=float(np.linalg.norm(truth.M - truss.M) / np.linalg.norm(truss.M)))
 

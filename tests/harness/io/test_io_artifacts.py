@@ -66,8 +66,8 @@ def test_plant_round_trip(written):
     assert q.mjcf == p.mjcf
     assert q.feedback == p.feedback
     np.testing.assert_array_equal(q.truss.K, p.truss.K)
-    assert q.plant.model.nv == p.plant.model.nv
-    np.testing.assert_array_equal(q.plant.damping_n_s_m, p.plant.damping_n_s_m)
+    assert q.mujoco_plant.model.nv == p.mujoco_plant.model.nv
+    np.testing.assert_array_equal(q.mujoco_plant.damping_n_s_m, p.mujoco_plant.damping_n_s_m)
 
 
 @pytest.mark.parametrize("stage", ["impulse", "identify", "control", "closed_loop"])

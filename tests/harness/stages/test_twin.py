@@ -151,7 +151,7 @@ def test_mujoco_starts_where_the_twin_starts(default_case):
         blocks.append(b)
         twin_out.append(twin.step(b.w, b.v))
 
-    sim.simulate(p.plant, plan.controller, noise, n_ticks=MUJOCO_TICKS, on_block=on_block, q0=q0, v0=v0, xi0=xi0)
+    sim.simulate(p.mujoco_plant, plan.controller, noise, n_ticks=MUJOCO_TICKS, on_block=on_block, q0=q0, v0=v0, xi0=xi0)
     y, u = np.vstack([b.y for b in blocks]), np.vstack([b.u for b in blocks])
     y_t, u_t = np.vstack([o[0] for o in twin_out]), np.vstack([o[1] for o in twin_out])
     np.testing.assert_array_equal(blocks[0].xhat[0], xi0)
