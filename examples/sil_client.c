@@ -38,12 +38,6 @@ static double *numbers(const char *doc, const char *key, int n) {
     }
     return out;
 }
-static void send_all(const uint8_t *b, size_t n) {
-    while (n) { ssize_t k = write(fd, b, n); if (k <= 0) die("write failed"); b += k; n -= k; }
-}
-static void recv_all(uint8_t *b, size_t n) {
-    while (n) { ssize_t k = read(fd, b, n); if (k <= 0) die("the plant server closed the connection"); b += k; n -= k; }
-}
 static size_t put_varint(uint8_t *b, uint64_t v) {
     size_t i = 0; do { b[i] = v & 0x7f; v >>= 7; if (v) b[i] |= 0x80; i++; } while (v); return i;
 }
@@ -51,18 +45,25 @@ static uint64_t get_varint(const uint8_t **p) {
     uint64_t v = 0; int s = 0; while (**p & 0x80) { v |= (uint64_t)(*(*p)++ & 0x7f) << s; s += 7; }
     return v | (uint64_t)(*(*p)++) << s;
 }
-static void send_frame(int type, const uint8_t *body, uint32_t n) {
-    uint8_t h[5] = {n & 0xff, n >> 8 & 0xff, n >> 16 & 0xff, n >> 24, (uint8_t)type};
-    send_all(h, 5); send_all(body, n);
+/* frame = 5 header bytes + body already at f + 5: one write, so the server wakes once */
+static void send_frame(int type, uint8_t *f, uint32_t n) {
+    f[0] = n & 0xff; f[1] = n >> 8 & 0xff; f[2] = n >> 16 & 0xff; f[3] = n >> 24; f[4] = (uint8_t)type; n += 5;
+    while (n) { ssize_t k = write(fd, f, n); if (k <= 0) die("write failed"); f += k; n -= k; }
 }
-static uint8_t msg[1 << 20];
-/* reads one frame into msg; returns its type */
+static uint8_t in[2 << 20], *msg; static size_t beg, end;  /* bytes received: in[beg..end) */
+static void fill(size_t need) {  /* until in[beg..] holds need bytes; one read() per message as a rule */
+    if (beg == end) beg = end = 0;
+    else if (beg + need > sizeof in) { memmove(in, in + beg, end - beg); end -= beg; beg = 0; }
+    for (ssize_t k; end - beg < need; end += k)
+        if ((k = read(fd, in + end, sizeof in - end)) <= 0) die("the plant server closed the connection");
+}
+/* reads one frame (body at msg); returns its type */
 static int recv_frame(uint32_t *len) {
-    uint8_t h[5]; recv_all(h, 5);
-    *len = h[0] | h[1] << 8 | h[2] << 16 | (uint32_t)h[3] << 24;
-    if (*len > sizeof msg) die("frame too long");
-    recv_all(msg, *len);
-    return h[4];
+    fill(5); msg = in + beg;
+    *len = msg[0] | msg[1] << 8 | msg[2] << 16 | (uint32_t)msg[3] << 24;
+    if (*len > 1 << 20) die("frame too long");
+    fill(5 + *len); msg = in + beg + 5; beg += 5 + *len;
+    return msg[-1];
 }
 static uint64_t tick, ok, welcome[16]; static char reason[256];
 /* decodes msg: varint fields 1 (tick), 3 (ok) and the Welcome's scalars, string field 1 (reason),
@@ -116,7 +117,7 @@ static void step(void) {
     memcpy(x, xn, sizeof(double) * nx);
 }
 int main(int argc, char **argv) {
-    uint8_t out[64 + 9 * MAXN]; size_t n; uint32_t len; int type, cnt = 0; const char *addr;
+    uint8_t frame[69 + 9 * MAXN], *out = frame + 5; size_t n; uint32_t len; int type, cnt = 0; const char *addr;
     struct timespec t0, t1; char *doc;
     if (argc < 2) die("usage: sil_client CONTROLLER.json [ADDRESS]");
     addr = argc > 2 ? argv[2] : getenv("MOMS_SIL_ADDRESS");
@@ -128,7 +129,7 @@ int main(int argc, char **argv) {
     connect_to(addr);
     n = 0; out[n++] = 1 << 3; n += put_varint(out + n, VERSION);
     out[n++] = 2 << 3 | 2; out[n++] = 12; memcpy(out + n, "sil_client.c", 12); n += 12;
-    send_frame(HELLO, out, n);
+    send_frame(HELLO, frame, n);
     type = recv_frame(&len); fields(len, x, 10, &cnt);   /* Welcome: field 10 is the initial state */
     if (type == GOODBYE) { fprintf(stderr, "sil_client: refused: %s\n", reason); return 1; }
     if (type != WELCOME || (int)welcome[2] != nz || (int)welcome[3] != nu || (cnt && cnt != nx))
@@ -143,6 +144,6 @@ int main(int argc, char **argv) {
         out[n++] = 2 << 3 | 2; n += put_varint(out + n, 8 * (uint64_t)nu); memcpy(out + n, u, 8 * nu); n += 8 * nu;
         clock_gettime(CLOCK_MONOTONIC, &t1);
         out[n++] = 3 << 3; n += put_varint(out + n, (uint64_t)((t1.tv_sec - t0.tv_sec) * 1000000000LL + t1.tv_nsec - t0.tv_nsec));
-        send_frame(ACTUATOR, out, n);
+        send_frame(ACTUATOR, frame, n);
     }
 }

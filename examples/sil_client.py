@@ -67,8 +67,8 @@ def read_varint(buf, i):
 
 def doubles(fields, number):
     """A packed (or unpacked) repeated double field as an array."""
-    raw = b"".join(fields.get(number, []))
-    return np.frombuffer(raw, dtype="<f8").astype(float)
+    raw = fields.get(number, [])
+    return np.frombuffer(raw[0] if len(raw) == 1 else b"".join(raw), dtype="<f8")
 
 
 class Connection:
@@ -112,6 +112,7 @@ def main():
     x = doubles(w, 10) if 10 in w else np.zeros(A.shape[0])  # the controller state at tick 0
     if x.size != A.shape[0]:
         sys.exit(f"the plant's controller has {x.size} states, {sys.argv[1]} {A.shape[0]}: export the same case")
+    u_key = field(2, LEN, varint(8 * n_u))  # the Actuator's u field: key and length, then the doubles
     while True:
         kind, m = conn.receive()
         t_in = time.perf_counter_ns()
@@ -124,7 +125,7 @@ def main():
         u = C @ x + D @ z
         x = A @ x + B @ z
         # ---
-        body = (field(1, VARINT, varint(tick)) + field(2, LEN, varint(8 * n_u) + u.astype("<f8").tobytes())
+        body = (field(1, VARINT, varint(tick)) + u_key + u.astype("<f8").tobytes()
                 + field(3, VARINT, varint(time.perf_counter_ns() - t_in)))
         conn.send(ACTUATOR, body)
 

@@ -2,7 +2,9 @@
 
 Usage: sil_fault_client.py CONTROLLER.json FAULT TICK [ADDRESS]. Until TICK it runs the exported
 controller correctly; at TICK it does FAULT (``FAULTS``). ``version`` sends a Hello of another
-protocol version and prints the refusal it receives.
+protocol version and prints the refusal it receives. ``nudge=DELTA`` is no fault: u[0] of TICK is
+sent DELTA (N) larger, every other u exactly as numpy computes it (a run one rounding away from
+``harness simulate``'s).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from harness.sil import protocol as pb
 
 FAULTS = ("eof", "hang", "malformed", "unknown_type", "huge_frame", "dims", "tick", "nan", "inf", "goodbye",
-          "version")
+          "version", "nudge=DELTA")
 #: The protocol version a "version" client claims.
 WRONG_VERSION = 99
 
@@ -78,6 +80,8 @@ def main() -> None:
             if fault == "goodbye":
                 sock.sendall(pb.encode(pb.Goodbye(reason="operator stop")))
                 continue
+            if fault.startswith("nudge="):
+                u[0] += float(fault.removeprefix("nudge="))
             u = {"dims": np.append(u, 0.0), "nan": np.where(np.arange(u.size) == 1, np.nan, u),
                  "inf": np.where(np.arange(u.size) == 0, np.inf, u)}.get(fault, u)
             tick = tick + 1 if fault == "tick" else tick

@@ -5,12 +5,22 @@ Oracles:
   encoded by hand) on the exported controller equals ``harness simulate`` of the same case and seed
   bit for bit: every recorded signal (y, u, w, v, z), the truss frames and the covariance rows.
 * The C example client (``examples/sil_client.c``, compiled here with the system ``cc``) computes
-  the same affine maps with another summation order than numpy's BLAS, so u differs by a few ulp
-  per tick. u must agree to 1e-12 of its rms. y is held to ``C_Y_RTOL`` of its rms: MuJoCo's loop
-  amplifies *any* ulp-level change of the applied force (measured: one 1-ulp change of u at one
-  tick, in-process, grows to 2.5e-12 of y's rms within 90 ticks and 2e-11 within 0.5 s), because
-  a bar's length change (~1e-4 m) is the difference of ~1 m positions, so re-rounded bar forces
-  differ at ~ulp(1 m) / 1e-4 m ~ 1e-12 relative whenever the state differs at all.
+  the same affine maps in another summation order than numpy's BLAS (whose order is its CPU
+  kernel's: not something a portable client can copy), so its u differs from numpy's by a few ulp.
+  Relative errors are norm-wise over the record, ``rel(a, b) = ||a - b||_F / ||b||_F`` over all
+  ticks and channels (the measure of "agrees to 1e-12 relative" for a signal that crosses zero:
+  per-sample relative error is unbounded there). Three checks:
+  (1) the client's own arithmetic: its u against numpy's controller run on the z the C client
+  received, from the same initial state: ``rel <= 1e-12`` (``C_U_RTOL``; measured ~1e-16);
+  (2) its u against ``harness simulate``'s: ``rel <= 1e-12`` (measured 4e-14);
+  (3) y cannot be held to 1e-12 by any client that is not bit-identical: MuJoCo's truss computes
+  bar lengths from ~1 m world positions, so once the state differs at all, bar forces re-round at
+  ~ulp(1 m) / (bar deformation ~1e-4 m) ~ 1e-12 relative every step. The test measures that floor
+  itself: the numpy client (``tests/sil_fault_client.py nudge=``) with *one* force at *one* tick
+  moved by one ulp of the largest force (2.8e-14 N of 136 N; a move of one ulp of a small force
+  at one tick can vanish in the step's rounding, leaving y bit-identical) gives y ``rel`` = 2.5e-12
+  (1 s; the same for 2 ulp, 3e-12 over 5 s: a floor, not a response); the C client gives 2.4e-12.
+  The C client's y must be within ``C_Y_FLOOR_FACTOR`` of that floor (and differ: not vacuous).
 * Every fault of issue 17 item 6 ends the run with one line on stderr naming what the client did,
   exit status ``EXIT_CONTROLLER_FAULT``, an MCAP that reads back with every whole block before the
   fault (the fault is at tick 600: the first 500-tick block), and a manifest that says why.
@@ -50,11 +60,19 @@ CASE = "MOMS:12:collocated"
 DURATION = "1"  # s simulated: 990 ticks (33 per batch x 30)
 FAULT_TICK = 600
 BLOCK = 500
-#: u of the C client vs numpy: a few ulp per tick through the controller's state (measured 2e-13).
+#: Norm-wise relative error of the C client's u: against numpy on the same inputs, and against
+#: ``harness simulate`` (module docstring; measured 1e-16 and 4e-14).
 C_U_RTOL = 1e-12
-#: y of the C client: MuJoCo's amplification of ulp-level force differences (module docstring);
-#: measured 3e-11 of rms over 2 s, bound 100x that.
-C_Y_RTOL = 3e-9
+#: The C client's y error over the one-ulp floor (module docstring; measured 0.97): the floor is
+#: the rounding chaos of one perturbation, the C client perturbs every tick by a few ulp.
+C_Y_FLOOR_FACTOR = 4.0
+#: The tick at which the floor run moves one force by one ulp.
+NUDGE_TICK = 10
+
+
+def rel(a: np.ndarray, b: np.ndarray) -> float:
+    """Norm-wise relative error ||a - b||_F / ||b||_F over the whole record (module docstring)."""
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
 @pytest.fixture(scope="module")
@@ -154,11 +172,26 @@ def test_lockstep_c_client_matches_simulate(identified, c_client, capsys):
     got = signals(out)
     for key in ("/signals/w", "/signals/v"):
         np.testing.assert_array_equal(got[key], ref[key])
-    for key, rtol in (("/signals/u", C_U_RTOL), ("/signals/y", C_Y_RTOL), ("/signals/z", C_Y_RTOL)):
-        rms = np.sqrt((ref[key] ** 2).mean(axis=0))
-        err_rel = (np.abs(got[key] - ref[key]) / rms).max()
-        assert err_rel <= rtol, f"{key}: {err_rel:.3g} of rms > {rtol:g}"
-        assert err_rel > 0 or key != "/signals/y"  # the C arithmetic differs: the comparison is not vacuous
+    # (1) the client's arithmetic: numpy's controller on the z the C client received
+    doc = json.loads(ctrl.read_text())
+    a, b, c, d = (np.array(doc[k]) for k in "ABCD")
+    x, u_np = ref["/signals/xhat"][0], np.empty_like(got["/signals/u"])
+    for k, z in enumerate(got["/signals/z"]):
+        u_np[k] = c @ x + d @ z
+        x = a @ x + b @ z
+    assert 0 < rel(got["/signals/u"], u_np) <= C_U_RTOL, rel(got["/signals/u"], u_np)
+    # (2) u against harness simulate
+    assert rel(got["/signals/u"], ref["/signals/u"]) <= C_U_RTOL, rel(got["/signals/u"], ref["/signals/u"])
+    # (3) y against the floor: numpy's client with one force moved by one ulp at one tick
+    nudge = float(np.spacing(np.abs(ref["/signals/u"] + ref["/signals/w"]).max()))  # one ulp of the largest force
+    rc, err, floor_out = sil(run, f"{sys.executable} {FAULT_CLIENT} {ctrl} nudge={nudge!r} {NUDGE_TICK}", capsys)
+    assert rc == 0, err
+    floor = signals(floor_out)
+    moved = np.nonzero(np.any(floor["/signals/u"] + floor["/signals/w"] != ref["/signals/u"] + ref["/signals/w"], 1))[0]
+    assert moved[0] == NUDGE_TICK and np.array_equal(floor["/signals/y"][:NUDGE_TICK + 1],
+                                                     ref["/signals/y"][:NUDGE_TICK + 1])
+    y_floor, y_c = rel(floor["/signals/y"], ref["/signals/y"]), rel(got["/signals/y"], ref["/signals/y"])
+    assert y_floor > 0 and 0 < y_c <= C_Y_FLOOR_FACTOR * y_floor, f"C client y {y_c:.3g}, one-ulp floor {y_floor:.3g}"
 
 
 FAULT_WORDS = {"eof": "EOF", "hang": "hangs", "malformed": "malformed", "unknown_type": "unknown message type 9",

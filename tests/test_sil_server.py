@@ -89,3 +89,41 @@ def test_protobuf_wire_format_is_the_documented_one():
     packed = np.array([1.5, -2.0], "<f8").tobytes()
     assert body == bytes([0x08, 0xAC, 0x02, 0x12, 16]) + packed + bytes([0x18, 7])
     assert pb.frame(pb.ACTUATOR, body)[:5] == len(body).to_bytes(4, "little") + bytes([pb.ACTUATOR])
+
+
+@pytest.mark.parametrize("tick", [0, 1, 127, 128, 16384, 2 ** 40])
+@pytest.mark.parametrize("t_s", [0.0, 1e-3, 1234.5])
+def test_the_hand_encoded_sensor_is_protobufs(tick, t_s):
+    """The server's per-tick Sensor, encoded by hand, is byte for byte the protobuf runtime's frame."""
+    z = np.random.default_rng(tick).standard_normal(3)
+    assert pb.sensor_frame(tick, t_s, z) == pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z.tolist()))
+
+
+def test_the_actuator_fast_path_reads_the_canonical_body_and_leaves_the_rest_to_protobuf():
+    parse = pb.ActuatorParser(2)
+    for tick, compute in ((0, 0), (5, 0), (300, 7), (2 ** 33, 10 ** 9)):
+        body = pb.Actuator(tick=tick, u=[1.5, -2.0], compute_ns=compute).SerializeToString()
+        assert parse(body) == (tick, (1.5, -2.0), compute)
+    canonical = pb.Actuator(tick=300, u=[1.5, -2.0], compute_ns=7).SerializeToString()
+    unpacked = bytes([0x08, 0xAC, 0x02]) + b"".join(bytes([0x11]) + np.array([x], "<f8").tobytes() for x in (1.5, -2.0))
+    reordered = bytes([0x18, 7]) + canonical[:-2]
+    others = {"unpacked doubles": unpacked, "another field order": reordered, "an unknown field": canonical + b"\x20\x01",
+              "cut short": canonical[:-1], "three values": pb.Actuator(tick=3, u=[1.0, 2.0, 3.0]).SerializeToString(),
+              "a NaN": pb.Actuator(tick=3, u=[1.0, np.nan]).SerializeToString(), "empty": b""}
+    for why, body in others.items():
+        assert parse(body) is None, why
+    for body in (unpacked, reordered):  # valid protobuf all the same: the session's full decode accepts it
+        np.testing.assert_array_equal(pb.check_actuator(pb.decode(pb.ACTUATOR, body), tick=300, n_u=2), [1.5, -2.0])
+
+
+def test_a_valid_but_non_canonical_answer_is_applied():
+    """The session's fast path falls back to the full decode: an Actuator with unpacked doubles is applied."""
+    a, b = socket.socketpair()
+    s = server.SilSession(a, server.FrameReader(a, cancel=None), server.SessionSettings(), n_u=N_U, n_ticks=1,
+                          period_s=1e-3, held0=np.zeros(0))
+    s.send(0, 0.0, np.zeros(1))
+    body = b"".join(bytes([0x11]) + np.array([x], "<f8").tobytes() for x in (4.0, -5.0)) + bytes([0x18, 9])
+    b.sendall(pb.frame(pb.ACTUATOR, body))
+    np.testing.assert_array_equal(s.applied(0), [4.0, -5.0])
+    assert s.log.compute_ns[0] == 9 and s.log.received[0][2] == body
+    a.close(), b.close()

@@ -346,6 +346,7 @@ class SilSession:
         self.log = TickLog(n_ticks)
         self._held = np.array(held0, dtype=float)
         self._last_applied = np.zeros(n_u) if settings.delay_ticks == 0 else self._held.copy()
+        self._fast = pb.ActuatorParser(n_u)
         self._t0: float | None = None
         self.wall_start_ns = 0
         self.wall_end_ns = 0
@@ -366,7 +367,7 @@ class SilSession:
             wait = self._t0 + tick * self._period - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-        data = pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z.tolist()))
+        data = pb.sensor_frame(tick, t_s, z)
         self.log.send_ns[tick] = sent = time.monotonic_ns()
         self.log.sent.append((tick, sent, data[pb.HEADER.size:]))
         try:
@@ -423,6 +424,15 @@ class SilSession:
                 self.log.missed[tick] = True
                 return self._last_applied if s.miss_policy == "hold" else np.zeros(self._n_u)
             kind, body = got
+            received = time.monotonic_ns()
+            fast = self._fast(body) if kind == pb.ACTUATOR else None
+            if fast is not None and fast[0] == tick:  # the usual answer: canonical, this tick's, finite
+                self.log.received.append((tick, received, body))
+                self.log.recv_ns[tick] = received
+                self.log.compute_ns[tick] = fast[2]
+                if not s.realtime or received * 1e-9 <= deadline:
+                    return np.array(fast[1])
+                return self._late(tick)
             if kind == pb.GOODBYE:
                 bye = pb.decode(kind, body, tick=tick)
                 raise pb.ControllerFault(f"the controller said goodbye at tick {tick}: {bye.reason or '(no reason)'}")
@@ -431,7 +441,6 @@ class SilSession:
                 raise pb.ControllerFault(f"the controller sent a malformed message at tick {tick}: a "
                                          f"{pb.TYPE_NAMES[kind]} message where an Actuator was expected")
             msg = pb.decode(kind, body, tick=tick)
-            received = time.monotonic_ns()
             self.log.received.append((msg.tick, received, body))
             if s.realtime and msg.tick < tick and self.log.missed[msg.tick]:
                 self.log.recv_ns[msg.tick] = received  # the answer to a tick already missed: discarded
@@ -441,11 +450,15 @@ class SilSession:
             u = pb.check_actuator(msg, tick=tick, n_u=self._n_u)
             self.log.recv_ns[tick] = received
             self.log.compute_ns[tick] = msg.compute_ns
-            if s.realtime and received * 1e-9 > deadline:  # read only after the deadline: late all the same
-                self.log.missed[tick] = True
-                self.log.late_discarded += 1
-                return self._last_applied if s.miss_policy == "hold" else np.zeros(self._n_u)
+            if s.realtime and received * 1e-9 > deadline:
+                return self._late(tick)
             return u
+
+    def _late(self, tick: int) -> np.ndarray:
+        """An answer read only after its deadline: a miss all the same; the miss policy's force."""
+        self.log.missed[tick] = True
+        self.log.late_discarded += 1
+        return self._last_applied if self._s.miss_policy == "hold" else np.zeros(self._n_u)
 
 
 @dataclass(frozen=True)
