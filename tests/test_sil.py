@@ -47,6 +47,7 @@ import pytest
 from harness import cli
 from harness.io.record import read_recording
 from harness.sil import protocol as pb
+from harness.sil import merge as sil_merge
 from harness.sil import run as sil_run
 from test_bad_inputs import IDENTIFY_TOML  # the same small identified run
 
@@ -148,6 +149,18 @@ def test_lockstep_python_client_equals_simulate_bitwise(identified, capsys):
         np.testing.assert_array_equal(log_ns, np.round(np.arange(990) * 1e6).astype(np.int64))
     sensor_wall, actuator_wall = rec.messages[sil_run.TOPIC_SENSOR][2], rec.messages[sil_run.TOPIC_ACTUATOR][2]
     assert np.all(actuator_wall > sensor_wall) and np.all(np.diff(sensor_wall) > 0)
+    # the source run gets this run's rows beside its own, the report section and the delay figure
+    merged = sil_merge.rows_of((run / "closed_loop" / "covariance.csv").read_text())
+    mine = [r for r in merged if r["sil_run"] == f"{sil_run.SIL_DIR}/{out.name}"]
+    assert [r["quantity"] for r in mine] == [ln.split(",")[4] for ln in ref_rows.splitlines()[1:]]
+    assert mine[0]["mode"] == "lockstep" and mine[0]["misses"] == "0" and float(mine[0]["round_trip_p50_us"]) > 0
+    for r in merged:  # only complete SIL runs (the fault tests' runs are failed)
+        assert json.loads((run / r["sil_run"] / "manifest.json").read_text())["status"] == "complete"
+    assert f"| {CASE} | lockstep | 0 |" in (run / "report.md").read_text()
+    assert (run / sil_merge.DELAY_PNG).stat().st_size > 0
+    cfg = sil_run.case_config(run, CASE)
+    analytic = sil_run.delay_analysis(run, cfg, *sil_run.load_source(run, cfg))
+    assert analytic(CASE, 0) == float(mine[0]["analytic_sampled"]) != analytic(CASE, 1)
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +41,7 @@ from harness.progress import Reporter
 from harness.report import figures
 from harness.report.sil import sil_markdown
 from harness.run import SIMULATE_NEEDS, load_identified, new_stamped_dir, reading_run
-from harness.sil import export, protocol as pb, server
+from harness.sil import export, merge, protocol as pb, server
 from harness.sim.closed_loop import LoopBlock
 from harness.stages.closed_loop import (INITIAL_STATE_STREAM, LONG_TWIN_STREAM, CasePlan, CaseResult, ClosedLoopResult,
                                        plan_case, run_case)
@@ -338,7 +338,44 @@ def sil_from_run(source: Path, cfg: Config, request: SilRequest, *, progress: Re
             _sil(run, cfg, p, plan, request, listener, progress=progress, cancel=cancel)
         finally:
             lock.release()
+        merge_source(source, p, ident, progress=progress)
     return out
+
+
+def merge_source(source: Path, p: PlantResult, ident: IdentifyResult, *, progress: Reporter) -> None:
+    """The source run's covariance.csv, report.md and delay figure with every complete SIL run
+    (``harness.sil.merge``).
+
+    Parameters
+    ----------
+    source : the identified run.
+    p, ident : its plant and identify results.
+    progress : where a file left alone is reported.
+    """
+    cfg = load_config(source / CONFIG)
+    if not merge.merge_into_source(source, cfg, sil_dir=SIL_DIR, sil_json=SIL_JSON,
+                                   analytic=delay_analysis(source, cfg, p, ident)):
+        progress.line(f"SIL: {source / artifacts.COVARIANCE_CSV} has columns of neither known form: left alone "
+                      "(the SIL rows are in this run's closed_loop/sil.csv)")
+
+
+def delay_analysis(source: Path, cfg: Config, p: PlantResult, ident: IdentifyResult) -> Callable[[str, int], float]:
+    """(case, delay ticks) -> the sampled-data sigma_y, (m/s)^2, of the case planned as ``harness sil`` plans it
+    (NaN if it cannot run; the delay-aware design at 1 tick if the source's configuration asks for it).
+
+    Parameters
+    ----------
+    source : the identified run; cfg : its configuration; p, ident : its plant and identify results.
+    """
+    def analytic(case: str, ticks: int) -> float:
+        try:
+            aware = cfg.closed_loop.delay_aware_design and ticks == 1
+            return plan_one(case_config(source, case, delay_ticks=ticks, delay_aware_design=aware), p,
+                            ident).sampled.sigma_y
+        except ConfigError:
+            return float("nan")  # the case cannot run at that delay: no point
+
+    return analytic
 
 
 def _welcome(plan: CasePlan, p: PlantResult, settings: server.SessionSettings, x0: np.ndarray):
@@ -350,71 +387,38 @@ def _welcome(plan: CasePlan, p: PlantResult, settings: server.SessionSettings, x
                       n_ticks=plan.n_ticks + plan.burn_ticks, deadline_s=settings.deadline_s)
 
 
+@dataclass
+class _Outcome:
+    """What the session left for the files: its summary (``sil.json``), timings, the client's process."""
+
+    summary: dict[str, object]
+    timings: dict[str, float]
+    child: _Child | None = None
+    session: server.SilSession | None = None
+    conn: object = None
+
+
 def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest, listener: server.Listener,
          *, progress: Reporter, cancel: CancelToken | None) -> None:
     write_text(run.path(CONFIG), to_toml(cfg))
-    settings = request.settings
-    mode = "realtime" if settings.realtime else "lockstep"
-    stream = f"closed-loop/{plan.case.name}"
-    rng, initial_rng = rng_for(cfg, stream), rng_for(cfg, f"{stream}/{INITIAL_STATE_STREAM}")
-    # the initial state as the closed-loop stage draws it; the client gets the exported controller's part
-    n_x = plan.design.controller.n_states
-    # a copy of the stream: run_case then draws the same bits from the original
-    xi0 = plan.physical_state(plan.initial_state(copy.deepcopy(initial_rng)))[2]
-    summary: dict[str, object] = {"sil": {"mode": mode, "delay_ticks": plan.delay_ticks, "case": plan.case.name}}
-    timings: dict[str, float] = {}
+    mode = "realtime" if request.settings.realtime else "lockstep"
+    o = _Outcome(summary={"sil": {"mode": mode, "delay_ticks": plan.delay_ticks, "case": plan.case.name}},
+                 timings={})
 
     def manifest(status: str, error: str | None = None) -> None:
         write_manifest(run, status=status, seed=cfg.seed, stages=("closed_loop",),
-                       done=("closed_loop",) if status == "complete" else (), timings_s=timings, summary=summary,
-                       error=error)
+                       done=("closed_loop",) if status == "complete" else (), timings_s=o.timings,
+                       summary=o.summary, error=error)
 
     manifest("running")
     t_start = time.perf_counter()
-    child = None
-    session = None
-    conn = None
     try:
-        progress.line(f"SIL {mode}, delay {plan.delay_ticks} tick(s): case {plan.case.name}, listening on "
-                      f"{listener.address}")
-        if request.controller_cmd:
-            child = _Child(request.controller_cmd, listener.address)
-        conn = listener.accept(timeout_s=request.connect_timeout_s,
-                               alive=child.exited if child else (lambda: None), cancel=cancel)
-        reader = server.FrameReader(conn, cancel=cancel)
-        name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]),
-                                timeout_s=request.connect_timeout_s)
-        summary["sil"]["client"] = name
-        progress.line(f"controller {name!r} connected")
-        session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
-                                    n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
-                                    held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
-        sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
-                                    metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks),
-                                                      "client": name, "protocol_version":
-                                                          str(pb.PROTOCOL_VERSION)}},
-                                    block_hook=TimingHook(session, plan.period_s),
-                                    extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
-        with sinks(plan) as sink:
-            res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
-                           progress=progress.indented(), external=session,
-                           long_rng=rng_for(cfg, f"{stream}/{LONG_TWIN_STREAM}"))
-        timing = server.summarize(session, period_s=plan.period_s)
-        server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
-        conn.close()
-        conn = None
+        res, timing = _session(run, cfg, p, plan, request, listener, o, progress=progress, cancel=cancel)
     except BaseException as exc:
         interrupted = isinstance(exc, KeyboardInterrupt) or (cancel is not None and cancel.requested)
         reason = "interrupted" if interrupted else str(exc)
-        if conn is not None:
-            server.goodbye(conn, reason=f"the plant server stopped: {reason}", ticks=session.log.ticks if session
-                           else 0, ok=False)
-            conn.close()
-        if child is not None:
-            summary["sil"]["client_exit_status"] = child.end(grace_s=FAULT_EXIT_S)
-        if session is not None:
-            summary["sil"]["timing"] = dataclasses.asdict(server.summarize(session, period_s=plan.period_s))
-        timings["closed_loop"] = time.perf_counter() - t_start
+        _end_after_fault(o, plan, reason)
+        o.timings["closed_loop"] = time.perf_counter() - t_start
         if interrupted:
             manifest("incomplete", error="interrupted")
             if isinstance(exc, KeyboardInterrupt):
@@ -422,24 +426,82 @@ def _sil(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilR
             raise KeyboardInterrupt("interrupted") from exc  # the client's EOF was the Ctrl-C reaching it too
         manifest("failed", error=f"{type(exc).__name__}: {reason}")
         raise
-    if child is not None:
-        summary["sil"]["client_exit_status"] = child.end()
-    timings["closed_loop"] = time.perf_counter() - t_start
-    summary["sil"]["timing"] = dataclasses.asdict(timing)
-    summary["closed_loop"] = ClosedLoopResult(cases=(res,)).summary()
-    artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
-    write_text(run.path(SIL_JSON), json.dumps(summary["sil"], indent=2) + "\n")
-    write_text(run.path(REPORT), sil_markdown(summary["sil"], res))
-    write_text(run.path(SIL_CSV), sil_csv(summary["sil"], res))
-    log, n = session.log, session.log.ticks
-    ok = log.recv_ns[:n] > 0
-    figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
-                                   deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
-                                   misses=timing.misses, title=f"{plan.case.name}: SIL {mode}, delay "
-                                   f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
+    if o.child is not None:
+        o.summary["sil"]["client_exit_status"] = o.child.end()
+    o.timings["closed_loop"] = time.perf_counter() - t_start
+    o.summary["sil"]["timing"] = dataclasses.asdict(timing)
+    o.summary["closed_loop"] = ClosedLoopResult(cases=(res,)).summary()
+    _write_outputs(run, plan, request.settings, o, res, timing)
     t = timing
     progress.line(f"SIL {mode}: {t.ticks} ticks, round trip p50 / p99 / max {t.round_trip_p50_us:.1f} / "
                   f"{t.round_trip_p99_us:.1f} / {t.round_trip_max_us:.1f} us, client compute p50 "
                   f"{t.compute_p50_us:.1f} us, misses {t.misses}, real-time factor {t.realtime_factor:.3g}")
     manifest("complete")
 
+
+def _session(run: RunDir, cfg: Config, p: PlantResult, plan: CasePlan, request: SilRequest,
+             listener: server.Listener, o: _Outcome, *, progress: Reporter, cancel: CancelToken | None
+             ) -> tuple[CaseResult, server.TimingSummary]:
+    """Connect the client, hand it the Welcome, run the case with it, say goodbye; ``o`` is filled as it goes."""
+    settings, mode = request.settings, o.summary["sil"]["mode"]
+    stream = f"closed-loop/{plan.case.name}"
+    rng, initial_rng = rng_for(cfg, stream), rng_for(cfg, f"{stream}/{INITIAL_STATE_STREAM}")
+    # the initial state as the closed-loop stage draws it; the client gets the exported controller's part
+    n_x = plan.design.controller.n_states
+    # a copy of the stream: run_case then draws the same bits from the original
+    xi0 = plan.physical_state(plan.initial_state(copy.deepcopy(initial_rng)))[2]
+    progress.line(f"SIL {mode}, delay {plan.delay_ticks} tick(s): case {plan.case.name}, listening on "
+                  f"{listener.address}")
+    if request.controller_cmd:
+        o.child = _Child(request.controller_cmd, listener.address)
+    o.conn = conn = listener.accept(timeout_s=request.connect_timeout_s,
+                                    alive=o.child.exited if o.child else (lambda: None), cancel=cancel)
+    reader = server.FrameReader(conn, cancel=cancel)
+    name = server.handshake(conn, reader, _welcome(plan, p, settings, xi0[:n_x]), timeout_s=request.connect_timeout_s)
+    o.summary["sil"]["client"] = name
+    progress.line(f"controller {name!r} connected")
+    o.session = session = server.SilSession(conn, reader, settings, n_u=p.truss.B_force.shape[1],
+                                            n_ticks=plan.n_ticks + plan.burn_ticks, period_s=plan.period_s,
+                                            held0=xi0[n_x:] if plan.delay_ticks else np.zeros(0))
+    sinks = recording.CaseSinks(run=run, truss=p.truss, seed=cfg.seed, rerun=cfg.closed_loop.rerun,
+                                metadata={"sil": {"mode": mode, "delay_ticks": str(plan.delay_ticks), "client": name,
+                                                  "protocol_version": str(pb.PROTOCOL_VERSION)}},
+                                block_hook=TimingHook(session, plan.period_s),
+                                extra_signal_topics=(TOPIC_TIMING, TOPIC_MISSED))
+    with sinks(plan) as sink:
+        res = run_case(plan, p, cfg.closed_loop, rng=rng, initial_rng=initial_rng, sink=sink, cancel=cancel,
+                       progress=progress.indented(), external=session,
+                       long_rng=rng_for(cfg, f"{stream}/{LONG_TWIN_STREAM}"))
+    timing = server.summarize(session, period_s=plan.period_s)
+    server.goodbye(conn, reason="run complete", ticks=timing.ticks, ok=True)
+    conn.close()
+    o.conn = None
+    return res, timing
+
+
+def _end_after_fault(o: _Outcome, plan: CasePlan, reason: str) -> None:
+    """Tell the client why (if still connected), end its process, keep the timing of what ran."""
+    if o.conn is not None:
+        server.goodbye(o.conn, reason=f"the plant server stopped: {reason}",
+                       ticks=o.session.log.ticks if o.session else 0, ok=False)
+        o.conn.close()
+    if o.child is not None:
+        o.summary["sil"]["client_exit_status"] = o.child.end(grace_s=FAULT_EXIT_S)
+    if o.session is not None:
+        o.summary["sil"]["timing"] = dataclasses.asdict(server.summarize(o.session, period_s=plan.period_s))
+
+
+def _write_outputs(run: RunDir, plan: CasePlan, settings: server.SessionSettings, o: _Outcome, res: CaseResult,
+                   timing: server.TimingSummary) -> None:
+    """The complete run's files: rows, sil.json, report, sil.csv, latency histogram."""
+    info = o.summary["sil"]
+    artifacts.write_closed_loop(run, ClosedLoopResult(cases=(res,)))
+    write_text(run.path(SIL_JSON), json.dumps(info, indent=2) + "\n")
+    write_text(run.path(REPORT), sil_markdown(info, res))
+    write_text(run.path(SIL_CSV), sil_csv(info, res))
+    log, n = o.session.log, o.session.log.ticks
+    ok = log.recv_ns[:n] > 0
+    figures.plot_latency_histogram((log.recv_ns[:n][ok] - log.send_ns[:n][ok]) * 1e-3, log.compute_ns[:n][ok] * 1e-3,
+                                   deadline_us=settings.deadline_s * 1e6 if settings.realtime else None,
+                                   misses=timing.misses, title=f"{plan.case.name}: SIL {info['mode']}, delay "
+                                   f"{plan.delay_ticks}", path=run.path(LATENCY_PNG))
