@@ -34,7 +34,7 @@ EXTRA_MODULES: tuple[str, ...] = (
     "harness.stages.control", "harness.stages.closed_loop", "harness.cancel", "harness.io.codec",
     "harness.io.artifacts", "harness.io.recording", "harness.run", "harness.sim.impulse", "harness.stages.verdicts",
     "harness.sim.faults", "harness.sim.long_twin", "harness.report.readme", "harness.sil.protocol",
-    "harness.sil.server", "harness.sil.export", "harness.sil.run")
+    "harness.sil.server", "harness.sil.export", "harness.sil.run", "harness.sil.merge")
 
 MOMS_MODULES = tuple(sorted(f"moms.{m.name}" for m in pkgutil.iter_modules(moms.__path__)))
 PARAMETER_SECTIONS = ("Parameters", "Other Parameters")

@@ -240,7 +240,8 @@ def merge_into_source(source: Path, cfg: Config, *, sil_dir: str, sil_json: str,
     ----------
     source : the identified run.
     cfg : its configuration (``closed_loop.delay_ticks`` of its own rows, its cases for the figure).
-    sil_dir, sil_json : where the SIL runs and their summaries are (``harness.sil.run``).
+    sil_dir : the SIL runs' folder in ``source`` (``harness.sil.run.SIL_DIR``).
+    sil_json : a SIL run's summary file (``harness.sil.run.SIL_JSON``).
     analytic : (case, delay ticks) -> sampled-data sigma_y, (m/s)^2; NaN if the case cannot run.
 
     Returns

@@ -372,7 +372,8 @@ def merge_source(source: Path, p: PlantResult, ident: IdentifyResult, *, progres
     Parameters
     ----------
     source : the identified run.
-    p, ident : its plant and identify results.
+    p : its plant.
+    ident : its identify result.
     progress : where a file left alone is reported.
     """
     cfg = load_config(source / CONFIG)
@@ -388,7 +389,10 @@ def delay_analysis(source: Path, cfg: Config, p: PlantResult, ident: IdentifyRes
 
     Parameters
     ----------
-    source : the identified run; cfg : its configuration; p, ident : its plant and identify results.
+    source : the identified run.
+    cfg : its configuration.
+    p : its plant.
+    ident : its identify result.
     """
     def analytic(case: str, ticks: int) -> float:
         try:
