@@ -8,8 +8,10 @@ is decided by the protocol, not by the machine's load.
 
 from __future__ import annotations
 
+import ast
 import socket
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -127,3 +129,16 @@ def test_a_valid_but_non_canonical_answer_is_applied():
     np.testing.assert_array_equal(s.applied(0), [4.0, -5.0])
     assert s.log.compute_ns[0] == 9 and s.log.received[0][2] == body
     a.close(), b.close()
+
+
+#: Longest function body allowed in harness/sil/, lines (issue 17: a function that does one thing fits).
+MAX_FUNCTION_LINES = 80
+
+
+def test_no_function_in_harness_sil_is_longer_than_the_limit():
+    root = Path(server.__file__).parent
+    long = [f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)"
+            for path in sorted(root.glob("*.py")) for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES]
+    assert not long, long
