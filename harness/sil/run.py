@@ -8,9 +8,7 @@ signal: per tick the plant's send and receive monotonic times, the client's comp
 misses), ``closed_loop/covariance.csv`` and ``results/closed_loop.npz`` (rows as for an in-process
 run), ``sil.json`` (mode, delay, client, latency percentiles, misses, real-time factor),
 ``closed_loop/sil.csv`` (the rows with those on each), ``report.md``
-(those and the rows), ``closed_loop/latency.png`` (histogram) and the manifest; then the source run's
-covariance.csv, report.md and ``figures/sil_delay.png`` get every complete SIL run beside its own
-rows (``harness.sil.merge``). A client fault ends the loop: the MCAP keeps every whole block, the manifest says
+(those and the rows), ``closed_loop/latency.png`` (histogram) and the manifest. A client fault ends the loop: the MCAP keeps every whole block, the manifest says
 ``failed`` with the reason, and ``ControllerFault`` propagates (the CLI prints one line).
 """
 
@@ -19,7 +17,6 @@ from __future__ import annotations
 import copy
 import csv
 import dataclasses
-import functools
 import io
 import json
 import os
@@ -236,12 +233,7 @@ def sil_csv(info: dict[str, object], res: CaseResult) -> str:
 
 @dataclass(frozen=True)
 class TimingHook:
-    """Block hook of the case's recording: the ticks' send / round-trip / compute / miss record.
-
-    From its first block on, the wire messages are written one tick at a time while the client
-    computes (``SilSession.idle``), and whatever is still queued at the end of each block then; a
-    topic's messages stay in tick order either way.
-    """
+    """Block hook of the case's recording: the ticks' send / round-trip / compute / miss record."""
 
     session: server.SilSession
     period_s: float
@@ -259,25 +251,10 @@ class TimingHook:
                                          (TOPIC_MISSED, missed, ["missed"], "1")):
             rec.add_signal_block(topic, b.t_s, data, names=names, units=unit)
             rv.log_signal(topic, b.t_s, data, names=names, units=unit)
-        self.write_messages(rec, limit=None)
-        if self.session.idle is None:
-            self.session.idle = functools.partial(self.write_messages, rec, limit=1)
-
-    def write_messages(self, rec: record.McapRecorder, *, limit: int | None) -> None:
-        """Write the queued wire messages, oldest first: up to ``limit`` per direction (None: all).
-
-        Parameters
-        ----------
-        rec : the case's open recorder.
-        limit : messages per direction at most.
-        """
-        log = self.session.log
         for topic, cls, queue in ((TOPIC_SENSOR, pb.Sensor, log.sent), (TOPIC_ACTUATOR, pb.Actuator, log.received)):
-            n = len(queue) if limit is None else min(limit, len(queue))
-            if not n:
-                continue
-            ticks, wall, data = zip(*(queue.popleft() for _ in range(n)))
+            ticks, wall, data = zip(*queue) if queue else ((), (), ())
             rec.add_messages(topic, cls, [round(k * self.period_s * 1e9) for k in ticks], wall, data)
+            queue.clear()
 
 
 class _Child:

@@ -26,7 +26,6 @@ import math
 import os
 import socket
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -247,8 +246,8 @@ class TickLog:
         self.late_discarded = 0
         #: Wire messages not yet recorded: (tick, monotonic ns, protobuf body), Sensors sent and
         #: Actuators received (late ones too), drained by the recording (``harness.sil.run``).
-        self.sent: deque[tuple[int, int, bytes]] = deque()
-        self.received: deque[tuple[int, int, bytes]] = deque()
+        self.sent: list[tuple[int, int, bytes]] = []
+        self.received: list[tuple[int, int, bytes]] = []
 
 
 @dataclass(frozen=True)
@@ -348,9 +347,6 @@ class SilSession:
         self._held = np.array(held0, dtype=float)
         self._last_applied = np.zeros(n_u) if settings.delay_ticks == 0 else self._held.copy()
         self._fast = pb.ActuatorParser(n_u)
-        #: Work done while the client computes, before each wait for an answer (the recording sets it:
-        #: writing the wire messages of the ticks before; ~2 x 3-6 µs per tick off the critical path).
-        self.idle: Callable[[], None] | None = None
         self._t0: float | None = None
         self.wall_start_ns = 0
         self.wall_end_ns = 0
@@ -419,8 +415,6 @@ class SilSession:
             deadline = self.log.send_ns[tick] * 1e-9 + s.deadline_s
         else:
             deadline = time.monotonic() + s.tick_timeout_s
-        if self.idle is not None:
-            self.idle()
         while True:
             got = self._reader.read(deadline=deadline, tick=tick)
             if got is None:
