@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import csv
 import dataclasses
+import fcntl
 import io
 import json
 import os
@@ -354,8 +355,15 @@ def merge_source(source: Path, p: PlantResult, ident: IdentifyResult, *, progres
     progress : where a file left alone is reported.
     """
     cfg = load_config(source / CONFIG)
-    if not merge.merge_into_source(source, cfg, sil_dir=SIL_DIR, sil_json=SIL_JSON,
-                                   analytic=delay_analysis(source, cfg, p, ident)):
+    # two SIL runs of one source merge one after the other: write_text's temporary name is per target file
+    lock = os.open(source / SIL_DIR, os.O_RDONLY)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        merged = merge.merge_into_source(source, cfg, sil_dir=SIL_DIR, sil_json=SIL_JSON,
+                                         analytic=delay_analysis(source, cfg, p, ident))
+    finally:
+        os.close(lock)  # releases the lock
+    if not merged:
         progress.line(f"SIL: {source / artifacts.COVARIANCE_CSV} has columns of neither known form: left alone "
                       "(the SIL rows are in this run's closed_loop/sil.csv)")
 
