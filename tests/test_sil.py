@@ -11,7 +11,7 @@ Oracles:
   ticks and channels (the measure of "agrees to 1e-12 relative" for a signal that crosses zero:
   per-sample relative error is unbounded there). Three checks:
   (1) the client's own arithmetic: its u against numpy's controller run on the z the C client
-  received, from the same initial state: ``rel <= 1e-12`` (``C_U_RTOL``; measured ~1e-16);
+  received, from the same initial state: ``rel <= 1e-12`` (``C_U_RTOL``; measured 3e-15);
   (2) its u against ``harness simulate``'s: ``rel <= 1e-12`` (measured 4e-14);
   (3) y cannot be held to 1e-12 by any client that is not bit-identical: MuJoCo's truss computes
   bar lengths from ~1 m world positions, so once the state differs at all, bar forces re-round at
@@ -62,7 +62,7 @@ DURATION = "1"  # s simulated: 990 ticks (33 per batch x 30)
 FAULT_TICK = 600
 BLOCK = 500
 #: Norm-wise relative error of the C client's u: against numpy on the same inputs, and against
-#: ``harness simulate`` (module docstring; measured 1e-16 and 4e-14).
+#: ``harness simulate`` (module docstring; measured 3e-15 and 4e-14).
 C_U_RTOL = 1e-12
 #: The C client's y error over the one-ulp floor (module docstring; measured 0.97): the floor is
 #: the rounding chaos of one perturbation, the C client perturbs every tick by a few ulp.
