@@ -12,7 +12,7 @@ import tolerance_audit
 from rerun.chunk import RrdReader
 
 from harness.config import ControlConfig
-from harness.sim.truss import TrussSpec, build_truss, modal_damping_matrix, normal_modes
+from harness.sim.truss import TrussGeometry, TrussSpec, build_truss, modal_damping_matrix, normal_modes
 from moms.lqg import feedback_sets
 
 del harness
@@ -102,3 +102,9 @@ def rrd_rows(path: Path) -> dict[tuple[str, bool], int]:
         key = (chunk.entity_path, chunk.is_static)
         rows[key] = rows.get(key, 0) + chunk.num_rows
     return rows
+
+
+@pytest.fixture(scope="module")
+def geometry(truss):
+    """Its ``TrussGeometry``, as a recording stores it."""
+    return TrussGeometry.from_truss(truss)

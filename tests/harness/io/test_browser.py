@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-from rerun.chunk import RrdReader
 
+from conftest import rrd_rows
 from harness.io.mcap_schema import TOPIC_U, TOPIC_W, TOPIC_Y
 from harness.io.mcap_writer import McapRecorder
 from harness.io.viewer import APPLICATION_ID, open_viewer
@@ -54,7 +54,7 @@ from harness.io.view import (
     replay,
     truss_bounds,
 )
-from harness.sim.truss import TrussGeometry, build_truss, normal_modes
+from harness.sim.truss import TrussGeometry, normal_modes
 
 pytestmark = pytest.mark.slow
 
@@ -190,15 +190,6 @@ def viewer_logs(b: bytes) -> list[tuple[str, str, str]]:
 # --------------------------------------------------------------------------- data
 
 
-def rrd_rows(path: Path) -> dict[tuple[str, bool], int]:
-    """{(entity, static): rows} of an .rrd file."""
-    rows: dict[tuple[str, bool], int] = {}
-    for chunk in RrdReader(path).stream().to_chunks():
-        key = (chunk.entity_path, chunk.is_static)
-        rows[key] = rows.get(key, 0) + chunk.num_rows
-    return rows
-
-
 def synthetic_run(truss, *, seed: int = 20261216) -> dict[str, np.ndarray]:
     """A plausible closed loop without simulation: the three lowest modes, slowly modulated.
 
@@ -236,16 +227,6 @@ def log_run(truss, data: dict, mcap: Path, view: RunView, *, pause_s: float = 0.
             time.sleep(pause_s)
         view.flush()
         rec.add_metadata(VIEW_METADATA, view.view_metadata())
-
-
-@pytest.fixture(scope="module")
-def truss():
-    return build_truss()
-
-
-@pytest.fixture(scope="module")
-def geometry(truss):
-    return TrussGeometry.from_truss(truss)
 
 
 @pytest.fixture(scope="module")

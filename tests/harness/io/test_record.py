@@ -51,16 +51,6 @@ FRAME_RATE_HZ = 30.0
 REPO = Path(__file__).resolve().parents[3]
 
 
-@pytest.fixture(scope="module")
-def truss():
-    return build_truss()
-
-
-@pytest.fixture(scope="module")
-def geometry(truss):
-    return TrussGeometry.from_truss(truss)
-
-
 @pytest.mark.parametrize("spec", [TrussSpec(), TrussSpec(n_bays=3, pattern="x-braced", fixed_nodes=(), actuators=(("t3", "z"),),
                                                    extra_sensors=(("b1", "x"),))],
                          ids=["truss36", "x-braced free-free"])

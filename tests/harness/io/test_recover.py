@@ -44,7 +44,7 @@ from harness.io.mcap_schema import (
 from harness.io.mcap_writer import McapRecorder
 from harness.io.partial_files import partial_path
 from harness.io.viewer import rerun_binary
-from harness.sim.truss import TrussGeometry, build_truss
+from harness.sim.truss import TrussGeometry
 
 REPO = Path(__file__).resolve().parents[3]
 #: The harness's own lookup (bundled with rerun-sdk, a dependency): found without an activated venv.
@@ -221,11 +221,6 @@ def test_sigkilled_run_leaves_a_partial_file_that_recovers_its_complete_chunks(t
 
 
 # --------------------------------------------------------------------------- cuts of a finished file
-
-
-@pytest.fixture(scope="module")
-def truss():
-    return build_truss()
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,7 @@ from harness.io.mcap_schema import TOPIC_U, TOPIC_W, TOPIC_Y
 from harness.io.mcap_writer import McapRecorder
 from harness.io.partial_files import partial_path
 from harness.io.viewer import ViewerError, open_viewer, rerun_binary
-from harness.sim.truss import TrussGeometry, build_truss
+from harness.sim.truss import build_truss
 from harness.io.view import (
     AUTO_DISPLAY_FRACTION,
     DEFAULT_FLUSH_EVERY_S,
@@ -92,16 +92,6 @@ def rrd_content(path) -> dict:
                 entry[name] = [values[i] for i in order]
         out[key] = entry
     return out
-
-
-@pytest.fixture(scope="module")
-def truss():
-    return build_truss()
-
-
-@pytest.fixture(scope="module")
-def geometry(truss):
-    return TrussGeometry.from_truss(truss)
 
 
 @pytest.fixture(scope="module")
