@@ -24,6 +24,10 @@ from harness.config import MAX_SEED, STAGES, Config, ConfigError, config_from_di
 
 #: The grid's group name of the top-level ``[campaign.grid]``.
 MAIN_GROUP = "main"
+#: The cell value (and ``cells.csv`` column) naming a cell's ``[[campaign.geometry]]``.
+GEOMETRY_KEY = "geometry"
+#: Characters of a geometry name (it is part of the cell directory names).
+GEOMETRY_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_+.-")
 
 #: The built-in campaign (``harness campaign`` without ``--config``), sized for <= 30 min on 2 cores:
 #: a cell through ``control`` takes ~50 s single-process with the default 41-point rho grid and
@@ -69,6 +73,16 @@ class Group:
     n_seeds: int
     stages: tuple[str, ...]
     grid: tuple[tuple[str, tuple[object, ...]], ...]
+    geometries: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """One entry of ``[[campaign.geometry]]``: a name, a description and run-config overrides (a nested dict)."""
+
+    name: str
+    description: str
+    overrides: dict
 
 
 @dataclass(frozen=True)
@@ -102,11 +116,12 @@ class Campaign:
     recordings: bool
     cells: tuple[Cell, ...]
     source: str
+    geometries: tuple[Geometry, ...] = ()
 
     @property
     def grid_keys(self) -> tuple[str, ...]:
-        """Every grid axis of every group, in order of first appearance."""
-        out: list[str] = []
+        """Every grid axis of every group, in order of first appearance (``geometry`` first if listed)."""
+        out: list[str] = [GEOMETRY_KEY] if self.geometries else []
         for g in self.groups:
             out += [k for k, _ in g.grid if k not in out]
         return tuple(out)
@@ -184,9 +199,15 @@ def _cell_id(values: Sequence[tuple[str, object]], seed_index: int) -> str:
 
 
 def _group(raw: Mapping, *, name: str, seeds_default: object, stages_default: object) -> tuple[Group, object]:
-    unknown = sorted(set(raw) - {"name", "seeds", "stages", "grid"})
+    unknown = sorted(set(raw) - {"name", "seeds", "stages", "grid", "geometries"})
     if unknown:
-        raise CampaignError(f"unknown key {unknown[0]!r} in campaign group {name!r}; valid keys: grid, name, seeds, stages")
+        raise CampaignError(f"unknown key {unknown[0]!r} in campaign group {name!r}; valid keys: geometries, grid, name, "
+                            "seeds, stages")
+    geometries = raw.get("geometries")
+    if geometries is not None and (not isinstance(geometries, list) or not geometries
+                                   or not all(isinstance(x, str) for x in geometries)):
+        raise CampaignError(f"campaign group {name!r}: geometries = {geometries!r}: must be a non-empty list of "
+                            "[[campaign.geometry]] names")
     seeds = raw.get("seeds", seeds_default)
     stages = raw.get("stages", stages_default)
     if not isinstance(stages, list) or not all(isinstance(s, str) for s in stages):
@@ -205,7 +226,8 @@ def _group(raw: Mapping, *, name: str, seeds_default: object, stages_default: ob
     n = seeds if isinstance(seeds, int) else len(seeds)
     if n < 1:
         raise CampaignError(f"campaign seeds = {seeds!r}: need at least one seed")
-    return Group(name=name, n_seeds=n, stages=tuple(stages), grid=tuple(axes)), seeds
+    return Group(name=name, n_seeds=n, stages=tuple(stages), grid=tuple(axes),
+                 geometries=None if geometries is None else tuple(geometries)), seeds
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict:
@@ -236,11 +258,11 @@ def _check_grid_keys(groups: Sequence[Group], *, recordings: bool) -> None:
                                     "false sets it to 'none' in every cell; set campaign.recordings = true")
 
 
-def _check_size(groups: Sequence[Group]) -> None:
+def _check_size(groups: Sequence[Group], geometries: Sequence[Geometry] = ()) -> None:
     """Refuse a campaign of more than ``harness.limits.MAX_CELLS`` cells before expanding it."""
     total = 0
     for g in groups:
-        n = g.n_seeds
+        n = g.n_seeds * max(1, len(g.geometries or geometries))
         for _, values in g.grid:
             n *= len(values)
         total += n
@@ -271,20 +293,71 @@ def parse_campaign(data: Mapping, *, source: str = "<dict>", cancel: CancelToken
     camp = data.get("campaign")
     if not isinstance(camp, Mapping):
         raise CampaignError("the campaign file needs a [campaign] table (seeds, stages, [campaign.grid])")
-    unknown = sorted(set(camp) - {"seeds", "stages", "grid", "group", "recordings"})
+    unknown = sorted(set(camp) - {"seeds", "stages", "grid", "group", "recordings", "geometry"})
     if unknown:
-        raise CampaignError(f"unknown key {unknown[0]!r} in [campaign]; valid keys: grid, group, recordings, seeds, stages")
+        raise CampaignError(f"unknown key {unknown[0]!r} in [campaign]; valid keys: geometry, grid, group, recordings, "
+                            "seeds, stages")
     base = expand_dotted(data.get("base", {}))
     recordings = camp.get("recordings", False)
     if not isinstance(recordings, bool):
         raise CampaignError(f"campaign.recordings = {recordings!r}: must be true or false")
     groups, seeds_raw = _groups(camp)
+    geometries = _geometries(camp.get("geometry", []), groups)
     _check_grid_keys(groups, recordings=recordings)
-    _check_size(groups)
+    _check_size(groups, geometries)
     seeds = _seeds(base, seeds_raw, groups)
-    cells = _cells(groups, base, seeds, recordings=recordings, cancel=cancel)
+    cells = _cells(groups, base, seeds, geometries, recordings=recordings, cancel=cancel)
     return Campaign(groups=tuple(groups), seeds=seeds, base=base, recordings=recordings, cells=tuple(cells.values()),
-                    source=source)
+                    source=source, geometries=geometries)
+
+
+def _geometries(raw: object, groups: Sequence[Group]) -> tuple[Geometry, ...]:
+    """The ``[[campaign.geometry]]`` list, validated: names, overrides, the groups' ``geometries`` subsets."""
+    if not isinstance(raw, list):
+        raise CampaignError("campaign.geometry must be an array of tables ([[campaign.geometry]] with name and "
+                            "run-config keys)")
+    out: list[Geometry] = []
+    for i, entry in enumerate(raw):
+        if not isinstance(entry, Mapping):
+            raise CampaignError(f"campaign.geometry[{i}] = {entry!r}: must be a table ([[campaign.geometry]])")
+        name = entry.get("name")
+        if not isinstance(name, str) or not name or not set(name) <= GEOMETRY_NAME_CHARS:
+            raise CampaignError(f"campaign.geometry[{i}] name = {name!r}: must be a non-empty string of letters, "
+                                "digits and _ + . - (it names the cell directories)")
+        if any(g.name == name for g in out):
+            raise CampaignError(f"campaign.geometry name {name!r} is listed more than once; names must be distinct")
+        description = entry.get("description", "")
+        if not isinstance(description, str):
+            raise CampaignError(f"campaign.geometry {name!r}: description = {description!r}: must be a string")
+        overrides = expand_dotted({k: v for k, v in entry.items() if k not in ("name", "description")})
+        for key in _flatten(overrides):
+            top = key.split(".", 1)[0]
+            if top in OVERRIDDEN_KEYS:
+                raise CampaignError(f"campaign.geometry {name!r}: key {key!r}: {OVERRIDDEN_KEYS[top]}")
+            if top == "stages":
+                raise CampaignError(f"campaign.geometry {name!r}: key 'stages': stages are set in [campaign] or a "
+                                    "[[campaign.group]] (whose geometries = [...] picks the geometries)")
+            for g in groups:
+                if any(key == k or key.startswith(k + ".") or k.startswith(key + ".") for k, _ in g.grid):
+                    raise CampaignError(f"campaign.geometry {name!r}: key {key!r} is also a grid axis of campaign group "
+                                        f"{g.name!r}; set it in one place")
+        out.append(Geometry(name=name, description=description, overrides=overrides))
+    names = [g.name for g in out]
+    for g in groups:
+        for n in g.geometries or ():
+            if n not in names:
+                raise CampaignError(f"campaign group {g.name!r}: geometries: {n!r} is not a [[campaign.geometry]] name"
+                                    + (f"; names: {', '.join(names)}" if names else " (the campaign lists none)"))
+    return tuple(out)
+
+
+def _merge(dst: dict, src: Mapping) -> None:
+    """Deep-merge the nested dict ``src`` into ``dst`` (values of ``src`` win)."""
+    for k, v in src.items():
+        if isinstance(v, Mapping) and isinstance(dst.get(k), dict):
+            _merge(dst[k], v)
+        else:
+            dst[k] = copy.deepcopy(v)
 
 
 def _groups(camp: Mapping) -> tuple[list[Group], object]:
@@ -340,11 +413,14 @@ def _seeds(base: Mapping, seeds_raw: object, groups: Sequence[Group]) -> tuple[i
 
 
 def _cell_config(g: Group, base: Mapping, values: Sequence[tuple[str, object]], seed: int, *,
-                 recordings: bool) -> tuple[Config, dict]:
-    """(validated config, its dict) of the cell of group ``g`` at grid ``values`` and ``seed``."""
+                 recordings: bool, geometry: Geometry | None = None) -> tuple[Config, dict]:
+    """(validated config, its dict) of the cell of group ``g`` at ``geometry``, grid ``values`` and ``seed``."""
     d = copy.deepcopy(dict(base))
+    if geometry is not None:
+        _merge(d, geometry.overrides)
     for key, v in values:
-        _set_dotted(d, key, v)
+        if key != GEOMETRY_KEY:
+            _set_dotted(d, key, v)
     d["seed"] = seed
     d["workers"] = 1
     if not recordings:
@@ -356,15 +432,22 @@ def _cell_config(g: Group, base: Mapping, values: Sequence[tuple[str, object]], 
         raise CampaignError(f"campaign group {g.name!r} ({where}): {exc}") from None
 
 
-def _cells(groups: Sequence[Group], base: Mapping, seeds: Sequence[int], *, recordings: bool,
-           cancel: CancelToken | None) -> dict[str, Cell]:
-    """Every cell by id; a cell equal to an earlier group's (same config and seed) extends its stage list."""
+def _cells(groups: Sequence[Group], base: Mapping, seeds: Sequence[int], geometries: Sequence[Geometry] = (), *,
+           recordings: bool, cancel: CancelToken | None) -> dict[str, Cell]:
+    """Every cell by id; a cell equal to an earlier group's (same config and seed) extends its stage list.
+
+    With ``[[campaign.geometry]]`` entries every group is crossed with its geometries (all, or the
+    group's ``geometries``); the geometry is the cell's first value (``geometry = <name>``).
+    """
     cells: dict[str, Cell] = {}
     by_key: dict[str, str] = {}
+    by_name = {geo.name: geo for geo in geometries}
     for g in groups:
         keys = [k for k, _ in g.grid]
-        for combo in itertools.product(*(v for _, v in g.grid)):
-            values = tuple(zip(keys, combo, strict=True))
+        geos = [by_name[n] for n in g.geometries] if g.geometries else list(geometries) or [None]
+        for geo, combo in itertools.product(geos, itertools.product(*(v for _, v in g.grid))):
+            values = ((() if geo is None else ((GEOMETRY_KEY, geo.name),))
+                      + tuple(zip(keys, combo, strict=True)))
             for k in range(g.n_seeds):
                 if cancel is not None:
                     cancel.check()
@@ -373,10 +456,14 @@ def _cells(groups: Sequence[Group], base: Mapping, seeds: Sequence[int], *, reco
                     raise CampaignError(f"campaign group {g.name!r}: the cell id {cid[:40]!r}... has {len(cid.encode())} "
                                         f"bytes; at most {MAX_CELL_ID_BYTES} (a directory name, with room for "
                                         "'.log' and the names --force adds); use shorter grid values")
-                cfg, d = _cell_config(g, base, values, seeds[k], recordings=recordings)
+                cfg, d = _cell_config(g, base, values, seeds[k], recordings=recordings, geometry=geo)
                 ident = json.dumps({**_flatten(d), "stages": None}, sort_keys=True, default=str)
                 if ident in by_key:  # same run as an earlier group's cell: keep the longer stage list
                     prev = cells[by_key[ident]]
+                    prev_geo = dict(prev.values).get(GEOMETRY_KEY)
+                    if geo is not None and prev_geo != geo.name:
+                        raise CampaignError(f"campaign.geometry {geo.name!r} gives the same run configuration as "
+                                            f"{prev_geo!r}; drop one of them")
                     if len(cfg.stages) > len(prev.config.stages):
                         cells[prev.cell_id] = dataclasses.replace(prev, config=cfg)
                     continue

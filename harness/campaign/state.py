@@ -176,7 +176,10 @@ class CampaignState:
         doc = {"format": CAMPAIGN_FORMAT, "source": camp.source, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "seeds": list(camp.seeds), "recordings": camp.recordings, "base": camp.base,
                "groups": [{"name": g.name, "seeds": g.n_seeds, "stages": list(g.stages),
-                           "grid": {k: list(v) for k, v in g.grid}} for g in camp.groups],
+                           "grid": {k: list(v) for k, v in g.grid},
+                           **({} if g.geometries is None else {"geometries": list(g.geometries)})} for g in camp.groups],
+               **({"geometries": [{"name": x.name, "description": x.description, "overrides": x.overrides}
+                                  for x in camp.geometries]} if camp.geometries else {}),
                "counts": self.counts(), "cells": self.cells}
         write_text(self.root / CAMPAIGN_JSON, json.dumps(doc, indent=1, default=str) + "\n")
 
