@@ -442,6 +442,7 @@ def _cells(groups: Sequence[Group], base: Mapping, seeds: Sequence[int], geometr
     cells: dict[str, Cell] = {}
     by_key: dict[str, str] = {}
     by_name = {geo.name: geo for geo in geometries}
+    resolved_geo: dict[str, str] = {}  # resolved config (without stages) -> the geometry that gave it
     for g in groups:
         keys = [k for k, _ in g.grid]
         geos = [by_name[n] for n in g.geometries] if g.geometries else list(geometries) or [None]
@@ -457,13 +458,14 @@ def _cells(groups: Sequence[Group], base: Mapping, seeds: Sequence[int], geometr
                                         f"bytes; at most {MAX_CELL_ID_BYTES} (a directory name, with room for "
                                         "'.log' and the names --force adds); use shorter grid values")
                 cfg, d = _cell_config(g, base, values, seeds[k], recordings=recordings, geometry=geo)
+                if geo is not None:
+                    resolved = repr(dataclasses.replace(cfg, stages=()))
+                    if resolved_geo.setdefault(resolved, geo.name) != geo.name:
+                        raise CampaignError(f"campaign.geometry {geo.name!r} gives the same run configuration as "
+                                            f"{resolved_geo[resolved]!r}; drop one of them")
                 ident = json.dumps({**_flatten(d), "stages": None}, sort_keys=True, default=str)
                 if ident in by_key:  # same run as an earlier group's cell: keep the longer stage list
                     prev = cells[by_key[ident]]
-                    prev_geo = dict(prev.values).get(GEOMETRY_KEY)
-                    if geo is not None and prev_geo != geo.name:
-                        raise CampaignError(f"campaign.geometry {geo.name!r} gives the same run configuration as "
-                                            f"{prev_geo!r}; drop one of them")
                     if len(cfg.stages) > len(prev.config.stages):
                         cells[prev.cell_id] = dataclasses.replace(prev, config=cfg)
                     continue
