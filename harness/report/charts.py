@@ -304,3 +304,60 @@ def plot_delay_study(labels: Sequence[str], sigma_y: np.ndarray, estimate: np.nd
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     _save(fig, path)
+
+
+#: Fraction of the curves (seeds) that must cover a sigma_u point for a ratio band to be drawn there.
+RATIO_BAND_COVERAGE = 0.5
+#: Points of the common sigma_u grid of the ratio bands.
+RATIO_BAND_POINTS = 80
+
+
+def plot_truth_ratio(panels: Sequence[tuple[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]]], path: Path, *,
+                     n_cols: int, title: str) -> None:
+    """sigma_y(ROM) / sigma_y(full truth) at matched sigma_u against sigma_u, one panel per (feedback, N_C).
+
+    Each method has one curve per seed: one curve is drawn as a line; several as the median and the
+    5-95 % band across seeds on a common log sigma_u grid (where at least ``RATIO_BAND_COVERAGE`` of
+    them reach). A ratio of 1 is the full-order design on the truth; above 1 the ROM's design lets
+    more output through at the same control effort.
+
+    Parameters
+    ----------
+    panels : (panel title, {method label: [(sigma_u in N^2, log10 ratio), ...]}), row-major.
+    path : the PNG. n_cols : panels per row. title : the figure's title.
+    """
+    n_rows = max(1, -(-len(panels) // n_cols))
+    fig, axs = plt.subplots(n_rows, n_cols, figsize=(4.6 * n_cols, 3.4 * n_rows), squeeze=False)
+    for ax, (name, by_method) in zip(axs.ravel(), panels, strict=False):
+        for m, curves in by_method.items():
+            curves = [c for c in curves if c is not None and len(c[0]) >= 2]
+            if not curves:
+                continue
+            if len(curves) == 1:
+                ax.semilogx(curves[0][0], 10 ** curves[0][1], lw=1.2, label=m)
+                continue
+            g = np.logspace(np.log10(min(u[0] for u, _ in curves)), np.log10(max(u[-1] for u, _ in curves)),
+                            RATIO_BAND_POINTS)
+            ys = np.full((len(curves), len(g)), np.nan)
+            for i, (u, lr) in enumerate(curves):
+                inside = (g >= u[0]) & (g <= u[-1])
+                ys[i, inside] = np.interp(np.log10(g[inside]), np.log10(u), lr)
+            ok = np.isfinite(ys).mean(axis=0) >= RATIO_BAND_COVERAGE
+            if not ok.any():
+                continue
+            q = 10 ** np.nanpercentile(ys[:, ok], [5, 50, 95], axis=0)
+            line, = ax.semilogx(g[ok], q[1], lw=1.2, label=f"{m} (median, {len(curves)} seeds)")
+            ax.fill_between(g[ok], q[0], q[2], color=line.get_color(), alpha=0.2)
+        ax.set_yscale("log")
+        ax.axhline(1.0, color="k", lw=0.6, ls="--")
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("$\\sigma_u$, N$^2$", fontsize=8)
+        ax.set_ylabel("$\\sigma_y$(ROM) / $\\sigma_y$(full truth)", fontsize=8)
+        ax.grid(True, which="both", lw=0.3)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    for ax in axs.ravel()[len(panels):]:
+        ax.set_visible(False)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from harness.config import Config
-from harness.report.claims import claims_markdown, table2_comparison_markdown
-from harness.report.tables import table_to_markdown
+from harness.report.claims import (claims_markdown, paper_distance_markdown, table1_comparison_markdown,
+                                   table2_comparison_markdown)
+from harness.report.stage_figures import TRUTH_RATIO_FIGURE
 from harness.stages.closed_loop import (BURN_IN_TIME_CONSTANTS, CHECKS, MIN_RUN_TIME_CONSTANTS, ClosedLoopResult,
                                        check_text)
 from harness.stages.verdicts import FAMILY_ALPHA
 from harness.stages.control import ControlResult
+from harness.stages.paper import paper_distance
 from harness.stages.identify import IdentifyResult, kbar_error_text
 
 
@@ -195,13 +197,15 @@ Seed {cfg.seed}. Every number below was computed in this run; the paper's values
 
 ## Table 1: modal controllability measures (normalized to 1)
 
-{table_to_markdown(control.table1)}
-The paper's Table 1 has MOMS 1.0000, 0.7410, 0.4497, ...; MT-MSV 1.0000, 0.8514, 0.5379, ...; MT-MSM 1.0000,
-0.1512, 0.0774, ... (its truss; the orderings, not the values, are comparable).
+Beside the paper's (mode: normalized measure; its truss, whose Fig. 2 is not in its text); this run's whole
+table (up to N_C = {ctl.table1_n_c}) is table1.md / table1.csv:
+
+{table1_comparison_markdown(control.table1)}
 
 ## Table 2: error in ROM static completeness (Eq. 29)
 
 {table2_comparison_markdown(control.table2)}
+{paper_distance_markdown(paper_distance(control.table1, control.table2))}
 ## The paper's statements
 
 {claims_markdown(control.claims)}
@@ -212,6 +216,12 @@ rho from {ctl.rho_min:g} to {ctl.rho_max:g} ({ctl.n_rho} values, log-spaced; sig
 full-order designs on the identified model and on the truth.
 
 {figs}
+
+Where the methods differ: sigma_y(ROM) / sigma_y(full-order design on the truth) at matched sigma_u, against sigma_u
+(each curve interpolated in log-log on the common sigma_u range, as the claims compare curves; 1 is the full-order
+design, above 1 the ROM's controller lets more output through for the same control effort):
+
+![sigma_y ratio to the full truth]({TRUTH_RATIO_FIGURE})
 
 ROM frequency responses against the truth: {", ".join(f"figures/rom_frf_nc{n}.png" for n in ctl.rom_sizes)}.
 """

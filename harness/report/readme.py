@@ -23,7 +23,7 @@ from harness.config import Config, to_toml
 from harness.io.artifacts import load_summary
 from harness.io.rundir import read_manifest, write_text
 from harness.jsonable import JSON_FORM, KEYED, from_json, to_json
-from harness.report.claims import PAPER_TABLE2
+from harness.stages.paper import PAPER_TABLE2
 from harness.stages.closed_loop_summary import CaseSummary, ChecksSummary
 from harness.stages.identify import IdentifySummary
 from moms.methods import Method

@@ -8,6 +8,7 @@ import numpy as np
 from harness.config import Config
 from harness.io.rundir import RunDir
 from harness.report import charts
+from harness.stages.claims import log_ratio_curve
 from harness.stages.closed_loop import SIMULATED, ClosedLoopResult
 from harness.stages.control import FULL_IDENTIFIED, FULL_TRUTH, ControlResult
 from harness.stages.identify import IdentifyResult
@@ -19,6 +20,8 @@ from moms.frequency_response import freq_response
 #: Paper figure numbers of the sigma_y vs sigma_u plots, by (feedback, large/small ROM).
 PAPER_FIGS = {("collocated", 0): "Fig. 6", ("collocated", 1): "Fig. 7", ("noncollocated", 0): "Fig. 8",
               ("noncollocated", 1): "Fig. 9", ("hybrid", 0): "Fig. 10", ("hybrid", 1): "Fig. 11"}
+#: The run's figure of sigma_y(ROM) / sigma_y(full truth) at matched sigma_u (issue 21).
+TRUTH_RATIO_FIGURE = "figures/lqg_ratio_to_truth.png"
 #: Frequency grid of the frequency-response overlays, rad/s (0.5 to 400 Hz).
 FRF_GRID = np.logspace(np.log10(2 * np.pi * 0.5), np.log10(2 * np.pi * 400), 1500)
 
@@ -70,6 +73,20 @@ def overlay_channels(plant: PlantResult) -> list[tuple[int, int]]:
     return list(dict.fromkeys(out))
 
 
+def truth_ratio_panels(sweeps, *, feedback_sets, sizes, methods) -> list:
+    """The panels of ``charts.plot_truth_ratio``: per (feedback set, N_C), each method's log10 ratio curve per sweep.
+
+    Parameters
+    ----------
+    sweeps : the LQG sweep rows of each run (one per seed). feedback_sets, sizes : the panels.
+    methods : ROM method labels (as in the rows).
+    """
+    return [(f"{fb}, N_C = {n_c}",
+             {m: [log_ratio_curve(rows, m, FULL_TRUTH, n_c_a=n_c, n_c_b=None, feedback=fb) for rows in sweeps]
+              for m in methods})
+            for fb in feedback_sets for n_c in sizes]
+
+
 def plot_control(run: RunDir, res: ControlResult, plant: PlantResult, cfg: Config) -> None:
     """Figs. 6-11 (sigma_y vs sigma_u per feedback set and ROM size) and ROM frequency responses."""
     ctl, truss = cfg.control, plant.truss
@@ -80,6 +97,10 @@ def plot_control(run: RunDir, res: ControlResult, plant: PlantResult, cfg: Confi
             charts.plot_lqg_tradeoff(roms, feedback=fb, n_c=n_c, references=refs,
                                      path=run.path(f"figures/lqg_{fb}_nc{n_c}.png"),
                                      paper_fig=PAPER_FIGS.get((fb, i), ""))
+    charts.plot_truth_ratio(truth_ratio_panels([res.sweep], feedback_sets=ctl.feedback_sets, sizes=res.rom_sizes,
+                                               methods=[m for m in dict.fromkeys(r.method for r in roms)]),
+                            run.path(TRUTH_RATIO_FIGURE), n_cols=len(res.rom_sizes),
+                            title="sigma_y(ROM) / sigma_y(full-order design on the truth) at matched sigma_u")
     truth_ss = plant.truth.second_order.state_space()
     g_truth = freq_response(truth_ss.a, truth_ss.b, truth_ss.c, FRF_GRID)
     channels = overlay_channels(plant)

@@ -196,28 +196,50 @@ class CurveComparison:
     sigma_u_range: tuple[float, float]
 
 
-def compare_curves(rows: Sequence[SweepRow], a: str, b: str, *, n_c: int, feedback: str) -> CurveComparison | None:
-    """Mean log10 ratio sigma_y(a) / sigma_y(b) at equal sigma_u, overall and at high effort.
+def log_ratio_curve(rows: Sequence[SweepRow], a: str, b: str, *, n_c_a: int | None, n_c_b: int | None, feedback: str,
+                    points: int = N_COMPARE) -> tuple[np.ndarray, np.ndarray] | None:
+    """log10 sigma_y(a) / sigma_y(b) at equal sigma_u, on the curves' common sigma_u range.
 
-    Negative means ``a`` suppresses the output better (lower curve) for the same control effort.
-    Curves are interpolated in log-log on their common sigma_u range; ``None`` if a curve has fewer
-    than ``MIN_CURVE_POINTS`` stable designs or there is no common range.
+    Each curve (``curve``) is interpolated linearly in log-log at ``points`` log-spaced sigma_u; ``None``
+    if a curve has fewer than ``MIN_CURVE_POINTS`` stable designs or there is no common range.
 
     Parameters
     ----------
-    rows : LQG sweep rows. a, b : method labels. n_c : ROM order. feedback : feedback set name.
+    rows : LQG sweep rows. a, b : method labels. n_c_a, n_c_b : their orders (``None``: any, e.g. a full model).
+    feedback : feedback set name. points : grid size.
+
+    Returns
+    -------
+    ((points,) sigma_u in N^2, (points,) log10 ratio), or ``None``.
     """
-    ua, ya = curve(rows, a, n_c, feedback)
-    ub, yb = curve(rows, b, n_c, feedback)
+    ua, ya = curve(rows, a, n_c_a, feedback)
+    ub, yb = curve(rows, b, n_c_b, feedback)
     if len(ua) < MIN_CURVE_POINTS or len(ub) < MIN_CURVE_POINTS:
         return None
     lo, hi = max(ua[0], ub[0]), min(ua[-1], ub[-1])
     if not hi > lo:
         return None
-    g = np.logspace(np.log10(lo), np.log10(hi), N_COMPARE)
+    g = np.logspace(np.log10(lo), np.log10(hi), points)
     la = np.interp(np.log10(g), np.log10(ua), np.log10(ya))
     lb = np.interp(np.log10(g), np.log10(ub), np.log10(yb))
-    d = la - lb
+    return g, la - lb
+
+
+def compare_curves(rows: Sequence[SweepRow], a: str, b: str, *, n_c: int, feedback: str) -> CurveComparison | None:
+    """Mean log10 ratio sigma_y(a) / sigma_y(b) at equal sigma_u, overall and at high effort.
+
+    Negative means ``a`` suppresses the output better (lower curve) for the same control effort.
+    The ratio is ``log_ratio_curve`` at ``N_COMPARE`` points; ``None`` without its evidence.
+
+    Parameters
+    ----------
+    rows : LQG sweep rows. a, b : method labels. n_c : ROM order. feedback : feedback set name.
+    """
+    rc = log_ratio_curve(rows, a, b, n_c_a=n_c, n_c_b=n_c, feedback=feedback)
+    if rc is None:
+        return None
+    g, d = rc
+    lo, hi = g[0], g[-1]
     high = np.log10(g) >= np.log10(hi) - HIGH_EFFORT_FRACTION * (np.log10(hi) - np.log10(lo))
     return CurveComparison(mean_log_ratio=float(d.mean()), high_effort_log_ratio=float(d[high].mean()),
                            low_mid_effort_log_ratio=float(d[~high].mean()), sigma_u_range=(float(lo), float(hi)))
