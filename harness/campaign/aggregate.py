@@ -24,7 +24,9 @@ from harness.io.artifacts import load_result
 from harness.io.rundir import read_manifest, write_text
 from harness.progress import Reporter
 from harness.report.campaign import CampaignSetting, slug, summary_markdown
+from harness.report.geometry import claims_matrix, matrix_csv
 from harness.stages.claims import curve
+from harness.stages.paper import paper_distance
 from harness.stages.closed_loop import DESIGN_FAILED, UNSTABLE, ClosedLoopResult
 from harness.stages.control import ControlResult
 from harness.stages.identify import IdentifyResult
@@ -32,6 +34,8 @@ from moms.methods import Method
 
 #: Effort levels of the LQG comparison: fractions of each cell's common log10 sigma_u range.
 EFFORT_FRACTIONS = {"low": 1.0 / 6.0, "mid": 0.5, "high": 5.0 / 6.0}
+#: The claims x setting matrix (``harness.report.geometry.matrix_csv``), beside ``cells.csv``.
+CLAIMS_MATRIX_CSV = "claims_matrix.csv"
 #: The stages whose results aggregation loads.
 LOADED_STAGES = ("identify", "control", "closed_loop")
 
@@ -152,7 +156,8 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
     ``modes_missed`` (truth modes without a match), ``missed_truth_modes``,
     ``max_abs_freq_err_percent``, ``Kbar_rel_err_percent``, ``static_completeness_percent`` (error
     norm) and ``static_completeness_percent_norm_difference``; Table 2 as
-    ``t2_<model>_<n_c>_pct`` (error norm, %); LQG as ``lqg_<feedback>_nc<n_c>_sigma_u_<level>`` (N^2)
+    ``t2_<model>_<n_c>_pct`` (error norm, %); the distance to the paper's Tables 1-2 (``harness.stages.paper``)
+    as ``paper_distance`` and its parts ``paper_distance_table1_measures`` / ``_table1_orderings`` / ``_table2``; LQG as ``lqg_<feedback>_nc<n_c>_sigma_u_<level>`` (N^2)
     and ``lqg_<feedback>_nc<n_c>_<method>_sigma_y_<level>`` ((m/s)^2), see ``lqg_at_effort``;
     closed loop as ``cl_<case>_z_sigma_y`` / ``_z_sigma_u``: (simulated - analytic sampled) / standard error,
     ``cl_<case>_verdict`` and the cell's closed-loop ``verdict`` ("passed" / "failed", ``harness.stages.verdicts``)
@@ -166,7 +171,7 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
     values = dict(c.values)
     row: dict[str, object] = {"cell_id": c.cell_id, "group": c.group}
     for k in camp.grid_keys:
-        row[k] = values.get(k, _config_value(c.config, k))
+        row[k] = values[k] if k in values else _config_value(c.config, k)
     row.update(seed_index=c.seed_index, seed=c.seed, stages="+".join(c.config.stages), status=data.status,
                wall_s=state.get("wall_s"), error=state.get("error") if data.status != COMPLETE else None)
     if data.status != COMPLETE:
@@ -181,6 +186,10 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
                    static_completeness_percent_norm_difference=ident.static_completeness_percent_norm_difference)
     for r in data.table2:
         row[f"t2_{slug(r.model)}{_t2_size(r)}_pct"] = r.percent_error_norm
+    if data.control is not None and data.control.table1:
+        pd = paper_distance(data.control.table1, data.control.table2)
+        row.update(paper_distance=pd.total, paper_distance_table1_measures=pd.table1_measures_dex,
+                   paper_distance_table1_orderings=pd.table1_order_mismatch, paper_distance_table2=pd.table2_dex)
     if data.sweep:
         row.update(_lqg_columns(data))
     if data.closed_loop is not None:
@@ -264,7 +273,8 @@ def settings(camp: Campaign, datas: Sequence[CellData], rows: Sequence[Mapping])
     for d, key in zip(datas, keys, strict=True):  # in the order of each setting's first complete cell
         if d.status == COMPLETE:
             out.setdefault(key, CampaignSetting(name=", ".join(f"{k} = {v}" for k, v in key) or "all cells",
-                                                cells=[], rows=[])).cells.append(d)
+                                                cells=[], rows=[],
+                                                label=", ".join(v for _, v in key) or "all cells")).cells.append(d)
     for r, key in zip(rows, keys, strict=True):
         if key in out:
             out[key].rows.append(r)
@@ -287,9 +297,13 @@ def aggregate(root: Path, camp: Campaign, *, progress: Reporter | None = None) -
     state = read_json(root / CAMPAIGN_JSON).get("cells", {})
     rows = [cell_row(d, state.get(d.cell.cell_id, {}), camp) for d in datas]
     write_text(root / CELLS_CSV, _csv_text(rows))
+    groups = settings(camp, datas, rows)
+    matrix = claims_matrix(groups)
+    write_text(root / CLAIMS_MATRIX_CSV, matrix_csv(matrix))
     path = root / SUMMARY_MD
-    write_text(path, summary_markdown(root / FIGURES, source=camp.source, datas=datas, rows=rows,
-                                      settings=settings(camp, datas, rows), efforts=EFFORT_FRACTIONS))
+    write_text(path, summary_markdown(root / FIGURES, source=camp.source, datas=datas, rows=rows, settings=groups,
+                                      efforts=EFFORT_FRACTIONS, matrix=matrix,
+                                      geometries={g.name: g.description for g in camp.geometries}))
     if progress is not None:
         progress.line(f"wrote {root / CELLS_CSV} ({len(rows)} cells) and {path}")
     return path

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.report import geometry
 from harness.stages.claims import CONFIDENCE, MIN_SEEDS, ClaimData, ClaimStat, claim_statistics, curve, t_interval
 from moms.methods import Method
 
@@ -22,6 +23,8 @@ from moms.methods import Method
 BAND_MIN_COVERAGE = 0.5
 #: Points of the sigma_u grid of the trade-off bands.
 BAND_POINTS = 80
+#: The claims x setting figure under ``figures/``.
+MATRIX_FIGURE = "claims_matrix.png"
 #: Cell status of a finished cell (the manifest's ``status``).
 COMPLETE = "complete"
 #: The identification figures of the summary: (label, its ``IdentificationFigures`` field).
@@ -38,6 +41,11 @@ class CampaignSetting:
     name: str
     cells: list
     rows: list
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
 
 
 def slug(text: str) -> str:
@@ -97,8 +105,10 @@ def verdict_counts(rows: Sequence[Mapping]) -> str:
 
 
 def summary_markdown(fig_dir: Path, *, source: str, datas: Sequence, rows: Sequence[Mapping],
-                     settings: Sequence[CampaignSetting], efforts: Mapping[str, float]) -> str:
-    """``summary.md``: cell counts, Table 2 and identification errors per noise level, LQG bands, claims.
+                     settings: Sequence[CampaignSetting], efforts: Mapping[str, float],
+                     matrix: geometry.ClaimsMatrix | None = None, geometries: Mapping[str, str] | None = None) -> str:
+    """``summary.md``: cell counts, the claims x setting matrix and the distance to the paper (more than one setting),
+    Table 2 and identification errors per noise level, per setting LQG and ratio bands and the claims.
 
     Parameters
     ----------
@@ -106,6 +116,8 @@ def summary_markdown(fig_dir: Path, *, source: str, datas: Sequence, rows: Seque
     source : where the campaign came from. datas : every cell's ``CellData``. rows : their ``cells.csv`` rows.
     settings : the complete cells by grid point.
     efforts : the LQG effort levels of ``cells.csv`` (fractions of the common log10 sigma_u range).
+    matrix : ``geometry.claims_matrix(settings)`` (computed here if ``None``).
+    geometries : ``[[campaign.geometry]]`` name -> description.
     """
     counts: dict[str, int] = {}
     for r in rows:
@@ -133,6 +145,9 @@ def summary_markdown(fig_dir: Path, *, source: str, datas: Sequence, rows: Seque
         out.append("No complete cell yet.\n")
         return "\n".join(out)
     fig_dir.mkdir(parents=True, exist_ok=True)
+    out += geometry.geometry_descriptions(geometries or {})
+    if len(settings) > 1:
+        out += _across_settings(fig_dir, settings, geometry.claims_matrix(settings) if matrix is None else matrix)
     by_noise: dict[float, list] = {}
     for d in done:
         by_noise.setdefault(float(d.cell.config.impulse.noise_rms_fraction), []).append(d)
@@ -141,6 +156,14 @@ def summary_markdown(fig_dir: Path, *, source: str, datas: Sequence, rows: Seque
     for s in settings:
         out += _setting_section(fig_dir, s)
     return "\n".join(out) + "\n"
+
+
+def _across_settings(fig_dir: Path, settings: Sequence[CampaignSetting], matrix: geometry.ClaimsMatrix) -> list[str]:
+    out: list[str] = []
+    if matrix.claims:
+        geometry.plot_matrix(fig_dir / MATRIX_FIGURE, matrix)
+        out += geometry.matrix_markdown(matrix, figure=f"figures/{MATRIX_FIGURE}")
+    return out + geometry.distance_markdown(settings, geometry.setting_distances(settings))
 
 
 def _table2_section(fig_dir: Path, done: Sequence, by_noise: Mapping[float, list]) -> list[str]:
@@ -195,6 +218,8 @@ def _setting_section(fig_dir: Path, s: CampaignSetting) -> list[str]:
                 fname = f"lqg_bands_{slug(s.name)}_{fb}_nc{n_c}.png"
                 if _plot_bands(fig_dir / fname, with_ctl, n_c=n_c, feedback=fb, title=f"{s.name}: {fb}, N_C = {n_c}"):
                     out.append(f"![LQG bands {fb} N_C {n_c}](figures/{fname})\n")
+        if (ratio := geometry.truth_ratio_figure(fig_dir, s, with_ctl)) is not None:
+            out.append(f"![sigma_y ratio to the full truth](figures/{ratio})\n")
         out.append("### The paper's claims across seeds\n")
         runs = [ClaimData(sweep=d.control.sweep, table2=d.control.table2, sizes=d.control.rom_sizes) for d in with_ctl]
         out.append(claims_table(claim_statistics(runs)))
