@@ -174,7 +174,7 @@ def plot_matrix(path: Path, m: ClaimsMatrix) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # lazy: as above
 
-    fig, ax = plt.subplots(figsize=(1.0 + 0.85 * len(m.settings), 0.9 + 0.36 * len(m.claims)))
+    fig, ax = plt.subplots(figsize=(max(6.0, 2.6 + 0.85 * len(m.settings)), 1.2 + 0.36 * len(m.claims)))
     for i, c in enumerate(m.claims):
         for j, s in enumerate(m.settings):
             st = m.stats.get((c, s))
@@ -188,7 +188,7 @@ def plot_matrix(path: Path, m: ClaimsMatrix) -> None:
     ax.set_yticks(np.arange(len(m.claims)) + 0.5, [f"C{i + 1}" for i in range(len(m.claims))], fontsize=7)
     handles = [plt.Rectangle((0, 0), 1, 1, color=col) for col in VERDICT_COLOURS.values()]
     ax.legend(handles, list(VERDICT_COLOURS), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("the paper's claims (rows, see summary.md) x setting: verdict and mean statistic", fontsize=8)
+    ax.set_title("claims (rows: C1.. in summary.md) x setting: verdict, mean statistic", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
