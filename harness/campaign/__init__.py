@@ -16,11 +16,19 @@ A campaign file is TOML::
     seeds = 3
     stages = ["plant", "impulse", "identify", "control", "closed_loop"]
 
+    [[campaign.geometry]]            # optional: a list of named run-config overrides
+    name = "ss9-h1-x"                # each crossed with the seeds and every group's grid
+    truss.pattern = "x-braced"
+    truss.fixed_nodes = ["b0", "b9"]
+
     [base]                           # any `harness run --config` keys (dotted or as tables)
     control.n_rho = 21
 
 The top-level ``[campaign]`` grid is the group ``main``; every ``[[campaign.group]]`` takes the
 top-level ``seeds`` and ``stages`` unless it sets its own, and an empty grid unless it sets one.
+``[[campaign.geometry]]`` entries (``name``, optional ``description``, run-config keys applied over
+``[base]`` and under the grid values) are crossed with every group's grid and seeds; a group's
+``geometries = [...]`` takes a subset. A cell's values then start with ``geometry = <name>``.
 A cell is (grid values, seed index); cells of different groups with the same configuration and
 seed are one cell, run with the longer stage list (so the closed-loop group above extends the
 first three seeds of ``main`` instead of repeating their chain).
