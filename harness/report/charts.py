@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -349,6 +350,8 @@ def plot_truth_ratio(panels: Sequence[tuple[str, dict[str, list[tuple[np.ndarray
             line, = ax.semilogx(g[ok], q[1], lw=1.2, label=f"{m} (median, {len(curves)} seeds)")
             ax.fill_between(g[ok], q[0], q[2], color=line.get_color(), alpha=0.2)
         ax.set_yscale("log")
+        for axis_fmt in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+            axis_fmt(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:.3g}"))
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
         ax.set_title(name, fontsize=8)
         ax.set_xlabel("$\\sigma_u$, N$^2$", fontsize=8)
