@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from harness.campaign.spec import Campaign, Cell, fmt_value
-from harness.campaign.state import CAMPAIGN_JSON, CELLS, CELLS_CSV, COMPLETE, FIGURES, PENDING, SUMMARY_MD, read_json
+from harness.campaign.state import (CAMPAIGN_JSON, CELLS, CELLS_CSV, CLAIMS_MATRIX_CSV, COMPLETE, FIGURES, PENDING,
+                                    SUMMARY_MD, read_json)
 from harness.config import Config
 from harness.io.artifacts import load_result
 from harness.io.rundir import read_manifest, write_text
@@ -34,8 +35,6 @@ from moms.methods import Method
 
 #: Effort levels of the LQG comparison: fractions of each cell's common log10 sigma_u range.
 EFFORT_FRACTIONS = {"low": 1.0 / 6.0, "mid": 0.5, "high": 5.0 / 6.0}
-#: The claims x setting matrix (``harness.report.geometry.matrix_csv``), beside ``cells.csv``.
-CLAIMS_MATRIX_CSV = "claims_matrix.csv"
 #: The stages whose results aggregation loads.
 LOADED_STAGES = ("identify", "control", "closed_loop")
 
@@ -157,7 +156,8 @@ def cell_row(data: CellData, state: Mapping, camp: Campaign) -> dict[str, object
     ``max_abs_freq_err_percent``, ``Kbar_rel_err_percent``, ``static_completeness_percent`` (error
     norm) and ``static_completeness_percent_norm_difference``; Table 2 as
     ``t2_<model>_<n_c>_pct`` (error norm, %); the distance to the paper's Tables 1-2 (``harness.stages.paper``)
-    as ``paper_distance`` and its parts ``paper_distance_table1_measures`` / ``_table1_orderings`` / ``_table2``; LQG as ``lqg_<feedback>_nc<n_c>_sigma_u_<level>`` (N^2)
+    as ``paper_distance`` and its parts ``paper_distance_table1_measures`` / ``_table1_orderings`` / ``_table2``;
+    LQG as ``lqg_<feedback>_nc<n_c>_sigma_u_<level>`` (N^2)
     and ``lqg_<feedback>_nc<n_c>_<method>_sigma_y_<level>`` ((m/s)^2), see ``lqg_at_effort``;
     closed loop as ``cl_<case>_z_sigma_y`` / ``_z_sigma_u``: (simulated - analytic sampled) / standard error,
     ``cl_<case>_verdict`` and the cell's closed-loop ``verdict`` ("passed" / "failed", ``harness.stages.verdicts``)

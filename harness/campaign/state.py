@@ -21,6 +21,8 @@ from harness.io.rundir import CONFIG, LOCK, PARTIAL, RunDirError, read_manifest,
 CAMPAIGN_JSON = "campaign.json"
 CELLS_CSV = "cells.csv"
 SUMMARY_MD = "summary.md"
+#: The claims x setting matrix (``harness.report.geometry.matrix_csv``), beside ``cells.csv``.
+CLAIMS_MATRIX_CSV = "claims_matrix.csv"
 CELLS = "cells"
 LOGS = "logs"
 FIGURES = "figures"
@@ -47,7 +49,7 @@ class CellOutcome:
 
 
 #: What a campaign directory holds besides temporaries (``harness.io.rundir.PARTIAL``): anything else is not ours.
-CAMPAIGN_ENTRIES = (CAMPAIGN_JSON, CELLS_CSV, SUMMARY_MD, CELLS, LOGS, FIGURES, LOCK)
+CAMPAIGN_ENTRIES = (CAMPAIGN_JSON, CELLS_CSV, SUMMARY_MD, CLAIMS_MATRIX_CSV, CELLS, LOGS, FIGURES, LOCK)
 
 
 def reset_cell_dir(d: Path) -> None:
