@@ -144,7 +144,7 @@ def matrix_markdown(m: ClaimsMatrix, *, figure: str | None) -> list[str]:
             cells.append("" if st is None else f"{VERDICT_MARKS[st.verdict]} {_g(shown_interval(st)[0])}")
         n_rep = len(m.verdicts(c)[REPRODUCED])
         n_all = sum(1 for s in m.settings if (c, s) in m.stats)
-        out.append(f"| {ids[c]} | " + " | ".join(cells) + f" | {n_rep} of {n_all} |")
+        out.append(f"| {ids[c]}: {c} | " + " | ".join(cells) + f" | {n_rep} of {n_all} |")
     out.append("")
     if figure:
         out.append(f"![claims x setting]({figure})\n")
