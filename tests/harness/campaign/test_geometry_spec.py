@@ -111,3 +111,14 @@ def test_shipped_geometry_campaign():
     assert len({c.truss.fixed_nodes for c in configs}) >= 2 and len({c.truss.n_bays for c in configs}) >= 3
     assert all(len(c.truss.actuators) == 3 and len(c.truss.extra_sensors) == 3 for c in configs)
     assert all(c.impulse.noise_rms_fraction == 0.05 and "control" in c.stages for c in configs)
+
+
+def test_paper_like_is_one_of_the_campaigns_geometries():
+    """models/paper_like.toml is a valid run config whose truss is that of one geometry of the shipped campaign."""
+    from harness.config import load_config
+
+    cfg = load_config(ROOT / "models" / "paper_like.toml")
+    camp = spec.load_campaign(GEOMETRY_CAMPAIGN)
+    assert "control" in cfg.stages
+    assert any(c.config.truss == cfg.truss and c.config.identification.order == cfg.identification.order
+               for c in camp.cells)
