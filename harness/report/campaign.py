@@ -151,6 +151,9 @@ def summary_markdown(fig_dir: Path, *, source: str, datas: Sequence, rows: Seque
     by_noise: dict[float, list] = {}
     for d in done:
         by_noise.setdefault(float(d.cell.config.impulse.noise_rms_fraction), []).append(d)
+    if len(settings) > 1:
+        out.append("The next two sections pool every setting at each noise level (per setting: the distance section "
+                   "above and each setting's section below).\n")
     out += _table2_section(fig_dir, done, by_noise)
     out += _identification_section(fig_dir, by_noise)
     for s in settings:
