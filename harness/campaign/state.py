@@ -21,6 +21,8 @@ from harness.io.rundir import CONFIG, LOCK, PARTIAL, RunDirError, read_manifest,
 CAMPAIGN_JSON = "campaign.json"
 CELLS_CSV = "cells.csv"
 SUMMARY_MD = "summary.md"
+#: The claims x setting matrix (``harness.report.geometry.matrix_csv``), beside ``cells.csv``.
+CLAIMS_MATRIX_CSV = "claims_matrix.csv"
 CELLS = "cells"
 LOGS = "logs"
 FIGURES = "figures"
@@ -47,7 +49,7 @@ class CellOutcome:
 
 
 #: What a campaign directory holds besides temporaries (``harness.io.rundir.PARTIAL``): anything else is not ours.
-CAMPAIGN_ENTRIES = (CAMPAIGN_JSON, CELLS_CSV, SUMMARY_MD, CELLS, LOGS, FIGURES, LOCK)
+CAMPAIGN_ENTRIES = (CAMPAIGN_JSON, CELLS_CSV, SUMMARY_MD, CLAIMS_MATRIX_CSV, CELLS, LOGS, FIGURES, LOCK)
 
 
 def reset_cell_dir(d: Path) -> None:
@@ -176,7 +178,10 @@ class CampaignState:
         doc = {"format": CAMPAIGN_FORMAT, "source": camp.source, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "seeds": list(camp.seeds), "recordings": camp.recordings, "base": camp.base,
                "groups": [{"name": g.name, "seeds": g.n_seeds, "stages": list(g.stages),
-                           "grid": {k: list(v) for k, v in g.grid}} for g in camp.groups],
+                           "grid": {k: list(v) for k, v in g.grid},
+                           **({} if g.geometries is None else {"geometries": list(g.geometries)})} for g in camp.groups],
+               **({"geometries": [{"name": x.name, "description": x.description, "overrides": x.overrides}
+                                  for x in camp.geometries]} if camp.geometries else {}),
                "counts": self.counts(), "cells": self.cells}
         write_text(self.root / CAMPAIGN_JSON, json.dumps(doc, indent=1, default=str) + "\n")
 
