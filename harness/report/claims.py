@@ -6,7 +6,6 @@ from collections.abc import Sequence
 
 from harness.stages.claims import Claim
 from harness.stages.paper import PAPER_TABLE1, PAPER_TABLE2, TABLE1_COLUMNS, PaperDistance, table2_key
-from moms.methods import Method
 from moms.reduction import Table1Row, Table2Row
 
 def claims_markdown(items: Sequence[Claim]) -> str:
