@@ -1,4 +1,5 @@
-"""Build the one compiled part: the native modal-damping callback ``harness.sim._damping``.
+"""Build the compiled parts: the native modal-damping callback ``harness.sim._damping`` and the SIL
+server's per-tick wire work ``harness.sil._wire``.
 
 Everything else is in ``pyproject.toml``; this file exists because the MuJoCo include
 directory must be found at build time. The C file uses MuJoCo's struct layout, so it
@@ -42,7 +43,9 @@ def mujoco_include_dir() -> str:
 # no fused multiply-add but the explicit fma() calls: OpenBLAS's summation order on every
 # machine (see harness/sim/_damping.c); libm for fma() where the CPU has no FMA instruction
 UNIX = sys.platform != "win32"
+# harness.sil._wire: the SIL server's per-tick wire work (sockets: POSIX only)
 setup(ext_modules=[Extension("harness.sim._damping", ["harness/sim/_damping.c"],
                              include_dirs=[mujoco_include_dir()],
                              extra_compile_args=["-ffp-contract=off"] if UNIX else [],
-                             libraries=["m"] if UNIX else [])])
+                             libraries=["m"] if UNIX else []),
+                   *([Extension("harness.sil._wire", ["harness/sil/_wire.c"])] if UNIX else [])])

@@ -8,7 +8,11 @@ sil`` with ``examples/sil_client.py`` and with ``examples/sil_client.c`` (compil
 is the case's ``ticks_per_s`` (ticks over the wall time of ``run_case``: loop, recording, twin;
 not the process start or the planning). Reported: medians over repeats, and the paired ratios (each
 repeat's SIL speed over the same repeat's in-process speed), median over repeats: ``ratio_python``
-(target >= 0.75) and ``ratio_c`` (target >= 0.9).
+(target >= 0.75) and ``ratio_c`` (target >= 0.9), with the clients as shipped (they poll for up to
+2 ms before a blocking read); ``ratio_python_blocking`` and ``ratio_c_blocking`` with
+``MOMS_SIL_SPIN_US=0`` (a blocking read at once: a process wake-up per tick); and
+``ratio_best_of_repeats``, the fastest SIL repeat over the fastest in-process one (the least
+disturbed by other work on the machine, as ``timeit`` takes the minimum).
 
 Then, unless ``--realtime-s 0``, one real-time run of ``--realtime-s`` s (default 60) at the
 controller rate with the C client: misses, round-trip p50 / p99 / max, the client's compute time
@@ -17,7 +21,7 @@ machine real-time figures are only as good as the machine was idle.
 
 Usage::
 
-    python benchmarks/bench_sil.py --json out.json                 # 5 s x 3 repeats, then 60 s real time
+    python benchmarks/bench_sil.py --json out.json                 # 5 s x 5 repeats, then 60 s real time
     python benchmarks/bench_sil.py --run recordings/<run> --seconds 10 --repeat 5 --realtime-s 0
 """
 
@@ -39,6 +43,8 @@ import harness  # noqa: F401  (first: pins BLAS to one thread before numpy is im
 from harness import cli
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The example clients' spin before a blocking read (environment variable; their default, us).
+SPIN_ENV, SPIN_DEFAULT = "MOMS_SIL_SPIN_US", "2000"
 SMALL_RUN_TOML = """\
 stages = ["plant", "impulse", "identify"]
 [impulse]
@@ -71,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", help="an identified run (default: a small one in a temporary directory)")
     p.add_argument("--case", default="MOMS:12:collocated")
     p.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per lockstep run")
-    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--realtime-s", dest="realtime_s", type=float, default=60.0, help="0: no real-time run")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = p.parse_args(argv)
@@ -95,24 +101,34 @@ def _bench(args: argparse.Namespace, tmp: Path) -> int:
     exe = tmp / "sil_client"
     subprocess.run(["cc", "-std=c11", "-D_POSIX_C_SOURCE=200809L", "-O2", "-o", str(exe),
                     str(ROOT / "examples" / "sil_client.c")], check=True)
-    clients = {"python": f"{sys.executable} {ROOT / 'examples' / 'sil_client.py'} {ctrl}", "c": f"{exe} {ctrl}"}
+    py, c = f"{sys.executable} {ROOT / 'examples' / 'sil_client.py'} {ctrl}", f"{exe} {ctrl}"
+    # (command, the clients' spin before a blocking read, us): as shipped, and blocking at once
+    clients = {"python": (py, SPIN_DEFAULT), "c": (c, SPIN_DEFAULT), "python_blocking": (py, "0"),
+               "c_blocking": (c, "0")}
     common = ["--case", args.case, "--duration-s", f"{args.seconds:g}"]
-    speeds: dict[str, list[float]] = {"in_process": [], "python": [], "c": []}
-    for _ in range(args.repeat):
+    speeds: dict[str, list[float]] = {"in_process": [], **{name: [] for name in clients}}
+    for i in range(args.repeat):
         quiet(["simulate", "--run", str(run), *common])
         speeds["in_process"].append(case_speed(newest(run / "simulations")))
-        for name, cmd in clients.items():
+        for name, (cmd, spin) in clients.items():
+            os.environ[SPIN_ENV] = spin  # the child inherits it
             quiet(["sil", str(run), *common, "--controller-cmd", cmd])
             speeds[name].append(case_speed(newest(run / "sil")))
+        print(f"repeat {i + 1}/{args.repeat}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in speeds.items())
+              + " ticks/s", file=sys.stderr)
+    os.environ.pop(SPIN_ENV)
     paired = {name: statistics.median(s / b for s, b in zip(speeds[name], speeds["in_process"]))
               for name in clients}
+    best = {name: max(speeds[name]) / max(speeds["in_process"]) for name in clients}
     result: dict[str, object] = {
         "case": args.case, "seconds": args.seconds, "repeat": args.repeat,
         "ticks_per_s_median": {k: statistics.median(v) for k, v in speeds.items()}, "ticks_per_s": speeds,
-        "ratio_python": paired["python"], "ratio_c": paired["c"], "targets": {"ratio_python": 0.75, "ratio_c": 0.9}}
+        "ratio_python": paired["python"], "ratio_c": paired["c"], "targets": {"ratio_python": 0.75, "ratio_c": 0.9},
+        "ratio_python_blocking": paired["python_blocking"], "ratio_c_blocking": paired["c_blocking"],
+        "ratio_best_of_repeats": best}
     if args.realtime_s > 0:
         quiet(["sil", str(run), "--case", args.case, "--duration-s", f"{args.realtime_s:g}", "--realtime",
-               "--controller-cmd", clients["c"]])
+               "--controller-cmd", c])
         result["realtime_c"] = json.loads((newest(run / "sil") / "sil.json").read_text())["timing"]
     result["load_average_before_after"] = [load_before, os.getloadavg()]
     text = json.dumps(result, indent=2)

@@ -2,11 +2,13 @@
  *   cc -O2 -o sil_client examples/sil_client.c
  *   harness sil RUN --case MOMS:24:collocated --controller-cmd "./sil_client ctrl.json"
  * Usage: sil_client CONTROLLER.json [unix:PATH | tcp:HOST:PORT]  (default: $MOMS_SIL_ADDRESS).
- * Frames: u32 little-endian body length, u8 type, protobuf body (README). Replace step() with yours. */
-#include <arpa/inet.h>
+ * Frames: u32 little-endian body length, u8 type, protobuf body (README). Replace step() with yours. It polls
+ * for up to $MOMS_SIL_SPIN_US (default 2000) us before a blocking read: no wake-up per tick, a busy core. */
 #include <netdb.h>
 #include <netinet/in.h>
 #include <netinet/tcp.h>
+#include <poll.h>
+#include <sched.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -17,7 +19,7 @@
 #include <unistd.h>
 
 enum { HELLO = 1, WELCOME, SENSOR, ACTUATOR, GOODBYE, MAXN = 512, VERSION = 1 };
-static int fd, nx, nz, nu;
+static int fd, nx, nz, nu; static long long spin_ns = 2000000;
 static double *A, *B, *C, *D, x[MAXN], xn[MAXN], z[MAXN], u[MAXN];
 static void die(const char *m) { fprintf(stderr, "sil_client: %s\n", m); exit(1); }
 static char *slurp(const char *path) {
@@ -39,23 +41,25 @@ static double *numbers(const char *doc, const char *key, int n) {
     return out;
 }
 static size_t put_varint(uint8_t *b, uint64_t v) {
-    size_t i = 0; do { b[i] = v & 0x7f; v >>= 7; if (v) b[i] |= 0x80; i++; } while (v); return i;
-}
+    size_t i = 0; do { b[i] = v & 0x7f; v >>= 7; if (v) b[i] |= 0x80; i++; } while (v); return i; }
 static uint64_t get_varint(const uint8_t **p) {
     uint64_t v = 0; int s = 0; while (**p & 0x80) { v |= (uint64_t)(*(*p)++ & 0x7f) << s; s += 7; }
-    return v | (uint64_t)(*(*p)++) << s;
-}
+    return v | (uint64_t)(*(*p)++) << s; }
 /* frame = 5 header bytes + body already at f + 5: one write, so the server wakes once */
 static void send_frame(int type, uint8_t *f, uint32_t n) {
     f[0] = n & 0xff; f[1] = n >> 8 & 0xff; f[2] = n >> 16 & 0xff; f[3] = n >> 24; f[4] = (uint8_t)type; n += 5;
     while (n) { ssize_t k = write(fd, f, n); if (k <= 0) die("write failed"); f += k; n -= k; }
 }
+static long long now_ns(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * 1000000000LL + t.tv_nsec; }
 static uint8_t in[2 << 20], *msg; static size_t beg, end;  /* bytes received: in[beg..end) */
 static void fill(size_t need) {  /* until in[beg..] holds need bytes; one read() per message as a rule */
+    struct pollfd p = {.fd = fd, .events = POLLIN}; long long until;
     if (beg == end) beg = end = 0;
     else if (beg + need > sizeof in) { memmove(in, in + beg, end - beg); end -= beg; beg = 0; }
-    for (ssize_t k; end - beg < need; end += k)
+    for (ssize_t k; end - beg < need; end += k) {
+        for (until = now_ns() + spin_ns; poll(&p, 1, 0) == 0 && now_ns() < until;) sched_yield();
         if ((k = read(fd, in + end, sizeof in - end)) <= 0) die("the plant server closed the connection");
+    }
 }
 /* reads one frame (body at msg); returns its type */
 static int recv_frame(uint32_t *len) {
@@ -87,8 +91,7 @@ static void fields(uint32_t len, double *packed, int packed_field, int *count) {
 static void connect_to(const char *addr) {
     if (!strncmp(addr, "unix:", 5)) {
         struct sockaddr_un sa = {.sun_family = AF_UNIX};
-        strncpy(sa.sun_path, addr + 5, sizeof sa.sun_path - 1);
-        fd = socket(AF_UNIX, SOCK_STREAM, 0);
+        strncpy(sa.sun_path, addr + 5, sizeof sa.sun_path - 1); fd = socket(AF_UNIX, SOCK_STREAM, 0);
         if (connect(fd, (struct sockaddr *)&sa, sizeof sa)) die("cannot connect to the Unix socket");
     } else if (!strncmp(addr, "tcp:", 4)) {
         char host[256]; const char *c = strrchr(addr + 4, ':'); struct addrinfo *ai; int one = 1;
@@ -112,17 +115,15 @@ static void affine(double *out, int rows, const double *m1, const double *v1, in
 }
 /* the controller: u = C x + D z, x <- A x + B z (replace with yours) */
 static void step(void) {
-    affine(u, nu, C, x, nx, D, z, nz);
-    affine(xn, nx, A, x, nx, B, z, nz);
-    memcpy(x, xn, sizeof(double) * nx);
+    affine(u, nu, C, x, nx, D, z, nz); affine(xn, nx, A, x, nx, B, z, nz); memcpy(x, xn, sizeof(double) * nx);
 }
 int main(int argc, char **argv) {
     uint8_t frame[69 + 9 * MAXN], *out = frame + 5; size_t n; uint32_t len; int type, cnt = 0; const char *addr;
-    struct timespec t0, t1; char *doc;
+    long long t0; char *doc = argc > 1 ? slurp(argv[1]) : NULL;
     if (argc < 2) die("usage: sil_client CONTROLLER.json [ADDRESS]");
     addr = argc > 2 ? argv[2] : getenv("MOMS_SIL_ADDRESS");
     if (!addr) die("no address: give unix:PATH or tcp:HOST:PORT, or set MOMS_SIL_ADDRESS");
-    doc = slurp(argv[1]);
+    if (getenv("MOMS_SIL_SPIN_US")) spin_ns = 1000 * atoll(getenv("MOMS_SIL_SPIN_US"));
     nx = (int)numbers(doc, "n_x", 1)[0]; nz = (int)numbers(doc, "n_z", 1)[0]; nu = (int)numbers(doc, "n_u", 1)[0];
     if (nx > MAXN || nz > MAXN || nu > MAXN) die("controller too large for MAXN");
     A = numbers(doc, "A", nx * nx); B = numbers(doc, "B", nx * nz); C = numbers(doc, "C", nu * nx); D = numbers(doc, "D", nu * nz);
@@ -135,15 +136,14 @@ int main(int argc, char **argv) {
     if (type != WELCOME || (int)welcome[2] != nz || (int)welcome[3] != nu || (cnt && cnt != nx))
         die("the plant's dimensions differ from the controller file's (export the same case)");
     for (;;) {
-        tick = 0; cnt = 0; type = recv_frame(&len); clock_gettime(CLOCK_MONOTONIC, &t0);
+        tick = 0; cnt = 0; type = recv_frame(&len); t0 = now_ns();
         if (type == GOODBYE) { ok = 0; fields(len, z, -1, &cnt); fprintf(stderr, "sil_client: goodbye: %s\n", reason); return ok ? 0 : 1; }
         fields(len, z, 3, &cnt);
         if (type != SENSOR || cnt != nz) die("unexpected message from the plant server");
         step();
         n = 0; out[n++] = 1 << 3; n += put_varint(out + n, tick);
         out[n++] = 2 << 3 | 2; n += put_varint(out + n, 8 * (uint64_t)nu); memcpy(out + n, u, 8 * nu); n += 8 * nu;
-        clock_gettime(CLOCK_MONOTONIC, &t1);
-        out[n++] = 3 << 3; n += put_varint(out + n, (uint64_t)((t1.tv_sec - t0.tv_sec) * 1000000000LL + t1.tv_nsec - t0.tv_nsec));
+        out[n++] = 3 << 3; n += put_varint(out + n, (uint64_t)(now_ns() - t0));
         send_frame(ACTUATOR, frame, n);
     }
 }

@@ -7,10 +7,12 @@
 Usage: sil_client.py CONTROLLER.json [ADDRESS]; ADDRESS is unix:PATH or tcp:HOST:PORT (default:
 $MOMS_SIL_ADDRESS, which `harness sil --controller-cmd` sets). Copy this file and replace `step`
 with your own controller. The protocol (frames of little-endian u32 length, u8 type, protobuf body)
-is in the README; the protobuf is encoded by hand here, so nothing beyond numpy is needed.
+is in the README; the protobuf is encoded by hand here, so nothing beyond numpy is needed. Waiting
+awake for up to SPIN_US saves a process wake-up per tick (tens of µs) at the price of a busy core.
 """
 import json
 import os
+import select
 import socket
 import struct
 import sys
@@ -21,6 +23,7 @@ import numpy as np
 PROTOCOL_VERSION = 1
 HELLO, WELCOME, SENSOR, ACTUATOR, GOODBYE = 1, 2, 3, 4, 5
 VARINT, FIXED64, LEN = 0, 1, 2  # protobuf wire types used by the protocol
+SPIN_US = 2000  # poll this long for the next message before a blocking read ($MOMS_SIL_SPIN_US; 0: block at once)
 
 
 def varint(n):
@@ -81,17 +84,29 @@ class Connection:
             host, _, port = where.rpartition(":")
             self.sock = socket.create_connection((host, int(port)))
             self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.file = self.sock.makefile("rb")
+        self.buf = b""
+        self.spin_s = float(os.environ.get("MOMS_SIL_SPIN_US", SPIN_US)) * 1e-6
 
     def send(self, kind, body):
         self.sock.sendall(struct.pack("<IB", len(body), kind) + body)
 
+    def fill(self, need):
+        """Until the buffer holds `need` bytes: poll for up to spin_s (no wake-up), then a blocking read."""
+        while len(self.buf) < need:
+            until = time.perf_counter() + self.spin_s
+            while not select.select([self.sock], [], [], 0)[0] and time.perf_counter() < until:
+                os.sched_yield()
+            chunk = self.sock.recv(1 << 16)
+            if not chunk:
+                raise EOFError("the plant server closed the connection")
+            self.buf += chunk
+
     def receive(self):
-        head = self.file.read(5)
-        if len(head) < 5:
-            raise EOFError("the plant server closed the connection")
-        n, kind = struct.unpack("<IB", head)
-        return kind, parse(self.file.read(n))
+        self.fill(5)
+        n, kind = struct.unpack_from("<IB", self.buf)
+        self.fill(5 + n)
+        body, self.buf = self.buf[5:5 + n], self.buf[5 + n:]
+        return kind, parse(body)
 
 
 def main():

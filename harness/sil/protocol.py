@@ -46,6 +46,12 @@ from google.protobuf.message import DecodeError
 
 from harness.io.mcap_schema import protobuf_messages
 
+try:
+    from harness.sil import _wire
+except ImportError as exc:  # not built: reported with its fix
+    raise ImportError("harness.sil._wire (the SIL server's compiled wire code) is missing: install the package "
+                      "with `python3 -m pip install -e .` (it compiles harness/sil/_wire.c)") from exc
+
 #: Version of the protocol above; a client of another version is refused.
 PROTOCOL_VERSION = 1
 #: Largest body accepted, bytes (a Welcome of a few hundred names and states is ~10 kB).
@@ -173,55 +179,48 @@ def check_actuator(msg, *, tick: int, n_u: int) -> np.ndarray:
     return np.array(u)
 
 
-def varint(n: int) -> bytes:
-    """Protobuf base-128 varint of a non-negative int (least significant group first).
-
-    Parameters
-    ----------
-    n : the value, >= 0.
-    """
-    if n < 0x80:
-        return _BYTE[n]
-    out = bytearray()
-    while n >= 0x80:
-        out.append(n & 0x7F | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out)
-
-
-_BYTE = [bytes((i,)) for i in range(0x80)]
-#: Keys (field number << 3 | wire type) of the per-tick messages' fields.
-_TICK_KEY, _T_KEY, _Z_KEY = b"\x08", b"\x11", b"\x1a"  # Sensor: 1 varint, 2 fixed64, 3 length-delimited
-_U_KEY, _COMPUTE_KEY = 0x12, 0x18  # Actuator: 2 length-delimited, 3 varint
-_DOUBLE = struct.Struct("<d")
-_ZERO_DOUBLE = bytes(8)
-
-
 def sensor_frame(tick: int, t_s: float, z: np.ndarray) -> bytes:
-    """The frame of ``Sensor{tick, t_sim_s, z}``, by hand: the same bytes as ``encode(Sensor(...))``.
+    """The frame of ``Sensor{tick, t_sim_s, z}``: the same bytes as ``encode(Sensor(...))``.
 
-    Per tick on the server's critical path: about a fifth of building and serializing the message
-    object (proto3: a field equal to its default is left out, as the protobuf runtime does).
+    Built in C (``harness/sil/_wire.c``), on the server's per-tick critical path: ~0.1 µs against
+    ~1.5 µs for a hand encoding in Python and ~8 µs for the message object (warm caches; after
+    mj_step has evicted them, 2-4 times those). Proto3: a field equal to its default is left out,
+    as the protobuf runtime does.
 
     Parameters
     ----------
     tick : k, >= 0.
     t_s : t_k, s.
-    z : (n_z,) float64 measurement, m/s.
+    z : (n_z,) C-contiguous float64 measurement, m/s.
     """
-    t = _DOUBLE.pack(t_s)
-    body = ((_TICK_KEY + varint(tick) if tick else b"") + (_T_KEY + t if t != _ZERO_DOUBLE else b"")
-            + (_Z_KEY + varint(8 * z.size) + z.astype("<f8", copy=False).tobytes() if z.size else b""))
-    return HEADER.pack(len(body), SENSOR) + body
+    return _wire.sensor_frame(tick, t_s, z)
+
+
+def spin_read(fd: int, buf: bytearray, spin_ns: int, max_b: int) -> int:
+    """Poll the socket ``fd`` without sleeping (``sched_yield`` between polls) for up to ``spin_ns``; append
+    what came to ``buf`` (in C: ``harness/sil/_wire.c``).
+
+    Parameters
+    ----------
+    fd : a connected stream socket's descriptor.
+    buf : the receive buffer, appended to.
+    spin_ns : longest poll, ns.
+    max_b : most bytes to take, > 0.
+
+    Returns
+    -------
+    Bytes appended; 0 at end of stream; -1 if nothing came (or the connection was reset: the caller's
+    blocking read reports it).
+    """
+    return _wire.spin_read(fd, buf, spin_ns, max_b)
 
 
 class ActuatorParser:
     """The fast path of the Actuator decode: the canonical serialization with n_u finite values.
 
     A body laid out as the protobuf runtime (and both example clients) write it -- field 1, then
-    2 (packed, n_u doubles), then 3, each left out when it is its default -- is read with one
-    ``struct`` unpack; anything else (another field order, unpacked doubles, unknown fields,
+    2 (packed, n_u doubles), then 3, each left out when it is its default -- is read in C
+    (``harness/sil/_wire.c``); anything else (another field order, unpacked doubles, unknown fields,
     another length, a NaN / inf) returns None, and the caller decodes it with ``decode`` and
     ``check_actuator``, which accept every valid encoding and name every fault.
 
@@ -231,42 +230,22 @@ class ActuatorParser:
     """
 
     def __init__(self, n_u: int) -> None:
-        self._u_prefix = bytes((_U_KEY,)) + varint(8 * n_u)
-        self._u = struct.Struct(f"<{n_u}d")
         self._n_u = n_u
 
-    def __call__(self, body: bytes) -> tuple[int, tuple[float, ...], int] | None:
+    def __call__(self, body: bytes) -> tuple[int, np.ndarray, int] | None:
         """(tick, u, compute_ns) of a canonical body, else None (class docstring).
 
         Parameters
         ----------
         body : the frame's body.
+
+        Returns
+        -------
+        tick; u : (n_u,) a new float64 array, N; compute_ns : the client's compute time, ns.
         """
-        i, end, tick, compute = 0, len(body), 0, 0
-        if end and body[0] == 0x08:
-            tick, i = _read_varint(body, 1)
-        if not body.startswith(self._u_prefix, i) or i + len(self._u_prefix) + self._u.size > end:
-            return None
-        u = self._u.unpack_from(body, i + len(self._u_prefix))
-        i += len(self._u_prefix) + self._u.size
-        if i < end and body[i] == _COMPUTE_KEY:
-            compute, i = _read_varint(body, i + 1)
-        if i != end or not all(map(math.isfinite, u)):
-            return None
-        return tick, u, compute
-
-
-def _read_varint(buf: bytes, i: int) -> tuple[int, int]:
-    """(value, index after it) of the varint at ``buf[i]``; a truncated one reads past the end (-> no match)."""
-    value = shift = 0
-    while i < len(buf):
-        b = buf[i]
-        value |= (b & 0x7F) << shift
-        i += 1
-        if not b & 0x80:
-            return value, i
-        shift += 7
-    return value, len(buf) + 1
+        u = np.empty(self._n_u)
+        got = _wire.parse_actuator(body, u)
+        return None if got is None else (got[0], u, got[1])
 
 
 def _fmt(x: float) -> str:

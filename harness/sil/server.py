@@ -46,8 +46,8 @@ DEFAULT_CONNECT_TIMEOUT_S = 30.0
 DEFAULT_DEADLINE_FRACTION = {0: 0.5, 1: 0.9}
 #: Longest single wait on the socket, s: Ctrl-C (the cancel token) is seen within this.
 POLL_S = 0.2
-#: Seconds to poll for an answer without sleeping before a blocking wait (``FrameReader``).
-SPIN_S = 200e-6
+#: Nanoseconds to poll for an answer without sleeping before a blocking wait (``FrameReader``).
+SPIN_NS = 200_000
 #: Receive buffer per recv call, bytes.
 RECV_B = 1 << 16
 
@@ -154,30 +154,16 @@ class FrameReader:
         self._sock = sock
         self._buf = bytearray()
         self._cancel = cancel
-        # a timeout puts the descriptor in non-blocking mode (CPython), which the polling in _spin relies on
+        # the blocking reads wait at most POLL_S at a time (the cancel token); _spin polls with MSG_DONTWAIT
         sock.settimeout(POLL_S)
         self._timeout: float | None = POLL_S
         self._fd = sock.fileno()
 
     def _spin(self, buf: bytearray) -> bool:
-        """Poll the socket without sleeping for up to ``SPIN_S`` (yielding the core between polls); True if
-        bytes came. An answer usually comes within tens of µs: waiting for it awake saves the sleep and
-        the wake-up, ~10-30 µs per tick on this VM."""
-        end = time.perf_counter() + SPIN_S
-        read, fd = os.read, self._fd
-        while time.perf_counter() < end:
-            try:
-                chunk = read(fd, RECV_B)
-            except BlockingIOError:
-                os.sched_yield()
-                continue
-            except (ConnectionResetError, BrokenPipeError):
-                return False  # the blocking read below reports it
-            if not chunk:
-                return False
-            buf += chunk
-            return True
-        return False
+        """Poll the socket without sleeping for up to ``SPIN_NS`` (yielding the core between polls, in C:
+        ``harness/sil/_wire.c``); True if bytes came. An answer usually comes within tens of µs: waiting
+        for it awake saves the sleep and the wake-up, ~10-30 µs per tick on this VM."""
+        return pb.spin_read(self._fd, buf, SPIN_NS, RECV_B) > 0
 
     def read(self, *, deadline: float | None, tick: int | None) -> tuple[int, bytes] | None:
         """The next frame (type, body), or None if ``deadline`` (``time.monotonic``) passes first.
@@ -347,6 +333,7 @@ class SilSession:
         self._held = np.array(held0, dtype=float)
         self._last_applied = np.zeros(n_u) if settings.delay_ticks == 0 else self._held.copy()
         self._fast = pb.ActuatorParser(n_u)
+        self._fd = sock.fileno()
         self._t0: float | None = None
         self.wall_start_ns = 0
         self.wall_end_ns = 0
@@ -369,15 +356,20 @@ class SilSession:
                 time.sleep(wait)
         data = pb.sensor_frame(tick, t_s, z)
         self.log.send_ns[tick] = sent = time.monotonic_ns()
-        self.log.sent.append((tick, sent, data[pb.HEADER.size:]))
         try:
-            self._sock.sendall(data)
+            try:  # one system call as a rule: the socket's timeout makes sendall poll before it sends
+                n = os.write(self._fd, data)
+            except BlockingIOError:
+                n = 0
+            if n < len(data):  # a full send buffer: wait for room as sendall does
+                self._sock.sendall(data[n:])
         except (BrokenPipeError, ConnectionResetError) as exc:
             raise pb.ControllerFault(f"the controller closed the connection at tick {tick} ({exc.strerror})") \
                 from None
         except TimeoutError:  # the socket's timeout is the last read's: only a full send buffer waits that long
             raise pb.ControllerFault(f"the controller stopped reading: its Sensor messages fill the socket at "
                                      f"tick {tick}") from None
+        self.log.sent.append((tick, sent, data[pb.HEADER.size:]))  # after the send: while the client computes
 
     def applied(self, tick: int) -> np.ndarray:
         """The force over tick ``tick``: this tick's answer, or (delay) the one held from the last.
@@ -431,7 +423,7 @@ class SilSession:
                 self.log.recv_ns[tick] = received
                 self.log.compute_ns[tick] = fast[2]
                 if not s.realtime or received * 1e-9 <= deadline:
-                    return np.array(fast[1])
+                    return fast[1]
                 return self._late(tick)
             if kind == pb.GOODBYE:
                 bye = pb.decode(kind, body, tick=tick)

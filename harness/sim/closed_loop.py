@@ -229,11 +229,11 @@ def simulate(plant: Plant, controller: DiscreteController, noise: NoiseSource, *
                     yk = qvel[sens]
                     if sensor_gain is not None:
                         yk = yk * sensor_gain
-                    y[k] = yk
-                    q[k] = qpos
                     zk = yk[rows] + v[k]
-                    z[k] = zk
                     external.send(done + k, t[k], zk)
+                    y[k] = yk  # the copies while the controller computes
+                    q[k] = qpos
+                    z[k] = zk
                     uk = external.applied(done + k)
                     u[k] = uk
                     fk = uk + w[k]

@@ -223,6 +223,10 @@ def test_fault_ends_cleanly(identified, fault, capsys):
     assert FAULT_WORDS[fault] in lines[0] and f"tick {FAULT_TICK}" in lines[0], lines[0]
     got = signals(out)
     assert got["/signals/y"].shape[0] == BLOCK and got["/sil/timing"].shape[0] == BLOCK  # every whole block
+    rec = read_recording(next((out / "closed_loop").glob("*.mcap")))
+    for topic, cls in ((sil_run.TOPIC_SENSOR, pb.Sensor), (sil_run.TOPIC_ACTUATOR, pb.Actuator)):
+        # the whole block's wire messages too, and none of the block the fault cut short
+        assert [cls.FromString(d).tick for d in rec.messages[topic][3]] == list(range(BLOCK)), topic
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "failed" and FAULT_WORDS[fault] in manifest["error"]
     assert not list(out.rglob("*partial*"))
@@ -365,8 +369,8 @@ def test_example_clients_are_small_and_self_contained():
     imported |= {n.module.split(".")[0] for n in ast.walk(tree_) if isinstance(n, ast.ImportFrom)}
     assert imported - set(sys.stdlib_module_names) == {"numpy"}
     headers = set(re.findall(r"#include <([^>]+)>", C_CLIENT.read_text()))
-    assert headers <= {"arpa/inet.h", "netdb.h", "netinet/in.h", "netinet/tcp.h", "stdint.h", "stdio.h", "stdlib.h",
-                       "string.h", "sys/socket.h", "sys/un.h", "time.h", "unistd.h"}
+    assert headers <= {"arpa/inet.h", "netdb.h", "netinet/in.h", "netinet/tcp.h", "poll.h", "sched.h", "stdint.h",
+                       "stdio.h", "stdlib.h", "string.h", "sys/socket.h", "sys/un.h", "time.h", "unistd.h"}
 
 
 def test_tcp_port_in_use_is_refused_before_anything_is_created(identified, capsys):

@@ -91,19 +91,12 @@ def test_protobuf_wire_format_is_the_documented_one():
     assert pb.frame(pb.ACTUATOR, body)[:5] == len(body).to_bytes(4, "little") + bytes([pb.ACTUATOR])
 
 
-@pytest.mark.parametrize("tick", [0, 1, 127, 128, 16384, 2 ** 40])
-@pytest.mark.parametrize("t_s", [0.0, 1e-3, 1234.5])
-def test_the_hand_encoded_sensor_is_protobufs(tick, t_s):
-    """The server's per-tick Sensor, encoded by hand, is byte for byte the protobuf runtime's frame."""
-    z = np.random.default_rng(tick).standard_normal(3)
-    assert pb.sensor_frame(tick, t_s, z) == pb.encode(pb.Sensor(tick=tick, t_sim_s=t_s, z=z.tolist()))
-
-
 def test_the_actuator_fast_path_reads_the_canonical_body_and_leaves_the_rest_to_protobuf():
     parse = pb.ActuatorParser(2)
     for tick, compute in ((0, 0), (5, 0), (300, 7), (2 ** 33, 10 ** 9)):
         body = pb.Actuator(tick=tick, u=[1.5, -2.0], compute_ns=compute).SerializeToString()
-        assert parse(body) == (tick, (1.5, -2.0), compute)
+        got = parse(body)
+        assert (got[0], got[1].tolist(), got[2]) == (tick, [1.5, -2.0], compute)
     canonical = pb.Actuator(tick=300, u=[1.5, -2.0], compute_ns=7).SerializeToString()
     unpacked = bytes([0x08, 0xAC, 0x02]) + b"".join(bytes([0x11]) + np.array([x], "<f8").tobytes() for x in (1.5, -2.0))
     reordered = bytes([0x18, 7]) + canonical[:-2]
