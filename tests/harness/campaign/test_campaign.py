@@ -193,9 +193,12 @@ def test_failing_cell_is_recorded_and_others_complete(reference):
 
 
 def test_resume_skips_complete_cells(reference, tmp_path):
-    """Cancel after the first finished cell; the second invocation recomputes no complete cell."""
+    """Cancel after the first finished cell; the second invocation recomputes no complete cell.
+
+    One seed of the reference's grid (its first seed's two cells, one completing and one failing): the
+    same cell ids, seeds and rows as there, at half the cost."""
     out = tmp_path / "camp"
-    camp = campaign(2, [0.05, 1.0])
+    camp = campaign(1, [0.05, 1.0])
     token = CancelToken()
     first = []
 
@@ -214,7 +217,8 @@ def test_resume_skips_complete_cells(reference, tmp_path):
     assert set(res2.skipped) == set(done1) and not set(res2.ran) & set(done1)
     for cid, mtime in done1.items():
         assert (out / state.CELLS / cid / "manifest.json").stat().st_mtime_ns == mtime
-    assert read_csv(out / state.CELLS_CSV) == read_csv(reference / state.CELLS_CSV)
+    mine = {c.cell_id for c in camp.cells}
+    assert read_csv(out / state.CELLS_CSV) == [r for r in read_csv(reference / state.CELLS_CSV) if r["cell_id"] in mine]
 
 
 def _free_port() -> int:
