@@ -102,21 +102,23 @@ def _bench(args: argparse.Namespace, tmp: Path) -> int:
     subprocess.run(["cc", "-std=c11", "-D_POSIX_C_SOURCE=200809L", "-O2", "-o", str(exe),
                     str(ROOT / "examples" / "sil_client.c")], check=True)
     py, c = f"{sys.executable} {ROOT / 'examples' / 'sil_client.py'} {ctrl}", f"{exe} {ctrl}"
-    # (command, the clients' spin before a blocking read, us): as shipped, and blocking at once
-    clients = {"python": (py, SPIN_DEFAULT), "c": (c, SPIN_DEFAULT), "python_blocking": (py, "0"),
-               "c_blocking": (c, "0")}
+
+    def spinning(cmd: str, spin_us: str) -> str:  # the client with its spin set (this process's env is left alone)
+        return f"env {SPIN_ENV}={spin_us} {cmd}"
+
+    # the clients as shipped (their default spin, whatever this shell's environment says), and blocking at once
+    clients = {"python": spinning(py, SPIN_DEFAULT), "c": spinning(c, SPIN_DEFAULT),
+               "python_blocking": spinning(py, "0"), "c_blocking": spinning(c, "0")}
     common = ["--case", args.case, "--duration-s", f"{args.seconds:g}"]
     speeds: dict[str, list[float]] = {"in_process": [], **{name: [] for name in clients}}
     for i in range(args.repeat):
         quiet(["simulate", "--run", str(run), *common])
         speeds["in_process"].append(case_speed(newest(run / "simulations")))
-        for name, (cmd, spin) in clients.items():
-            os.environ[SPIN_ENV] = spin  # the child inherits it
+        for name, cmd in clients.items():
             quiet(["sil", str(run), *common, "--controller-cmd", cmd])
             speeds[name].append(case_speed(newest(run / "sil")))
         print(f"repeat {i + 1}/{args.repeat}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in speeds.items())
               + " ticks/s", file=sys.stderr)
-    os.environ.pop(SPIN_ENV)
     paired = {name: statistics.median(s / b for s, b in zip(speeds[name], speeds["in_process"]))
               for name in clients}
     best = {name: max(speeds[name]) / max(speeds["in_process"]) for name in clients}
@@ -128,7 +130,7 @@ def _bench(args: argparse.Namespace, tmp: Path) -> int:
         "ratio_best_of_repeats": best}
     if args.realtime_s > 0:
         quiet(["sil", str(run), "--case", args.case, "--duration-s", f"{args.realtime_s:g}", "--realtime",
-               "--controller-cmd", c])
+               "--controller-cmd", clients["c"]])
         result["realtime_c"] = json.loads((newest(run / "sil") / "sil.json").read_text())["timing"]
     result["load_average_before_after"] = [load_before, os.getloadavg()]
     text = json.dumps(result, indent=2)

@@ -1,9 +1,10 @@
 /* The SIL server's per-tick wire work in C: the Sensor frame, the usual Actuator body, the spin-wait.
  *
  * Per tick the plant server builds one Sensor frame, waits for one Actuator frame and reads
- * its u. In Python that is ~15-20 us a tick on the 2-core VM where it was measured, most of it
- * interpreter work on caches that mj_step has just evicted; here it is ~2 us, so what the tick
- * costs beyond the in-process loop is the client and the two system calls.
+ * its u. Measured right after mj_step on the 2-core VM of 2026-12-23 (medians, with the Python call
+ * around each): building the frame 2.0 us here against 5.6 us for the former Python hand encoding,
+ * reading the answer 3.0 us against 6.1 us; most of the Python cost was interpreter work on caches
+ * that mj_step had just evicted.
  *
  *   sensor_frame(tick, t_s, z) -> bytes
  *       u32 length | u8 type 3 | Sensor{1: tick, 2: t_sim_s, 3: z packed}, proto3 (a field equal to
@@ -18,7 +19,8 @@
  *       every fault.
  *   spin_read(fd, buf, spin_ns, max_b) -> int
  *       Poll the socket fd with non-blocking recv (sched_yield between polls, the GIL released) for
- *       up to spin_ns; the bytes that came (at most max_b) are appended to the bytearray buf.
+ *       up to spin_ns; the bytes that came (at most max_b, and at most 64 KiB) are appended to the
+ *       bytearray buf.
  *       Returns their count, 0 at end of stream, -1 if nothing came or the connection was reset (the
  *       caller's blocking read then reports it). Another error raises OSError.
  *
@@ -39,7 +41,7 @@
 #error "harness.sil._wire copies doubles as the wire's little-endian bytes: a little-endian host is needed"
 #endif
 
-enum { SENSOR = 3, HEADER_B = 5, VARINT_MAX_B = 10 };
+enum { SENSOR = 3, HEADER_B = 5, VARINT_MAX_B = 10, SPIN_READ_MAX_B = 1 << 16 };
 
 static size_t put_varint(uint8_t *b, uint64_t v) {
   size_t i = 0;
@@ -178,15 +180,14 @@ static PyObject *spin_read(PyObject *self, PyObject *const *args, Py_ssize_t nar
     return NULL;
   }
   PyObject *buf = args[1];
-  Py_ssize_t old = PyByteArray_GET_SIZE(buf);
-  if (PyByteArray_Resize(buf, old + max_b) < 0) return NULL;
-  char *dst = PyByteArray_AS_STRING(buf) + old;
+  char tmp[SPIN_READ_MAX_B];  /* received here, then appended: the bytearray is resized once, by what came */
+  size_t want = (size_t)(max_b < SPIN_READ_MAX_B ? max_b : SPIN_READ_MAX_B);
   ssize_t k;
   int err = 0;
   Py_BEGIN_ALLOW_THREADS
   int64_t end = now_ns() + spin;
   for (;;) {
-    k = recv(fd, dst, (size_t)max_b, MSG_DONTWAIT);
+    k = recv(fd, tmp, want, MSG_DONTWAIT);
     if (k >= 0) break;
     if (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR) {
       err = errno;
@@ -196,7 +197,11 @@ static PyObject *spin_read(PyObject *self, PyObject *const *args, Py_ssize_t nar
     sched_yield();
   }
   Py_END_ALLOW_THREADS
-  if (PyByteArray_Resize(buf, old + (k > 0 ? k : 0)) < 0) return NULL;
+  if (k > 0) {
+    Py_ssize_t old = PyByteArray_GET_SIZE(buf);
+    if (PyByteArray_Resize(buf, old + k) < 0) return NULL;
+    memcpy(PyByteArray_AS_STRING(buf) + old, tmp, (size_t)k);
+  }
   if (k >= 0) return PyLong_FromSsize_t(k);
   if (err && err != ECONNRESET && err != EPIPE) {
     errno = err;

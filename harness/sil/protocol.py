@@ -182,10 +182,10 @@ def check_actuator(msg, *, tick: int, n_u: int) -> np.ndarray:
 def sensor_frame(tick: int, t_s: float, z: np.ndarray) -> bytes:
     """The frame of ``Sensor{tick, t_sim_s, z}``: the same bytes as ``encode(Sensor(...))``.
 
-    Built in C (``harness/sil/_wire.c``), on the server's per-tick critical path: ~0.1 µs against
-    ~1.5 µs for a hand encoding in Python and ~8 µs for the message object (warm caches; after
-    mj_step has evicted them, 2-4 times those). Proto3: a field equal to its default is left out,
-    as the protobuf runtime does.
+    Built in C (``harness/sil/_wire.c``), on the server's per-tick critical path: 0.13-0.18 µs against
+    1.6 µs for a hand encoding in Python and 2.1 µs for the message object (warm caches; right after
+    mj_step, medians 2.0 µs against 5.6 µs for the hand encoding). Proto3: a field equal to its default
+    is left out, as the protobuf runtime does.
 
     Parameters
     ----------
@@ -205,7 +205,7 @@ def spin_read(fd: int, buf: bytearray, spin_ns: int, max_b: int) -> int:
     fd : a connected stream socket's descriptor.
     buf : the receive buffer, appended to.
     spin_ns : longest poll, ns.
-    max_b : most bytes to take, > 0.
+    max_b : most bytes to take, > 0 (at most 64 KiB are taken per call).
 
     Returns
     -------
