@@ -31,6 +31,14 @@ Thresholds (and why):
   truth minus the collocated fraction, above ``MUCH_LESS_ROBUST`` = 0.10 (10 percentage points
   of the designs). 2 unstable designs of 410 (0.5 points) do not make "much".
 
+Ties: every claim states a strict order, and a statistic within ``TIE_TOL`` = 1e-9 of its
+threshold is a tie, which does not reproduce it (``ClaimSpec.boundary``). An equality of exact
+arithmetic lands within round-off of the threshold, on either side by the CPU's summation order
+(two equal 2 % gaps differ by 3e-18 in log10 on one machine, by -1e-18 on another; MOMS and the
+full model's static completeness by ~1e-12 percentage points), so without the band such a
+verdict would depend on the machine. 1e-9 is 1e3 times that round-off and below any difference
+a claim is about (1e-9 in log10 is 2e-7 % of sigma_y; 1e-9 percentage points of Table 2).
+
 Minimum evidence: a curve comparison needs ``MIN_CURVE_POINTS`` stable designs on each curve and
 a common sigma_u range; the robustness claim needs ``MIN_DESIGNS`` designs per feedback set (so
 that one design is at most a tenth of the threshold); an interval needs ``MIN_SEEDS`` seeds with
@@ -60,6 +68,8 @@ EQUAL_TOL_PCT = 1e-6
 SIGNIFICANT_LOG_RATIO = -0.01
 #: "Much less robust": unstable fraction of the designs, noncollocated minus collocated, above this.
 MUCH_LESS_ROBUST = 0.10
+#: Half-width of the tie band at a claim's threshold, units of the statistic (module docstring: Ties).
+TIE_TOL = 1e-9
 #: Stable designs a curve needs to be compared (an interpolation needs two points).
 MIN_CURVE_POINTS = 2
 #: Designs per feedback set the robustness claim needs (one design <= a tenth of its threshold).
@@ -135,9 +145,14 @@ class ClaimSpec:
     per_size: bool = False
     others: tuple[Method, ...] = ()
 
+    @property
+    def boundary(self) -> float:
+        """The threshold moved by ``TIE_TOL`` to the claim's side: a value must pass it to hold."""
+        return self.threshold - TIE_TOL if self.side == BELOW else self.threshold + TIE_TOL
+
     def holds(self, value: float) -> bool:
-        """Whether ``value`` is on the claim's side of the threshold."""
-        return value < self.threshold if self.side == BELOW else value > self.threshold
+        """Whether ``value`` is on the claim's side of the threshold, beyond the tie band."""
+        return value < self.boundary if self.side == BELOW else value > self.boundary
 
 
 @dataclass(frozen=True)
@@ -410,22 +425,25 @@ def t_interval(x: Sequence[float], *, confidence: float = CONFIDENCE) -> tuple[f
     return m, m - hw, m + hw
 
 
-def interval_verdict(lower: float, upper: float, *, side: str, threshold: float) -> str:
+def interval_verdict(lower: float, upper: float, *, side: str, threshold: float, tie: float = TIE_TOL) -> str:
     """The verdict on a claim from the CI of its per-seed statistic.
 
-    CI entirely on the claim's side: **reproduced**; entirely on the other side: **not
-    reproduced**; otherwise (or without an interval) **inconclusive** at this N.
+    CI entirely beyond the boundary (the threshold moved by ``tie`` to the claim's side, as
+    ``ClaimSpec.holds``): **reproduced**; entirely on the other side of it, tie band included:
+    **not reproduced**; otherwise (or without an interval) **inconclusive** at this N.
 
     Parameters
     ----------
     lower, upper : the CI. side : ``"below"`` or ``"above"``. threshold : the claim's boundary.
+    tie : half-width of the tie band (units of the statistic).
     """
     if not (np.isfinite(lower) and np.isfinite(upper)):
         return INCONCLUSIVE
-    below, above = upper < threshold, lower > threshold
     if side == BELOW:
-        return REPRODUCED if below else NOT_REPRODUCED if above else INCONCLUSIVE
-    return REPRODUCED if above else NOT_REPRODUCED if below else INCONCLUSIVE
+        b = threshold - tie
+        return REPRODUCED if upper < b else NOT_REPRODUCED if lower >= b else INCONCLUSIVE
+    b = threshold + tie
+    return REPRODUCED if lower > b else NOT_REPRODUCED if upper <= b else INCONCLUSIVE
 
 
 @dataclass(frozen=True)

@@ -107,6 +107,35 @@ def test_one_seed_campaign_verdicts_are_the_runs(unstable):
     assert all(s.n == 1 and s.fraction_holding in (0.0, 1.0) for s in stats)
 
 
+@pytest.mark.parametrize("spec", cl.CLAIMS, ids=lambda s: s.statement[:40])
+@pytest.mark.parametrize("offset", [-1e-12, -1e-17, 0.0, 1e-17, 1e-12])
+def test_a_tie_at_the_threshold_reproduces_no_claim_on_any_machine(spec, offset):
+    """Round-off puts an exact-arithmetic tie on either side of the threshold by the CPU's summation order.
+
+    Both sides of it are the same verdict: not reproduced (run and campaign); a value past the
+    tie band on the claim's side holds. Without the band this fails for half the offsets.
+    """
+    towards = -1.0 if spec.side == cl.BELOW else 1.0
+    value = spec.threshold + offset
+    assert not spec.holds(value)
+    assert spec.holds(spec.threshold + towards * 10 * cl.TIE_TOL)
+    lo, hi = value - 1e-13, value + 1e-13  # seeds that all tie
+    assert cl.interval_verdict(lo, hi, side=spec.side, threshold=spec.threshold) == cl.NOT_REPRODUCED
+    past = spec.threshold + towards * 10 * cl.TIE_TOL
+    assert cl.interval_verdict(past - 1e-13, past + 1e-13, side=spec.side, threshold=spec.threshold) == cl.REPRODUCED
+
+
+def test_equal_gaps_are_a_tie_whatever_their_round_off():
+    """The constant 2 % gap of MT-MSV: low/mid minus high effort is round-off (3e-18 on one CPU, <= 0 on
+    another), so "the gap closes at high effort" is not reproduced, with the gap scaled by 1 +- 1e-15 too."""
+    key = "Collocated, N_C = 24: MT-MSV outperforms MOMS except at high control effort (Figs. 6-7)"
+    for scale in (0.98, 0.98 * (1 + 1e-15), 0.98 * (1 - 1e-15), 0.97, 0.99):
+        v = _by_statement(cl.claims(_sweep(noncollocated_unstable=0, br_scale=scale), _table2(), sizes=SIZES))
+        c = cl.compare_curves(_sweep(noncollocated_unstable=0, br_scale=scale), Method.MOMS.label,
+                              Method.MT_MSV.label, n_c=SIZES[0], feedback="collocated")
+        assert abs(c.low_mid_effort_log_ratio - c.high_effort_log_ratio) < 1e-15
+        assert v[key] == cl.NOT_REPRODUCED, scale
+
 def test_interval_verdicts():
     assert cl.interval_verdict(0.1, 0.2, side=cl.ABOVE, threshold=0.0) == cl.REPRODUCED
     assert cl.interval_verdict(-0.2, -0.1, side=cl.ABOVE, threshold=0.0) == cl.NOT_REPRODUCED
