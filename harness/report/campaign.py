@@ -70,6 +70,12 @@ def _half_width(m: tuple[float, float, float]) -> float:
     return (m[2] - m[1]) / 2
 
 
+def _mean_ci(m: tuple[float, float, float]) -> str:
+    """``mean ± half-width``; ``n/a`` alone where no seed has a value (e.g. K̄ of a free-free truss whose
+    inputs only move it rigidly, zero by construction)."""
+    return "n/a" if not np.isfinite(m[0]) else f"{_fmt_num(m[0])} ± {_fmt_num(_half_width(m), 2)}"
+
+
 def claims_table(stats: Sequence[ClaimStat]) -> str:
     """Markdown table of claim statistics: statistic, N, mean, 95 % CI, fraction of seeds holding, verdict.
 
@@ -184,7 +190,7 @@ def _table2_section(fig_dir: Path, done: Sequence, by_noise: Mapping[float, list
         for n in noises:
             v = [r.percent_error_norm for d in by_noise[n] for r in d.table2 if _t2_key(r) == (model, n_c)]
             m = t_interval(v)
-            cells_txt.append(f"{_fmt_num(m[0])} ± {_fmt_num(_half_width(m), 2)} ({len(v)})")
+            cells_txt.append(f"{_mean_ci(m)} ({len(v)})")
         out.append(f"| {model} | {'identified order' if n_c is None else n_c} | " + " | ".join(cells_txt) + " |")
     out.append("")
     _plot_table2(fig_dir / "table2_vs_noise.png", by_noise, models)
@@ -201,7 +207,7 @@ def _identification_section(fig_dir: Path, by_noise: Mapping[float, list]) -> li
         txt = []
         for _, field in IDENTIFICATION_COLUMNS:
             m = t_interval([field(i) for i in ids])
-            txt.append(f"{_fmt_num(m[0])} ± {_fmt_num(_half_width(m), 2)}")
+            txt.append(_mean_ci(m))
         kept = np.mean([i.n_modes_identified for i in ids]) if ids else math.nan
         missed = np.mean([len(i.missed_truth_modes) for i in ids]) if ids else math.nan
         out.append(f"| {100 * n:g} % | {len(ids)} | {kept:.2f} | {missed:.2f} | " + " | ".join(txt) + " |")
