@@ -483,7 +483,8 @@ def test_cancelled_run_leaves_a_finished_file_of_whole_blocks(tmp_path, signum):
     while reported < 5 and time.monotonic() < deadline:
         reported = int(proc.stdout.readline())
     proc.send_signal(signum)
-    out, err = proc.communicate(timeout=30)
+    proc.wait(timeout=30)
+    out, err = proc.stdout.read(), proc.stderr.read()  # not communicate(): it misses lines readline() read ahead
     reported = max([reported] + [int(s) for s in out.split()])
     assert proc.returncode == 3, err  # the with block was left by Cancelled
     assert err.splitlines() == [f"harness: {signal.Signals(signum).name}: cancelling after the current block "

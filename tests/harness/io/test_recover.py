@@ -161,9 +161,12 @@ def test_sigkilled_run_leaves_a_partial_file_that_recovers_its_complete_chunks(t
         time.sleep(delay_s)
     finally:
         proc.send_signal(signal.SIGKILL)
-        out, err = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
+        # read(), not communicate(): readline() may have read lines ahead into proc.stdout's buffer, which
+        # communicate() does not see (it reads the pipe's descriptor); a loaded machine lost blocks that way
+        out, err = proc.stdout.read(), proc.stderr.read()
     assert proc.returncode == -signal.SIGKILL, err
-    printed = max([printed] + [int(s) for s in out.split()])  # lines still in the pipe
+    printed = max([printed] + [int(s) for s in out.split()])  # lines read ahead or still in the pipe
     assert printed >= KILL_AFTER
 
     partial = partial_path(final)
