@@ -34,7 +34,7 @@ Thresholds (and why):
 Ties: every claim states a strict order, and a statistic within ``TIE_TOL`` = 1e-9 of its
 threshold is a tie, which does not reproduce it (``ClaimSpec.boundary``). An equality of exact
 arithmetic lands within round-off of the threshold, on either side by the CPU's summation order
-(two equal 2 % gaps differ by 3e-18 in log10 on one machine, by -1e-18 on another; MOMS and the
+(two equal 2 % gaps differ by +3e-18 in log10 on one machine, by <= 0 on another; MOMS and the
 full model's static completeness by ~1e-12 percentage points), so without the band such a
 verdict would depend on the machine. 1e-9 is 1e3 times that round-off and below any difference
 a claim is about (1e-9 in log10 is 2e-7 % of sigma_y; 1e-9 percentage points of Table 2).
@@ -148,7 +148,7 @@ class ClaimSpec:
     @property
     def boundary(self) -> float:
         """The threshold moved by ``TIE_TOL`` to the claim's side: a value must pass it to hold."""
-        return self.threshold - TIE_TOL if self.side == BELOW else self.threshold + TIE_TOL
+        return boundary(self.threshold, self.side)
 
     def holds(self, value: float) -> bool:
         """Whether ``value`` is on the claim's side of the threshold, beyond the tie band."""
@@ -425,6 +425,11 @@ def t_interval(x: Sequence[float], *, confidence: float = CONFIDENCE) -> tuple[f
     return m, m - hw, m + hw
 
 
+def boundary(threshold: float, side: str, tie: float = TIE_TOL) -> float:
+    """``threshold`` moved by ``tie`` to the claim's ``side`` (``"below"`` or ``"above"``): the tie band's far edge."""
+    return threshold - tie if side == BELOW else threshold + tie
+
+
 def interval_verdict(lower: float, upper: float, *, side: str, threshold: float, tie: float = TIE_TOL) -> str:
     """The verdict on a claim from the CI of its per-seed statistic.
 
@@ -439,10 +444,9 @@ def interval_verdict(lower: float, upper: float, *, side: str, threshold: float,
     """
     if not (np.isfinite(lower) and np.isfinite(upper)):
         return INCONCLUSIVE
+    b = boundary(threshold, side, tie)
     if side == BELOW:
-        b = threshold - tie
         return REPRODUCED if upper < b else NOT_REPRODUCED if lower >= b else INCONCLUSIVE
-    b = threshold + tie
     return REPRODUCED if lower > b else NOT_REPRODUCED if upper <= b else INCONCLUSIVE
 
 
